@@ -1,0 +1,42 @@
+# Every target goes through the virtualenv; the first use creates it, later uses do nothing
+# (the stamp file is newer than pyproject.toml).
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+WORKERS ?= 2
+CONFIG  ?= configs/local.yaml
+
+.PHONY: venv test test-fast lint format bench train-local clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+lint: $(STAMP)
+	$(BIN)/ruff check poaql_dist tests benchmarks
+	$(BIN)/ruff format --check poaql_dist tests benchmarks
+	$(BIN)/mypy
+
+format: $(STAMP)
+	$(BIN)/ruff format poaql_dist tests benchmarks
+	$(BIN)/ruff check --fix poaql_dist tests benchmarks
+
+bench: $(STAMP)
+	$(BIN)/poaql bench env --json
+
+train-local: $(STAMP)
+	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

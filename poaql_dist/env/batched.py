@@ -1,0 +1,350 @@
+"""The batched warehouse MAPF environment: B envs x N agents stepped by one compiled call."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from poaql_dist.env import kernels
+from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.distances import lower_bound
+from poaql_dist.env.instance import Instance, InstanceError
+from poaql_dist.env.instances import random_instance
+from poaql_dist.env.rules import IDLE, NUM_ACTIONS
+
+# Draws the instance of env `index` for its next episode from that env's generator.
+InstanceSource = Callable[[int, np.random.Generator], Instance]
+
+
+class AgentObs(NamedTuple):
+    """Compact observations of every agent of a batch (SPEC section 4).
+
+    The network decodes these; nothing here is a float view. About 230 + 2K bytes per agent.
+
+    view: uint8 [B, N, F, F] cell codes (rules.CELL_*), centred on the agent.
+    obstacle_history: uint8 [B, N, P+1, ceil(F*F/8)] packed (np.packbits order) obstacle-only
+        views, index 0 = now, index d = d steps ago; before the first step the initial view is
+        repeated, so view differences start at exactly zero.
+    action_history: int8 [B, N, P] executed actions, index 0 = the last one, -1 = none yet.
+    goal_offset: int16 [B, N, 2] goal - position (the unit vector, the truncated distance and
+        the Manhattan heuristic all derive from it).
+    status: int8 [B, N] rules.MOVING / LOADING / IDLE.
+    position: int16 [B, N, 2] (row, col); pair relative positions derive from it.
+    valid: bool [B, N, 6] valid-action masks.
+    neighbors: int16 [B, N, K] indices of the agents inside the field of view (-1 padded).
+    """
+
+    view: np.ndarray
+    obstacle_history: np.ndarray
+    action_history: np.ndarray
+    goal_offset: np.ndarray
+    status: np.ndarray
+    position: np.ndarray
+    valid: np.ndarray
+    neighbors: np.ndarray
+
+    def bytes_per_agent(self) -> float:
+        b, n = self.status.shape
+        return sum(a.nbytes for a in self) / (b * n)
+
+    def copy(self) -> AgentObs:
+        return AgentObs(*(a.copy() for a in self))
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    """Metrics of one finished episode (SPEC section 3, end)."""
+
+    env_index: int
+    length: int
+    soc: int
+    complete_rate: float
+    success: bool
+    makespan: int
+    lower_bound: int
+    terminated: bool
+
+    @property
+    def soc_over_lb(self) -> float:
+        return self.soc / self.lower_bound if self.lower_bound > 0 else float("nan")
+
+
+class StepResult(NamedTuple):
+    """What one batched step returns.
+
+    obs: observations to act on next (for auto-reset envs: the new episode's first ones).
+    rewards: float32 [B, N]. terminated / truncated: bool [B], kept apart everywhere.
+    actions: int8 [B, N] executed (resolved) actions. proposed: int8 [B, N] as proposed.
+    final_obs: the observations at the step's end before any reset (for bootstrapping), or
+        None when no env ended this step.
+    episodes: stats of the episodes that ended this step.
+    conflict_passes: int32 [B] passes of the conflict loop (diagnostic).
+    """
+
+    obs: AgentObs
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    actions: np.ndarray
+    proposed: np.ndarray
+    final_obs: AgentObs | None
+    episodes: list[EpisodeStats]
+    conflict_passes: np.ndarray
+
+
+def random_source(config: EnvConfig) -> InstanceSource:
+    """A new random instance each episode (the training case)."""
+
+    def draw(index: int, rng: np.random.Generator) -> Instance:
+        return random_instance(
+            config.height, config.width, config.density, config.num_agents, rng
+        )
+
+    return draw
+
+
+def fixed_source(instances: Sequence[Instance]) -> InstanceSource:
+    """Env b always plays instances[b] (evaluation on fixed instances)."""
+
+    def draw(index: int, rng: np.random.Generator) -> Instance:
+        return instances[index]
+
+    return draw
+
+
+class WarehouseEnv:
+    """B warehouse MAPF envs stepped together.
+
+    With `autoreset` an env that ends starts its next episode (from its own generator) inside
+    the same `step`, and the step's `final_obs` keeps the last observation. Without it, an env
+    that ends stays ended (`done[b]`), its agents stand still and its rewards are 0.
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig,
+        batch: int = 1,
+        source: InstanceSource | None = None,
+        autoreset: bool = True,
+    ) -> None:
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        self.config = config
+        self.batch = batch
+        self.source = source or random_source(config)
+        self.autoreset = autoreset
+        b, n, h, w = batch, config.num_agents, config.height, config.width
+        self._mode = 0 if config.conflict_mode == "bans" else 1
+        self.obstacles = np.zeros((b, h, w), dtype=np.bool_)
+        self.pos = np.zeros((b, n, 2), dtype=np.int64)
+        self.goals = np.zeros((b, n, 2), dtype=np.int64)
+        self.status = np.zeros((b, n), dtype=np.int8)
+        self.load_count = np.zeros((b, n), dtype=np.int8)
+        self.t = np.zeros(b, dtype=np.int64)
+        self.cost = np.zeros((b, n), dtype=np.int64)
+        self.lower_bounds = np.zeros(b, dtype=np.int64)
+        self.active = np.ones(b, dtype=np.bool_)
+        self.rng_state = np.zeros(b, dtype=np.uint64)
+        self.generators: list[np.random.Generator] = []
+        self.instances: list[Instance] = []
+        f, p = config.fov, config.history
+        self._view = np.zeros((b, n, f, f), dtype=np.uint8)
+        self._obst_hist = np.zeros((b, n, p + 1, (f * f + 7) // 8), dtype=np.uint8)
+        self._act_hist = np.full((b, n, p), -1, dtype=np.int8)
+        self._valid = np.zeros((b, n, NUM_ACTIONS), dtype=np.bool_)
+        self._neighbors = np.full((b, n, max(config.neighbor_slots, 0)), -1, dtype=np.int16)
+        self._num_neighbors = np.zeros((b, n), dtype=np.int64)
+        self._grid_scratch = np.full((h, w), -1, dtype=np.int64)
+        self._cell_scratch = np.full((2, h * w), -1, dtype=np.int64)
+        self._act = np.zeros((b, n), dtype=np.int64)
+        self._rew = np.zeros((b, n), dtype=np.float32)
+        self._term = np.zeros(b, dtype=np.bool_)
+        self._trunc = np.zeros(b, dtype=np.bool_)
+        self._passes = np.zeros(b, dtype=np.int64)
+        self._default_ranking = np.broadcast_to(
+            np.arange(NUM_ACTIONS, dtype=np.int64), (b, n, NUM_ACTIONS)
+        )
+        self._all_envs = np.arange(b, dtype=np.int64)
+
+    # ----------------------------------------------------------------------------------------
+    @property
+    def done(self) -> np.ndarray:
+        """bool [B]: envs that ended and were not reset (only without autoreset)."""
+        return ~self.active
+
+    def reset(self, seed: int | Sequence[int] = 0) -> AgentObs:
+        """Start every env; env b is seeded with `seed + b` (or `seed[b]`), so a batched env
+        equals single envs seeded one by one."""
+        seeds = [seed + b for b in range(self.batch)] if isinstance(seed, int) else list(seed)
+        if len(seeds) != self.batch:
+            raise ValueError(f"reset: {len(seeds)} seeds for a batch of {self.batch}")
+        self.generators = [np.random.default_rng(s) for s in seeds]
+        self.instances = [None] * self.batch  # type: ignore[list-item]
+        for b in range(self.batch):
+            self._start_episode(b)
+        self._refresh(self._all_envs, shift_history=False)
+        return self._obs()
+
+    def _start_episode(self, b: int) -> None:
+        cfg = self.config
+        inst = self.source(b, self.generators[b])
+        if inst.obstacles.shape != (cfg.height, cfg.width) or inst.num_agents != cfg.num_agents:
+            raise InstanceError(
+                f"instance {inst.name!r} is {inst.height}x{inst.width} with {inst.num_agents} "
+                f"agents; this env is {cfg.height}x{cfg.width} with {cfg.num_agents}"
+            )
+        self.instances[b] = inst
+        self.obstacles[b] = inst.obstacles
+        self.pos[b] = inst.starts
+        self.goals[b] = inst.goals
+        self.status[b] = 0
+        self.load_count[b] = 0
+        self.t[b] = 0
+        self.cost[b] = 0
+        self.active[b] = True
+        self.lower_bounds[b] = lower_bound(inst.obstacles, inst.starts, inst.goals)
+        self.rng_state[b] = np.uint64(self.generators[b].integers(0, 2**63))
+        self._act_hist[b] = -1
+
+    def _refresh(self, envs: np.ndarray, shift_history: bool) -> None:
+        cfg = self.config
+        kernels.observe_kernel(
+            cfg.fov,
+            self._neighbors.shape[2],
+            envs,
+            self.obstacles,
+            self.pos,
+            self.status,
+            self._view,
+            self._obst_hist,
+            shift_history,
+            self._neighbors,
+            self._num_neighbors,
+            self._grid_scratch,
+        )
+        kernels.valid_masks(self.obstacles, self.pos, self.goals, self.status, self._valid)
+
+    def _obs(self) -> AgentObs:
+        return AgentObs(
+            view=self._view.copy(),
+            obstacle_history=self._obst_hist.copy(),
+            action_history=self._act_hist.copy(),
+            goal_offset=(self.goals - self.pos).astype(np.int16),
+            status=self.status.copy(),
+            position=self.pos.astype(np.int16),
+            valid=self._valid.copy(),
+            neighbors=self._neighbors.copy(),
+        )
+
+    def valid_actions(self) -> np.ndarray:
+        """bool [B, N, 6] valid-action masks of the current state (a read-only view)."""
+        v = self._valid.view()
+        v.flags.writeable = False
+        return v
+
+    # ----------------------------------------------------------------------------------------
+    def step(self, actions: np.ndarray, rankings: np.ndarray | None = None) -> StepResult:
+        """Advance every env by one step.
+
+        actions: int [B, N] proposed actions, each valid. rankings: int [B, N, 6], each row a
+        permutation of the six actions, best first, which conflict resolution falls back on;
+        None ranks the proposal first, then the rest by index.
+        """
+        cfg = self.config
+        proposed = np.asarray(actions, dtype=np.int64)
+        if proposed.shape != self.status.shape:
+            raise ValueError(f"actions must have shape {self.status.shape}, got {proposed.shape}")
+        if proposed.min() < 0 or proposed.max() >= NUM_ACTIONS:
+            raise ValueError("actions must lie in [0, 6)")
+        ok = np.take_along_axis(self._valid, proposed[..., None], axis=2)[..., 0]
+        bad = ~ok & self.active[:, None]
+        if bad.any():
+            b, i = np.argwhere(bad)[0]
+            raise ValueError(
+                f"invalid action {int(proposed[b, i])} for agent {i} of env {b} "
+                f"(valid: {np.flatnonzero(self._valid[b, i]).tolist()})"
+            )
+        if rankings is None:
+            ranking = self._proposal_first(proposed)
+        else:
+            ranking = np.asarray(rankings, dtype=np.int64)
+            if ranking.shape != (*self.status.shape, NUM_ACTIONS):
+                raise ValueError(f"rankings must have shape {(*self.status.shape, NUM_ACTIONS)}")
+        kernels.step_kernel(
+            self._mode,
+            cfg.loading_steps,
+            cfg.horizon,
+            float(cfg.penalty),
+            self.obstacles,
+            self.pos,
+            self.goals,
+            self.status,
+            self.load_count,
+            self.t,
+            self.cost,
+            self.active,
+            self._valid,
+            proposed,
+            ranking,
+            self.rng_state,
+            self._act,
+            self._rew,
+            self._term,
+            self._trunc,
+            self._passes,
+            self._cell_scratch,
+        )
+        executed = self._act.astype(np.int8)
+        # Action history: shift back one slot, newest first (inactive envs keep theirs).
+        live = self.active
+        self._act_hist[live, :, 1:] = self._act_hist[live, :, :-1]
+        self._act_hist[live, :, 0] = executed[live]
+        self._refresh(np.flatnonzero(live), shift_history=True)
+        obs = self._obs()
+        terminated, truncated = self._term.copy(), self._trunc.copy()
+        ended = np.flatnonzero(terminated | truncated)
+        final_obs = None
+        episodes: list[EpisodeStats] = []
+        if ended.size:
+            final_obs = obs
+            episodes = [self._episode_stats(int(b)) for b in ended]
+            if self.autoreset:
+                for b in ended:
+                    self._start_episode(int(b))
+                self._refresh(ended, shift_history=False)
+                obs = self._obs()
+            else:
+                self.active[ended] = False
+        return StepResult(
+            obs=obs,
+            rewards=self._rew.copy(),
+            terminated=terminated,
+            truncated=truncated,
+            actions=executed,
+            proposed=proposed.astype(np.int8),
+            final_obs=final_obs,
+            episodes=episodes,
+            conflict_passes=self._passes.astype(np.int32),
+        )
+
+    def _proposal_first(self, proposed: np.ndarray) -> np.ndarray:
+        # Rank the proposal first, then the others by index: a stable sort on "is not proposed".
+        key = np.arange(NUM_ACTIONS) != proposed[..., None]
+        return np.argsort(key, axis=2, kind="stable")
+
+    def _episode_stats(self, b: int) -> EpisodeStats:
+        done = self.status[b] == IDLE
+        cost = self.cost[b]
+        return EpisodeStats(
+            env_index=b,
+            length=int(self.t[b]),
+            soc=int(cost.sum()),
+            complete_rate=float(done.mean()),
+            success=bool(done.all()),
+            makespan=int(cost.max()),
+            lower_bound=int(self.lower_bounds[b]),
+            terminated=bool(self._term[b]),
+        )

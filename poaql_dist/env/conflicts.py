@@ -1,0 +1,108 @@
+"""Conflict resolution as pure functions of one env's proposals and rankings (SPEC section 3.2).
+
+The batched env calls the same compiled kernel inside its step; these wrappers exist for tests,
+diagnostics and other callers that hold a single env's arrays.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from poaql_dist.env import kernels
+
+
+class Resolution(NamedTuple):
+    """actions: int64 [N] resolved actions; penalized: bool [N] (penalty mode only);
+    passes: loop passes; rng_state: the generator state after resolution."""
+
+    actions: np.ndarray
+    penalized: np.ndarray
+    passes: int
+    rng_state: int
+
+
+def _resolve(
+    mode: int,
+    positions: np.ndarray,
+    statuses: np.ndarray,
+    valid: np.ndarray,
+    proposed: np.ndarray,
+    ranking: np.ndarray,
+    grid_shape: tuple[int, int],
+    rng_state: int,
+) -> Resolution:
+    pos = np.ascontiguousarray(positions, dtype=np.int64)
+    n = pos.shape[0]
+    height, width = grid_shape
+    act = np.zeros(n, dtype=np.int64)
+    penalized = np.zeros(n, dtype=np.bool_)
+    state = np.array([rng_state], dtype=np.uint64)
+    scratch = np.full((2, height * width), -1, dtype=np.int64)
+    passes = kernels.resolve_env(
+        mode,
+        pos,
+        np.asarray(statuses, dtype=np.int8),
+        np.asarray(valid, dtype=np.bool_),
+        np.asarray(proposed, dtype=np.int64),
+        np.asarray(ranking, dtype=np.int64),
+        state,
+        0,
+        width,
+        act,
+        penalized,
+        scratch,
+    )
+    return Resolution(act, penalized, int(passes), int(state[0]))
+
+
+def resolve_bans(
+    positions: np.ndarray,
+    statuses: np.ndarray,
+    valid: np.ndarray,
+    proposed: np.ndarray,
+    ranking: np.ndarray,
+    grid_shape: tuple[int, int],
+    rng_state: int = 0,
+) -> Resolution:
+    """The paper's coordination loop: ban one agent of a random conflicting pair at a time.
+
+    positions int [N,2], statuses int [N], valid bool [N,6], proposed int [N] (valid), ranking
+    int [N,6] (permutations, best first). Randomness comes from the splitmix64 `rng_state`.
+    """
+    return _resolve(0, positions, statuses, valid, proposed, ranking, grid_shape, rng_state)
+
+
+def resolve_penalty(
+    positions: np.ndarray,
+    statuses: np.ndarray,
+    valid: np.ndarray,
+    proposed: np.ndarray,
+    ranking: np.ndarray,
+    grid_shape: tuple[int, int],
+) -> Resolution:
+    """PRIMAL-style resolution: every agent of a conflict that was moving is forced to stop
+    (and penalised once), until conflict-free."""
+    return _resolve(1, positions, statuses, valid, proposed, ranking, grid_shape, 0)
+
+
+def find_conflicts(positions: np.ndarray, actions: np.ndarray, grid_shape: tuple[int, int]):
+    """All conflicting pairs (a < b) of a joint action: list of (a, b)."""
+    pos = np.ascontiguousarray(positions, dtype=np.int64)
+    n = pos.shape[0]
+    height, width = grid_shape
+    scratch = np.full((2, height * width), -1, dtype=np.int64)
+    cap = n * (n - 1) // 2 + n
+    pa, pb = np.empty(cap, np.int64), np.empty(cap, np.int64)
+    m = kernels._find_conflicts(
+        pos,
+        np.asarray(actions, dtype=np.int64),
+        width,
+        scratch[0],
+        scratch[1],
+        np.empty(n, np.int64),
+        pa,
+        pb,
+    )
+    return sorted(zip(pa[:m].tolist(), pb[:m].tolist(), strict=True))

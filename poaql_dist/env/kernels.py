@@ -1,0 +1,387 @@
+"""Numba kernels of one environment step: validity, conflict resolution, execution, observation.
+
+Why numba and not whole-array numpy: the bans loop of SPEC section 3 is sequential by nature
+(each ban changes the next conflict), and at the paper's small sizes (10 agents) a step is a few
+hundred scalar operations, so numpy's per-call dispatch (~1-5 us a call) would dominate. Each
+kernel loops over the batch of envs inside one compiled call; the Python side makes one call per
+step for the whole batch. Every kernel is a pure function of its arguments (the per-env random
+generator state is an argument and is updated in place), so the batched env equals a loop over
+single envs, bit for bit.
+
+Array conventions: B envs, N agents, H x W grid, F = field of view, P = history length.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from poaql_dist.env.rules import (
+    ACTION_DELTAS,
+    CELL_EMPTY,
+    CELL_OBSTACLE,
+    IDLE,
+    LOAD,
+    LOADING,
+    MOVING,
+    NUM_ACTIONS,
+    STATUS_CELL_CODE,
+    STOP,
+)
+
+_DELTAS = ACTION_DELTAS.copy()
+_CELL_CODE = STATUS_CELL_CODE.copy()
+
+# --------------------------------------------------------------------------------------------
+# A tiny per-env random generator (splitmix64). Numba's own np.random has one global state,
+# which would couple the envs of a batch; one uint64 word per env keeps them independent.
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+
+
+@njit(cache=True)
+def _next_u64(state: np.ndarray, b: int) -> np.uint64:
+    state[b] = state[b] + _GOLDEN
+    z = state[b]
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
+@njit(cache=True)
+def _rand_below(state: np.ndarray, b: int, n: int) -> int:
+    """Uniform integer in [0, n) (53-bit float method; bias < 2^-40 for n < 2^13)."""
+    u = np.float64(_next_u64(state, b) >> _S11) * (1.0 / 9007199254740992.0)
+    return min(int(u * n), n - 1)
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def valid_masks(
+    obstacles: np.ndarray, pos: np.ndarray, goals: np.ndarray, status: np.ndarray, out: np.ndarray
+) -> None:
+    """Valid-action masks (SPEC section 2). obstacles [B,H,W] bool, pos/goals [B,N,2],
+    status [B,N], out [B,N,6] bool (written)."""
+    nb, n = pos.shape[0], pos.shape[1]
+    h, w = obstacles.shape[1], obstacles.shape[2]
+    for b in range(nb):
+        for i in range(n):
+            s = status[b, i]
+            r, c = pos[b, i, 0], pos[b, i, 1]
+            if s == LOADING:
+                for a in range(NUM_ACTIONS):
+                    out[b, i, a] = a == LOAD
+                continue
+            for a in range(4):
+                rr, cc = r + _DELTAS[a, 0], c + _DELTAS[a, 1]
+                out[b, i, a] = 0 <= rr < h and 0 <= cc < w and not obstacles[b, rr, cc]
+            out[b, i, STOP] = True
+            out[b, i, LOAD] = s == MOVING and r == goals[b, i, 0] and c == goals[b, i, 1]
+
+
+@njit(cache=True)
+def _find_conflicts(
+    pos: np.ndarray,
+    act: np.ndarray,
+    width: int,
+    cell_first: np.ndarray,
+    cell_owner: np.ndarray,
+    chain: np.ndarray,
+    pair_a: np.ndarray,
+    pair_b: np.ndarray,
+) -> int:
+    """All conflicting pairs (a < b) of one env; returns their count.
+
+    pos [N,2] current cells, act [N] current actions. cell_first / cell_owner are [H*W] scratch
+    arrays of -1 and are returned to -1 before exit. A vertex conflict is two agents ending in
+    the same cell; an edge conflict is two agents swapping cells. Following (moving into a cell
+    its occupant leaves) and rotations are allowed.
+    """
+    n = pos.shape[0]
+    m = 0
+    for i in range(n):
+        cell_owner[pos[i, 0] * width + pos[i, 1]] = i
+    for i in range(n):
+        tr, tc = pos[i, 0] + _DELTAS[act[i], 0], pos[i, 1] + _DELTAS[act[i], 1]
+        t = tr * width + tc
+        # Vertex conflicts: every earlier agent that ends in the same cell.
+        j = cell_first[t]
+        while j >= 0:
+            pair_a[m] = j
+            pair_b[m] = i
+            m += 1
+            j = chain[j]
+        chain[i] = cell_first[t]
+        cell_first[t] = i
+        # Edge conflict: the occupant of my target moves into my cell.
+        if act[i] < 4:
+            k = cell_owner[t]
+            if k > i and act[k] < 4:
+                kr, kc = pos[k, 0] + _DELTAS[act[k], 0], pos[k, 1] + _DELTAS[act[k], 1]
+                if kr == pos[i, 0] and kc == pos[i, 1]:
+                    pair_a[m] = i
+                    pair_b[m] = k
+                    m += 1
+    for i in range(n):
+        tr, tc = pos[i, 0] + _DELTAS[act[i], 0], pos[i, 1] + _DELTAS[act[i], 1]
+        cell_first[tr * width + tc] = -1
+        cell_owner[pos[i, 0] * width + pos[i, 1]] = -1
+    return m
+
+
+@njit(cache=True)
+def _alternative(i: int, act: np.ndarray, valid: np.ndarray, banned: np.ndarray, ranking) -> int:
+    """Best valid, unbanned action of agent i other than its current one, or -1."""
+    for k in range(NUM_ACTIONS):
+        a = ranking[i, k]
+        if a != act[i] and valid[i, a] and not banned[i, a]:
+            return a
+    return -1
+
+
+@njit(cache=True)
+def resolve_env(
+    mode: int,
+    pos: np.ndarray,
+    status: np.ndarray,
+    valid: np.ndarray,
+    proposed: np.ndarray,
+    ranking: np.ndarray,
+    rng_state: np.ndarray,
+    b: int,
+    width: int,
+    act: np.ndarray,
+    penalized: np.ndarray,
+    scratch: np.ndarray,
+) -> int:
+    """Conflict resolution of one env (SPEC section 3.2). Writes the resolved actions to `act`
+    [N] and, in penalty mode, marks `penalized` [N]. Returns the number of loop passes.
+
+    mode 0 = bans: while conflicts exist, take one conflicting pair uniformly at random; of the
+    two, one with an alternative (chosen uniformly if both have one) has its current action
+    banned and switches to its best remaining action by its ranking; if neither has one, both
+    are frozen in place (stop, or load for a loading agent). Bans accumulate within the step.
+    mode 1 = penalty: every agent of a conflicting pair that was not already staying in place
+    is forced to stay and penalised once.
+    Terminates: each pass adds a ban or freezes an agent, and agents staying in place never
+    conflict with each other (starts are distinct).
+    """
+    n = pos.shape[0]
+    cell_first = scratch[0]
+    cell_owner = scratch[1]
+    chain = np.empty(n, dtype=np.int64)
+    cap = n * (n - 1) // 2 + n
+    pair_a = np.empty(cap, dtype=np.int64)
+    pair_b = np.empty(cap, dtype=np.int64)
+    banned = np.zeros((n, NUM_ACTIONS), dtype=np.bool_)
+    frozen = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        act[i] = proposed[i]
+        penalized[i] = False
+    passes = 0
+    while True:
+        m = _find_conflicts(pos, act, width, cell_first, cell_owner, chain, pair_a, pair_b)
+        if m == 0:
+            return passes
+        passes += 1
+        if mode == 1:
+            for k in range(m):
+                for i in (pair_a[k], pair_b[k]):
+                    stay = LOAD if status[i] == LOADING else STOP
+                    if act[i] != stay:
+                        act[i] = stay
+                        penalized[i] = True
+            continue
+        k = _rand_below(rng_state, b, m)
+        x, y = pair_a[k], pair_b[k]
+        ax = -1 if frozen[x] else _alternative(x, act, valid, banned, ranking)
+        ay = -1 if frozen[y] else _alternative(y, act, valid, banned, ranking)
+        if ax >= 0 and ay >= 0:
+            if _rand_below(rng_state, b, 2) == 0:
+                ay = -1
+            else:
+                ax = -1
+        if ax >= 0:
+            banned[x, act[x]] = True
+            act[x] = ax
+        elif ay >= 0:
+            banned[y, act[y]] = True
+            act[y] = ay
+        else:
+            for i in (x, y):
+                frozen[i] = True
+                act[i] = LOAD if status[i] == LOADING else STOP
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def step_kernel(
+    mode: int,
+    loading_steps: int,
+    max_steps: int,
+    penalty: float,
+    obstacles: np.ndarray,
+    pos: np.ndarray,
+    goals: np.ndarray,
+    status: np.ndarray,
+    load_count: np.ndarray,
+    t: np.ndarray,
+    cost: np.ndarray,
+    active: np.ndarray,
+    valid: np.ndarray,
+    proposed: np.ndarray,
+    ranking: np.ndarray,
+    rng_state: np.ndarray,
+    act_out: np.ndarray,
+    reward_out: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    passes_out: np.ndarray,
+    scratch: np.ndarray,
+) -> None:
+    """Resolve, execute, update statuses and rewards for every active env (SPEC section 3).
+
+    `valid` must hold the masks of the current state. Inactive envs are left untouched (their
+    actions read as stop, rewards 0, flags False).
+    """
+    nb, n = pos.shape[0], pos.shape[1]
+    width = obstacles.shape[2]
+    penalized = np.zeros(n, dtype=np.bool_)
+    for b in range(nb):
+        terminated[b] = False
+        truncated[b] = False
+        if not active[b]:
+            for i in range(n):
+                act_out[b, i] = STOP
+                reward_out[b, i] = 0.0
+            passes_out[b] = 0
+            continue
+        passes_out[b] = resolve_env(
+            mode,
+            pos[b],
+            status[b],
+            valid[b],
+            proposed[b],
+            ranking[b],
+            rng_state,
+            b,
+            width,
+            act_out[b],
+            penalized,
+            scratch,
+        )
+        all_idle = True
+        for i in range(n):
+            a = act_out[b, i]
+            pos[b, i, 0] += _DELTAS[a, 0]
+            pos[b, i, 1] += _DELTAS[a, 1]
+            if a == LOAD:
+                if status[b, i] == MOVING:
+                    status[b, i] = LOADING
+                    load_count[b, i] = 1
+                else:
+                    load_count[b, i] += 1
+                if load_count[b, i] >= loading_steps:
+                    status[b, i] = IDLE
+            r = 0.0
+            if status[b, i] == MOVING:
+                r = -1.0
+                cost[b, i] += 1
+                all_idle = False
+            elif status[b, i] == LOADING:
+                all_idle = False
+            if penalized[i]:
+                r += penalty
+            reward_out[b, i] = r
+        t[b] += 1
+        terminated[b] = all_idle
+        truncated[b] = (not all_idle) and t[b] >= max_steps
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def observe_kernel(
+    fov: int,
+    max_neighbors: int,
+    envs: np.ndarray,
+    obstacles: np.ndarray,
+    pos: np.ndarray,
+    status: np.ndarray,
+    view_out: np.ndarray,
+    obst_hist: np.ndarray,
+    shift_history: bool,
+    neighbors_out: np.ndarray,
+    num_neighbors_out: np.ndarray,
+    grid_scratch: np.ndarray,
+) -> None:
+    """Local views, obstacle-view history and neighbour lists for the envs listed in `envs`.
+
+    view_out [B,N,F,F] uint8 cell codes; obst_hist [B,N,P+1,ceil(F*F/8)] packed obstacle-only
+    views, index 0 = now (if shift_history, older entries move one slot back first; otherwise
+    every slot is filled with the current view, so all view differences start at zero);
+    neighbors_out [B,N,K] agent indices (-1 padded), nearest K by squared Euclidean distance
+    (ties by index), listed by index; num_neighbors_out [B,N].
+    grid_scratch [H,W] int64 of -1, returned to -1.
+    """
+    n = pos.shape[1]
+    h, w = obstacles.shape[1], obstacles.shape[2]
+    rad = fov // 2
+    nbytes = obst_hist.shape[3]
+    depth = obst_hist.shape[2]
+    kmax = neighbors_out.shape[2]
+    cand = np.empty(fov * fov, dtype=np.int64)
+    cand_d = np.empty(fov * fov, dtype=np.int64)
+    for e in range(envs.shape[0]):
+        b = envs[e]
+        for i in range(n):
+            grid_scratch[pos[b, i, 0], pos[b, i, 1]] = i
+        for i in range(n):
+            r0, c0 = pos[b, i, 0] - rad, pos[b, i, 1] - rad
+            if shift_history:
+                for d in range(depth - 1, 0, -1):
+                    for k in range(nbytes):
+                        obst_hist[b, i, d, k] = obst_hist[b, i, d - 1, k]
+            for k in range(nbytes):
+                obst_hist[b, i, 0, k] = 0
+            nc = 0
+            for dr in range(fov):
+                rr = r0 + dr
+                for dc in range(fov):
+                    cc = c0 + dc
+                    bit = dr * fov + dc
+                    if rr < 0 or rr >= h or cc < 0 or cc >= w or obstacles[b, rr, cc]:
+                        view_out[b, i, dr, dc] = CELL_OBSTACLE
+                        obst_hist[b, i, 0, bit >> 3] |= np.uint8(128 >> (bit & 7))
+                        continue
+                    j = grid_scratch[rr, cc]
+                    if j >= 0:
+                        view_out[b, i, dr, dc] = _CELL_CODE[status[b, j]]
+                        if j != i:
+                            cand[nc] = j
+                            cand_d[nc] = (dr - rad) * (dr - rad) + (dc - rad) * (dc - rad)
+                            nc += 1
+                    else:
+                        view_out[b, i, dr, dc] = CELL_EMPTY
+            if not shift_history:
+                for d in range(1, depth):
+                    for k in range(nbytes):
+                        obst_hist[b, i, d, k] = obst_hist[b, i, 0, k]
+            if nc > max_neighbors:
+                # Keep the nearest max_neighbors: selection by (distance, index).
+                order = np.argsort(cand_d[:nc] * (n + 1) + cand[:nc], kind="mergesort")
+                keep = np.sort(cand[:nc][order[:max_neighbors]])
+                nc = max_neighbors
+                for k in range(nc):
+                    cand[k] = keep[k]
+            else:
+                cand[:nc] = np.sort(cand[:nc])
+            for k in range(kmax):
+                neighbors_out[b, i, k] = cand[k] if k < nc else -1
+            num_neighbors_out[b, i] = nc
+        for i in range(n):
+            grid_scratch[pos[b, i, 0], pos[b, i, 1]] = -1

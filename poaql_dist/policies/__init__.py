@@ -1,0 +1,1 @@
+"""Policies: action values to actions (selection), heuristics, and non-learned references."""

@@ -1,0 +1,68 @@
+"""From action values to proposals and rankings, shared by every policy (SPEC section 5).
+
+Conflict resolution needs a full ranking of each agent's valid actions, so a policy hands the
+env `(proposed, ranking)`: the ranking orders valid actions by value, best first, ties preferring
+`stop` and then the lower index; invalid actions come last.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from poaql_dist.env.rules import ACTION_DELTAS, LOAD, NUM_ACTIONS, STOP
+
+# Tie-break rank of each action: stop first, then by index.
+_TIE_ORDER = np.array([1, 2, 3, 4, 0, 5], dtype=np.float64)
+
+
+def rank_actions(values: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """values float [..., 6], valid bool [..., 6] -> (proposed int64 [...], ranking int64 [..., 6]).
+
+    The proposal is the best valid action; ties prefer stop, then the lower index.
+    """
+    v = np.where(valid, values.astype(np.float64), -np.inf)
+    # lexsort sorts by the last key first: primarily by -value, then by the tie order.
+    tie = np.broadcast_to(_TIE_ORDER, v.shape)
+    ranking = np.lexsort((tie, -v), axis=-1)
+    return ranking[..., 0], ranking
+
+
+def heuristic_egoistic(goal_offset: np.ndarray) -> np.ndarray:
+    """H_e(a) = -(1 + manhattan(pos + delta_a, goal)) for moves and stop, 0 for load.
+
+    goal_offset int [..., 2] = goal - pos -> float32 [..., 6]. It is the exact optimal value
+    on an empty map with no other agents (each step costs 1, the step onto the goal included).
+    """
+    off = goal_offset[..., None, :].astype(np.int64) - ACTION_DELTAS  # [..., 6, 2]
+    h = -(1.0 + np.abs(off).sum(-1)).astype(np.float32)
+    h[..., LOAD] = 0.0
+    return h
+
+
+def heuristic_altruistic(goal_offset_j: np.ndarray) -> np.ndarray:
+    """H_a = -manhattan(pos_j, goal_j) for every action of i: goal_offset int [..., 2] ->
+    float32 [..., 6]."""
+    d = np.abs(goal_offset_j.astype(np.int64)).sum(-1).astype(np.float32)
+    return np.repeat(-d[..., None], NUM_ACTIONS, axis=-1)
+
+
+def epsilon_greedy(
+    values: np.ndarray, valid: np.ndarray, epsilon: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """With probability epsilon an agent ranks its valid actions in a random order (so its
+    proposal is uniform over the valid mask), else greedily by value."""
+    explore = rng.random(valid.shape[:-1]) < epsilon
+    if explore.any():
+        noise = rng.random(valid.shape)
+        values = np.where(explore[..., None], noise, values)
+    return rank_actions(values, valid)
+
+
+__all__ = [
+    "NUM_ACTIONS",
+    "STOP",
+    "epsilon_greedy",
+    "heuristic_altruistic",
+    "heuristic_egoistic",
+    "rank_actions",
+]

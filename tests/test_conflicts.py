@@ -1,0 +1,192 @@
+"""Conflict resolution on hand-drawn cases with exact outcomes (SPEC section 3.2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from poaql_dist.env import kernels
+from poaql_dist.env.conflicts import find_conflicts, resolve_bans, resolve_penalty
+from poaql_dist.env.rules import DOWN, IDLE, LEFT, LOAD, LOADING, MOVING, RIGHT, STOP, UP
+from tests.drawing import parse
+
+SEEDS = range(200)
+
+
+def setup(picture: str, statuses: dict[str, int] | None = None):
+    """Positions, statuses and valid masks of the capital letters of a drawing."""
+    obstacles, marks = parse(picture)
+    letters = sorted(ch for ch in marks if ch.isupper())
+    pos = np.array([marks[ch] for ch in letters], dtype=np.int64)
+    status = np.array([(statuses or {}).get(ch, MOVING) for ch in letters], dtype=np.int8)
+    # Goals far away (not on the start) so `load` is invalid for moving agents.
+    goals = np.full_like(pos, -1)
+    valid = np.zeros((1, len(letters), 6), dtype=bool)
+    kernels.valid_masks(obstacles[None], pos[None], goals[None], status[None], valid)
+    return pos, status, valid[0], obstacles.shape
+
+
+def rankings(*rows: list[int]) -> np.ndarray:
+    """Complete each preference list to a permutation of the six actions."""
+    return np.array([r + [a for a in range(6) if a not in r] for r in rows], dtype=np.int64)
+
+
+def outcomes(pos, status, valid, proposed, ranking, shape) -> set[tuple[int, ...]]:
+    seen = set()
+    for seed in SEEDS:
+        res = resolve_bans(pos, status, valid, proposed, ranking, shape, rng_state=seed)
+        assert find_conflicts(pos, res.actions, shape) == []
+        seen.add(tuple(res.actions.tolist()))
+    return seen
+
+
+def test_vertex_conflict_one_yields():
+    pos, status, valid, shape = setup("A . B")
+    proposed = np.array([RIGHT, LEFT])
+    assert find_conflicts(pos, proposed, shape) == [(0, 1)]
+    ranking = rankings([RIGHT, STOP], [LEFT, STOP])
+    assert outcomes(pos, status, valid, proposed, ranking, shape) == {
+        (RIGHT, STOP),
+        (STOP, LEFT),
+    }
+
+
+def test_swap_on_a_two_cell_corridor_ends_with_both_stopped():
+    # Each agent can only move into the other's cell or stop: after one yields (stops), the
+    # other would enter an occupied cell, and the stopped one has no alternative left.
+    pos, status, valid, shape = setup("A B")
+    proposed = np.array([RIGHT, LEFT])
+    assert find_conflicts(pos, proposed, shape) == [(0, 1)]
+    ranking = rankings([RIGHT, STOP], [LEFT, STOP])
+    for seed in SEEDS:
+        res = resolve_bans(pos, status, valid, proposed, ranking, shape, rng_state=seed)
+        assert res.actions.tolist() == [STOP, STOP]
+        assert res.passes == 2
+
+
+def test_following_chain_is_not_a_conflict():
+    pos, status, valid, shape = setup("A B C .")
+    proposed = np.array([RIGHT, RIGHT, RIGHT])
+    assert find_conflicts(pos, proposed, shape) == []
+    res = resolve_bans(pos, status, valid, proposed, rankings([RIGHT], [RIGHT], [RIGHT]), shape)
+    assert res.actions.tolist() == [RIGHT, RIGHT, RIGHT]
+    assert res.passes == 0
+
+
+def test_following_chain_whose_head_is_blocked_stops_entirely():
+    # D is loading (cannot move). C's move into D fails, so B cannot follow C, and A cannot
+    # follow B; backing up is impossible because the chain's tail A has a wall behind it.
+    picture = """
+    # A #
+    # B #
+    # C #
+    # D #
+    """
+    pos, status, valid, shape = setup(picture, {"D": LOADING})
+    proposed = np.array([DOWN, DOWN, DOWN, LOAD])
+    assert find_conflicts(pos, proposed, shape) == [(2, 3)]
+    ranking = rankings([DOWN, STOP], [DOWN, STOP], [DOWN, STOP], [LOAD])
+    assert outcomes(pos, status, valid, proposed, ranking, shape) == {(STOP, STOP, STOP, LOAD)}
+
+
+def test_rotation_of_four_is_allowed():
+    # A 4-connected grid is bipartite, so the shortest rotation is four agents round a square
+    # (a rotation of three cannot occur); it is not a conflict.
+    pos, status, valid, shape = setup("A B\nD C")
+    proposed = np.array([RIGHT, DOWN, LEFT, UP])  # A->B, B->C, C->D, D->A
+    assert find_conflicts(pos, proposed, shape) == []
+    res = resolve_bans(pos, status, valid, proposed, rankings(*[[a] for a in proposed]), shape)
+    assert res.actions.tolist() == proposed.tolist()
+
+
+def test_moving_into_a_loading_agent_is_banned():
+    pos, status, valid, shape = setup(". A L\n. . .", {"L": LOADING})
+    proposed = np.array([RIGHT, LOAD])
+    ranking = rankings([RIGHT, DOWN, STOP], [LOAD])
+    for seed in SEEDS:
+        res = resolve_bans(pos, status, valid, proposed, ranking, shape, rng_state=seed)
+        assert res.actions.tolist() == [DOWN, LOAD]
+
+
+def test_idle_agent_banned_from_stop_steps_aside():
+    picture = """
+    # # # # #
+    # . A I #
+    # # # . #
+    """
+    pos, status, valid, shape = setup(picture, {"I": IDLE})
+    proposed = np.array([RIGHT, STOP])
+    ranking = rankings([RIGHT, STOP, LEFT], [STOP, DOWN, LEFT])
+    # Either A yields and waits, or the idle agent is banned from stop and steps into the pocket.
+    assert outcomes(pos, status, valid, proposed, ranking, shape) == {
+        (STOP, STOP),
+        (RIGHT, DOWN),
+    }
+
+
+def test_two_agents_with_no_alternatives_both_stay():
+    # Valid masks leave each agent only its proposal: both are forced to stay in place.
+    pos, status, _, shape = setup("A B")
+    valid = np.zeros((2, 6), dtype=bool)
+    valid[0, RIGHT] = valid[1, LEFT] = True
+    res = resolve_bans(pos, status, valid, np.array([RIGHT, LEFT]), rankings([], []), shape)
+    assert res.actions.tolist() == [STOP, STOP]
+    assert res.passes == 1
+
+
+def test_no_alternative_against_a_loading_agent_stays_and_loader_keeps_loading():
+    pos, status, _, shape = setup("A L", {"L": LOADING})
+    valid = np.zeros((2, 6), dtype=bool)
+    valid[0, RIGHT] = valid[1, LOAD] = True
+    res = resolve_bans(pos, status, valid, np.array([RIGHT, LOAD]), rankings([], []), shape)
+    assert res.actions.tolist() == [STOP, LOAD]
+
+
+def test_three_agents_into_one_cell():
+    picture = """
+    . A .
+    B . C
+    """
+    pos, status, valid, shape = setup(picture)
+    proposed = np.array([DOWN, RIGHT, LEFT])
+    assert find_conflicts(pos, proposed, shape) == [(0, 1), (0, 2), (1, 2)]
+    ranking = rankings([DOWN, STOP], [RIGHT, STOP], [LEFT, STOP])
+    assert outcomes(pos, status, valid, proposed, ranking, shape) == {
+        (DOWN, STOP, STOP),
+        (STOP, RIGHT, STOP),
+        (STOP, STOP, LEFT),
+    }
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_resolution_is_a_pure_function_of_the_seed(seed):
+    pos, status, valid, shape = setup(". A .\nB . C")
+    proposed = np.array([DOWN, RIGHT, LEFT])
+    ranking = rankings([DOWN, STOP], [RIGHT, STOP], [LEFT, STOP])
+    a = resolve_bans(pos, status, valid, proposed, ranking, shape, rng_state=seed)
+    b = resolve_bans(pos, status, valid, proposed, ranking, shape, rng_state=seed)
+    assert a.actions.tolist() == b.actions.tolist() and a.rng_state == b.rng_state
+
+
+# ---- penalty mode ----------------------------------------------------------------------------
+def test_penalty_vertex_conflict_stops_and_penalises_both():
+    pos, status, valid, shape = setup("A . B")
+    res = resolve_penalty(pos, status, valid, np.array([RIGHT, LEFT]), rankings([], []), shape)
+    assert res.actions.tolist() == [STOP, STOP]
+    assert res.penalized.tolist() == [True, True]
+
+
+def test_penalty_spares_the_agent_that_stayed():
+    pos, status, valid, shape = setup("A L", {"L": LOADING})
+    res = resolve_penalty(pos, status, valid, np.array([RIGHT, LOAD]), rankings([], []), shape)
+    assert res.actions.tolist() == [STOP, LOAD]
+    assert res.penalized.tolist() == [True, False]
+
+
+def test_penalty_chain_unwinds_one_link_per_pass():
+    pos, status, valid, shape = setup("A B C D", {"D": LOADING})
+    proposed = np.array([RIGHT, RIGHT, RIGHT, LOAD])
+    res = resolve_penalty(pos, status, valid, proposed, rankings([], [], [], []), shape)
+    assert res.actions.tolist() == [STOP, STOP, STOP, LOAD]
+    assert res.penalized.tolist() == [True, True, True, False]
+    assert res.passes == 3
