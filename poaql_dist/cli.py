@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 # One thread per process: the env is single-threaded by design, and on a shared 2-core machine
 # oversubscribed BLAS/torch threads only add noise. Users can override these.
@@ -33,10 +34,89 @@ def _env_args(p: argparse.ArgumentParser) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-def cmd_render(args: argparse.Namespace) -> int:
-    from poaql_dist.render import render_episode_cli
+def cmd_train(args: argparse.Namespace) -> int:
+    from poaql_dist.config import ConfigError, load_config
+    from poaql_dist.runtime.checkpoint import CheckpointError
 
-    out = render_episode_cli(args)
+    try:
+        if args.resume:
+            from poaql_dist.runtime.driver import train
+
+            cfg = load_config(Path(args.resume) / "config.yaml", args.set)
+            run_dir = Path(args.resume)
+        else:
+            if not args.config:
+                raise UserError("give --config FILE (or --resume RUN_DIR)")
+            overrides = list(args.set)
+            if args.workers is not None:
+                overrides.append(f"runtime.workers={args.workers}")
+            if args.serial:
+                overrides.append("runtime.workers=0")
+            cfg = load_config(args.config, overrides)
+            run_dir = Path(args.runs) / cfg.name
+        if cfg.runtime.workers > 0:
+            from poaql_dist.runtime.distributed import train_distributed
+
+            train_distributed(cfg, run_dir, resume=bool(args.resume))
+        else:
+            from poaql_dist.runtime.driver import train
+
+            train(cfg, run_dir, resume=bool(args.resume))
+    except (ConfigError, CheckpointError) as exc:
+        raise UserError(str(exc)) from None
+    print(f"run directory: {run_dir}")
+    return 0
+
+
+def _instance_env(args: argparse.Namespace):
+    """A batch-1 env for --size/--density/--agents, --map with --agents, or --scen."""
+    import numpy as np
+
+    from poaql_dist.env.batched import WarehouseEnv, fixed_source
+    from poaql_dist.env.config import EnvConfig
+    from poaql_dist.env.movingai import instance_from_map, load_map, load_scen
+
+    if args.scen:
+        inst = load_scen(args.scen, num_agents=args.agents)
+    elif args.map_file:
+        inst = instance_from_map(load_map(args.map_file), args.agents, np.random.default_rng(args.seed))
+    else:
+        cfg = EnvConfig(height=args.size, width=args.size, density=args.density, num_agents=args.agents)
+        return WarehouseEnv(cfg, batch=1, autoreset=False)
+    cfg = EnvConfig(
+        height=inst.height, width=inst.width, density=0.0, num_agents=inst.num_agents
+    )
+    return WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from poaql_dist.render import render_rollout
+
+    try:
+        env = _instance_env(args)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    if args.checkpoint:
+        from poaql_dist.policies.learned import load_policy
+        from poaql_dist.runtime.checkpoint import CheckpointError
+
+        try:
+            policy = load_policy(args.checkpoint)
+        except CheckpointError as exc:
+            raise UserError(str(exc)) from None
+        label = f"checkpoint {Path(args.checkpoint).name}"
+    else:
+        from poaql_dist.policies.reference import make_policy
+
+        try:
+            policy = make_policy(args.policy, seed=args.seed)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        label = args.policy
+    try:
+        out = render_rollout(env, policy.act, args.out, label, args.seed, args.max_frames)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     print(f"wrote {out}")
     return 0
 
@@ -65,10 +145,24 @@ def cmd_info(args: argparse.Namespace) -> int:
 
     from poaql_dist.env.config import EnvConfig
 
-    cfg = EnvConfig()
-    print(f"poaql-dist: default env {cfg.height}x{cfg.width}, density {cfg.density}, ")
-    print(f"  {cfg.num_agents} agents, fov {cfg.fov}, history {cfg.history}, horizon {cfg.horizon}")
-    print(f"numpy {np.__version__}")
+    import torch
+
+    from poaql_dist.config import METHODS, ConfigError, load_config
+    from poaql_dist.policies.qmodel import QModel
+
+    try:
+        cfg = load_config(args.config, args.set)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    e = cfg.env
+    print(f"env: {e.height}x{e.width}, density {e.density}, {e.num_agents} agents, fov {e.fov}, "
+          f"history {e.history}, horizon {e.horizon}, conflicts {e.conflict_mode}")
+    for method in METHODS:
+        mode = "penalty" if method.endswith("penalty") else "bans"
+        m = load_config(args.config, [*args.set, f"train.method={method}", f"env.conflict_mode={mode}"])
+        counts = QModel(m).parameter_counts()
+        print(f"{method:>14}: " + ", ".join(f"{k} net {v:,} parameters" for k, v in counts.items()))
+    print(f"numpy {np.__version__}, torch {torch.__version__}")
     return 0
 
 
@@ -82,6 +176,32 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser(
+        "train",
+        help="train a method (serially, or with Ray rollout workers)",
+        description="Train POAQL or a compared method. Rollout, replay and learner run in this "
+        "process with --serial (or runtime.workers=0); with --workers N they run as Ray actors. "
+        "Writes runs/<name>/: config.yaml, metrics.parquet, checkpoints/, replay/.",
+    )
+    p.add_argument("--config", help="a YAML file of overrides (configs/*.yaml)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one field, e.g. --set train.lr=3e-4 (repeatable)",
+    )
+    p.add_argument("--serial", action="store_true", help="run everything in this process")
+    p.add_argument("--workers", type=int, default=None, help="Ray rollout workers (0 = serial)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest checkpoint")
+    p.add_argument("--runs", default="runs", help="parent of run directories (runs)")
+    p.set_defaults(func=cmd_train)
+
+    from poaql_dist.evaluation.cli import add_eval_parser, add_plot_parser
+
+    add_eval_parser(sub)
+    add_plot_parser(sub)
 
     p = sub.add_parser(
         "render",
@@ -108,7 +228,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported (5)")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("info", help="print versions and the default configuration")
+    p = sub.add_parser(
+        "info",
+        help="print the configuration, network parameter counts and versions",
+        description="Resolve a config (defaults, --config, --set) and print the env settings "
+        "and the parameter counts of every method's networks.",
+    )
+    p.add_argument("--config", help="a YAML file of overrides")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.set_defaults(func=cmd_info)
     return parser
 

@@ -1,0 +1,266 @@
+"""The run configuration: frozen dataclasses whose defaults live here only.
+
+YAML files in `configs/` hold overrides as nested mappings (`env:`, `model:`, `train:`,
+`runtime:`); `--set section.key=value` overrides one field more. Unknown keys, wrong types and
+impossible values are `ConfigError`s with a one-line message; the CLI turns them into exit 2.
+The resolved config is saved in every run directory and checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from poaql_dist.env.config import EnvConfig
+
+METHODS = ("poaql", "poaql-penalty", "iql-team", "iql-penalty", "vdn")
+
+
+class ConfigError(ValueError):
+    """A bad config key or value."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network sizes (the paper does not give them; these fit a CPU)."""
+
+    conv_channels: int = 16
+    """Channels of the residual conv block over the local view."""
+    feature_dim: int = 64
+    """Length of each preprocessed feature vector before concatenation."""
+    gru_hidden: int = 64
+    """Hidden size of the GRU over view differences."""
+    head_hidden: int = 128
+    """Hidden size of the dueling value and advantage heads."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Learning settings; defaults are the paper's Table I where it gives one."""
+
+    method: str = "poaql"
+    """poaql | poaql-penalty | iql-team | iql-penalty | vdn."""
+    n_step: int = 3
+    """T of the T-step targets."""
+    gamma: float = 1.0
+    """Discount of rewards within and after the T steps."""
+    lr: float = 1e-4
+    """Adam learning rate."""
+    batch_size: int = 64
+    """Samples per buffer per update."""
+    epsilon_start: float = 0.8
+    """Initial exploration rate."""
+    epsilon_end: float = 0.0
+    """Final exploration rate."""
+    epsilon_decay: float = 1e-5
+    """Linear decrease of epsilon per env step."""
+    target_update: int = 1000
+    """Updates between hard copies into the target networks."""
+    bootstrap: str = "taken"
+    """Bootstrap action at t+T: `taken` (the executed one) or `greedy` (subteam argmax)."""
+    replay_capacity: int = 200_000
+    """Samples per replay buffer."""
+    learning_starts: int = 2_000
+    """Samples in the egoistic buffer before the first update."""
+    num_envs: int = 8
+    """Envs per rollout (B)."""
+    chunk_steps: int = 16
+    """Env steps per rollout chunk."""
+    replay_ratio: float = 1.0
+    """Samples drawn per sample inserted (egoistic buffer); sets updates per chunk."""
+    total_env_steps: int = 400_000
+    """Stop after this many env steps (over all envs)."""
+    max_minutes: float = 0.0
+    """Also stop after this wall-clock time; 0 = no limit."""
+    grad_clip: float = 10.0
+    """Gradient norm clip; 0 disables."""
+    eval_every: int = 20_000
+    """Env steps between greedy evaluations; 0 disables."""
+    eval_episodes: int = 50
+    """Fixed-seed episodes per periodic evaluation (training case)."""
+    checkpoint_every: int = 20_000
+    """Env steps between checkpoints."""
+    log_every: int = 2_000
+    """Env steps between metric rows and progress lines."""
+    seed: int = 0
+    """Seed of envs, exploration and network initialisation."""
+
+    @property
+    def conflict_mode(self) -> str:
+        return "penalty" if self.method.endswith("penalty") else "bans"
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Where the parts run (serial or Ray)."""
+
+    workers: int = 0
+    """Rollout worker actors; 0 runs everything serially in this process."""
+    replay_shards: int = 1
+    """Replay actors (Ape-X style sharding)."""
+    sync_every: int = 50
+    """Learner updates between weight publications."""
+    learner_num_gpus: float = 0.0
+    """GPUs for the learner actor (CPU when 0)."""
+    dashboard_port: int = 8265
+    """Port of the status page (bound to dashboard_host)."""
+    dashboard_host: str = "127.0.0.1"
+    """Interface the status page binds to."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole run."""
+
+    name: str = "run"
+    """Run name: the run directory is runs/<name>/."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+
+    def __post_init__(self) -> None:
+        t = self.train
+        if t.method not in METHODS:
+            raise ConfigError(f"train.method must be one of {', '.join(METHODS)}, got {t.method!r}")
+        if t.bootstrap not in ("taken", "greedy"):
+            raise ConfigError(f"train.bootstrap must be taken or greedy, got {t.bootstrap!r}")
+        if t.conflict_mode != self.env.conflict_mode:
+            raise ConfigError(
+                f"train.method {t.method} needs env.conflict_mode={t.conflict_mode}, "
+                f"got {self.env.conflict_mode}"
+            )
+        for name in ("n_step", "batch_size", "num_envs", "chunk_steps", "target_update"):
+            if getattr(t, name) < 1:
+                raise ConfigError(f"train.{name} must be >= 1, got {getattr(t, name)}")
+        if not 0.0 <= t.epsilon_end <= t.epsilon_start <= 1.0:
+            raise ConfigError("train.epsilon_* must satisfy 0 <= epsilon_end <= epsilon_start <= 1")
+        finite = 0 < t.lr < float("inf") and 0 < t.replay_ratio < float("inf")  # NaN fails too
+        if not finite or t.replay_capacity < t.batch_size:
+            raise ConfigError("train.lr and train.replay_ratio must be > 0, capacity >= batch")
+        if self.runtime.workers < 0 or self.runtime.replay_shards < 1:
+            raise ConfigError("runtime.workers must be >= 0 and runtime.replay_shards >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------------------------
+def _coerce(value: Any, annotation: Any, where: str) -> Any:
+    kind = annotation if isinstance(annotation, type) else typing.get_origin(annotation)
+    if annotation is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if annotation is float and isinstance(value, str):
+        # YAML 1.1 reads `1e-4` (no dot) as a string; users mean the number.
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected float, got {value!r}") from None
+    if kind in (int, float, str, bool):
+        if isinstance(value, bool) and kind is not bool:
+            raise ConfigError(f"{where}: expected {kind.__name__}, got {value!r}")
+        if not isinstance(value, kind):
+            raise ConfigError(f"{where}: expected {kind.__name__}, got {value!r}")
+        return value
+    if isinstance(kind, types.UnionType) or kind is typing.Union:
+        return value
+    return value
+
+
+def _build(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else str(key)
+        if key not in known:
+            raise ConfigError(f"unknown config key {path!r} (valid: {', '.join(known)})")
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = _build(typing.cast(type, hint), value, path)
+        else:
+            kwargs[key] = _coerce(value, hint, path)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(str(exc)) from None
+
+
+def _parse_value(text: str) -> Any:
+    return yaml.safe_load(text)
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _with_base(data: dict[str, Any], path: Path, depth: int = 0) -> dict[str, Any]:
+    """`base: other.yaml` (relative to this file) supplies overrides this file refines."""
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if depth > 8:
+        raise ConfigError(f"{path}: `base:` chain too deep (a cycle?)")
+    base_path = path.parent / str(base)
+    if not base_path.is_file():
+        raise ConfigError(f"{path}: base config not found: {base_path}")
+    loaded = yaml.safe_load(base_path.read_text()) or {}
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"{base_path}: the top level must be a mapping")
+    loaded.pop("name", None)
+    return _merge(_with_base(loaded, base_path, depth + 1), data)
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    cfg: Config = _build(Config, data, "")
+    return cfg
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then the YAML file's overrides, then `key.sub=value` overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            loaded = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{p}: the top level must be a mapping")
+        data = _with_base(loaded, p)
+        data.setdefault("name", p.stem)
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        node: dict[str, Any] = {}
+        cursor = node
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            cursor = cursor.setdefault(part, {})
+        cursor[parts[-1]] = _parse_value(text)
+        data = _merge(data, node)
+    # Penalty methods imply the penalty conflict mode unless the file says otherwise.
+    method = data.get("train", {}).get("method", TrainConfig.method)
+    if isinstance(method, str) and method.endswith("penalty"):
+        data = _merge({"env": {"conflict_mode": "penalty"}}, data)
+    return config_from_dict(data)
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))

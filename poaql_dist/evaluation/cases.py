@@ -1,0 +1,230 @@
+"""Evaluation cases (SPEC section 8) and their fixed-seed instances.
+
+A case names a map and an agent count; `case_instances` turns it into the same instances on
+every machine and in every process. Seeds are derived from the case's parameters through
+`numpy.random.SeedSequence`, never from Python's `hash()`, which is salted per process and
+would give every Ray worker different "fixed" instances.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, fields
+from itertools import product
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from poaql_dist.env.instance import Instance, InstanceError
+from poaql_dist.env.instances import random_instance
+from poaql_dist.env.movingai import instance_from_map, load_map, load_scen
+
+PAPER_SIZES = (10, 40, 100)
+PAPER_DENSITIES = (0.1, 0.2, 0.3)
+PAPER_AGENT_RATIOS = (0.5, 1.0, 2.0)
+# Stream tag that keeps the env's conflict-resolution seeds apart from the instance seeds.
+_ENV_STREAM = 1
+
+# Table II/III of the paper, as (size, density, agents, method) -> (SoC, complete, success).
+PAPER_FIGURES: dict[tuple[int, float, int, str], tuple[float, float, float]] = {
+    (10, 0.2, 10, "POAQL"): (137.2, 0.98, 0.84),
+    (10, 0.2, 10, "IQL-team"): (174.4, 0.95, 0.58),
+    (10, 0.2, 10, "VDN"): (287.2, 0.95, 0.58),
+    (10, 0.2, 10, "IQL-penalty"): (243.8, 0.88, 0.32),
+    (10, 0.2, 10, "POAQL-penalty"): (190.5, 0.96, 0.71),
+    (40, 0.2, 40, "POAQL"): (1511.0, 0.99, 0.64),
+    (100, 0.2, 100, "POAQL"): (8609.0, 0.99, 0.42),
+}
+
+
+@dataclass(frozen=True)
+class EvalCase:
+    """One evaluation setting: a random map (size, density) or a MovingAI map/scenario.
+
+    For file cases `height`, `width` come from the map and `density` is its obstacle share
+    (for reporting only); `map_file` draws random starts and goals on the fixed map, and
+    `scen_file` plays the scenario's first `agents` rows (a single instance).
+    """
+
+    name: str
+    height: int
+    width: int
+    density: float
+    agents: int
+    map_file: str | None = None
+    scen_file: str | None = None
+
+
+def _name(size: str, density: float, agents: int) -> str:
+    return f"{size}-d{density:g}-n{agents}"
+
+
+def random_case(height: int, width: int, density: float, agents: int) -> EvalCase:
+    """A random-map case with the conventional name `HxW-dD-nN`."""
+    return EvalCase(_name(f"{height}x{width}", density, agents), height, width, density, agents)
+
+
+def paper_cases() -> list[EvalCase]:
+    """The 27 cases of the paper: size x density x agents/width, in that nesting order."""
+    return [
+        random_case(s, s, d, round(r * s))
+        for s, d, r in product(PAPER_SIZES, PAPER_DENSITIES, PAPER_AGENT_RATIOS)
+    ]
+
+
+def train_case() -> EvalCase:
+    """The training case, 10 x 10, density 0.2, 10 agents, on fixed evaluation instances."""
+    return random_case(10, 10, 0.2, 10)
+
+
+def map_case(map_file: str | Path, agents: int) -> EvalCase:
+    """Random starts and goals on a MovingAI map."""
+    obstacles = load_map(map_file)
+    h, w = obstacles.shape
+    density = round(float(obstacles.mean()), 3)
+    return EvalCase(
+        _name(Path(map_file).stem, density, agents), h, w, density, agents, str(map_file)
+    )
+
+
+def scen_case(scen_file: str | Path, agents: int | None = None) -> EvalCase:
+    """A MovingAI scenario: its first `agents` rows (all rows if None)."""
+    inst = load_scen(scen_file, agents)
+    density = round(float(inst.obstacles.mean()), 3)
+    n = inst.num_agents
+    name = f"{Path(scen_file).stem}-n{n}"
+    return EvalCase(name, inst.height, inst.width, density, n, None, str(scen_file))
+
+
+def paper_key(case: EvalCase) -> tuple[int, float, int] | None:
+    """(size, density, agents) when the case is one of the paper's random square cases."""
+    if case.map_file or case.scen_file or case.height != case.width:
+        return None
+    return case.height, case.density, case.agents
+
+
+def _file_id(path: str | None) -> int:
+    # The file's contents, not its path, name the case: a copy elsewhere gives the same seeds.
+    return 0 if path is None else zlib.crc32(Path(path).read_bytes())
+
+
+def case_key(case: EvalCase) -> list[int]:
+    """Stable integers naming the case's parameters (the seed material of its instances)."""
+    return [
+        case.height,
+        case.width,
+        round(case.density * 1_000_000),
+        case.agents,
+        _file_id(case.map_file),
+        _file_id(case.scen_file),
+    ]
+
+
+def episode_count(case: EvalCase, episodes: int) -> int:
+    """A scenario file is one instance, so it gets one episode whatever was asked."""
+    return 1 if case.scen_file else episodes
+
+
+def case_instances(case: EvalCase, episodes: int, base_seed: int = 0) -> list[Instance]:
+    """Instance k is drawn from `default_rng([base_seed, k, *case_key(case)])`."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if case.scen_file:
+        return [load_scen(case.scen_file, case.agents)]
+    key = case_key(case)
+    rngs = [np.random.default_rng([base_seed, k, *key]) for k in range(episodes)]
+    if case.map_file:
+        obstacles = load_map(case.map_file)
+        return [instance_from_map(obstacles, case.agents, rng, case.name) for rng in rngs]
+    return [
+        random_instance(case.height, case.width, case.density, case.agents, rng) for rng in rngs
+    ]
+
+
+def episode_seeds(case: EvalCase, episodes: int, base_seed: int = 0) -> list[int]:
+    """Env seeds (conflict-resolution randomness) of the episodes, from their own stream."""
+    key = case_key(case)
+    return [
+        int(np.random.SeedSequence([base_seed, k, *key, _ENV_STREAM]).generate_state(1)[0])
+        for k in range(episode_count(case, episodes))
+    ]
+
+
+# ---------------------------------------------------------------------------------------------
+_KEYS = {f.name for f in fields(EvalCase)} | {"size"}
+
+
+def _int(where: str, key: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{where}: key {key!r} must be a positive integer, got {value!r}")
+    return value
+
+
+def _case_from_dict(where: str, raw: Any, base: Path) -> EvalCase:
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: expected a mapping of case keys, got {type(raw).__name__}")
+    for key in raw:
+        if key not in _KEYS:
+            raise ValueError(f"{where}: unknown key {key!r} (valid: {', '.join(sorted(_KEYS))})")
+    d = dict(raw)
+    for key in ("map_file", "scen_file"):
+        if d.get(key) is not None:
+            d[key] = str(base / str(d[key]))  # relative to the YAML file
+    if d.get("scen_file"):
+        agents = _int(where, "agents", d["agents"]) if "agents" in d else None
+        case = scen_case(d["scen_file"], agents)
+    elif d.get("map_file"):
+        if "agents" not in d:
+            raise ValueError(f"{where}: missing key 'agents'")
+        case = map_case(d["map_file"], _int(where, "agents", d["agents"]))
+    else:
+        if "size" in d:
+            d.setdefault("height", d["size"])
+            d.setdefault("width", d["size"])
+        for key in ("height", "width", "density", "agents"):
+            if key not in d:
+                raise ValueError(f"{where}: missing key {key!r}")
+        density = d["density"]
+        if isinstance(density, bool) or not isinstance(density, int | float):
+            raise ValueError(f"{where}: key 'density' must be a number, got {density!r}")
+        if not 0.0 <= density < 1.0:
+            raise ValueError(f"{where}: key 'density' must be in [0, 1), got {density!r}")
+        case = random_case(
+            _int(where, "height", d["height"]),
+            _int(where, "width", d["width"]),
+            float(density),
+            _int(where, "agents", d["agents"]),
+        )
+    if "name" in d:
+        case = EvalCase(str(d["name"]), *(getattr(case, f.name) for f in fields(EvalCase)[1:]))
+    return case
+
+
+def load_cases(path: str | Path) -> list[EvalCase]:
+    """Cases from a YAML list of mappings; any defect is a one-line ValueError.
+
+    Keys: `height`, `width` (or `size`), `density`, `agents`; or `map_file` + `agents`; or
+    `scen_file` (+ `agents`); `name` optional. File paths are relative to the YAML file.
+    """
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or "parse error"
+        raise ValueError(f"{path.name}: not valid YAML: {problem}{at}") from None
+    if not isinstance(raw, list) or not raw:
+        raise ValueError(f"{path.name}: expected a non-empty list of cases, got {raw!r:.60}")
+    cases = []
+    for i, entry in enumerate(raw):
+        where = f"{path.name}: case {i + 1}"
+        try:
+            cases.append(_case_from_dict(where, entry, path.parent))
+        except InstanceError as exc:  # a bad map or scenario file: say which case named it
+            raise ValueError(f"{where}: {exc}") from None
+    return cases

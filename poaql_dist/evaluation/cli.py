@@ -1,0 +1,198 @@
+"""`poaql eval` and `poaql plot`: the evaluation protocol and its figures from the shell.
+
+The top-level parser (`poaql_dist.cli`) registers these through `add_eval_parser` and
+`add_plot_parser`; heavy modules (numba kernels, pyarrow, matplotlib, torch for checkpoints)
+are imported inside the commands so that `poaql --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from poaql_dist.evaluation.cases import EvalCase
+    from poaql_dist.policies.reference import Policy
+
+
+def _user_error(message: str) -> Exception:
+    from poaql_dist.cli import UserError  # lazy: poaql_dist.cli imports this module
+
+    return UserError(message)
+
+
+def _cases(args: argparse.Namespace) -> list[EvalCase]:
+    from poaql_dist.evaluation.cases import (
+        load_cases,
+        map_case,
+        paper_cases,
+        scen_case,
+        train_case,
+    )
+
+    if args.map_file and args.scen:
+        raise _user_error("give --map or --scen, not both")
+    if (args.map_file or args.scen) and args.cases is not None:
+        raise _user_error("--cases cannot be combined with --map or --scen")
+    if args.agents is not None and args.agents < 1:
+        raise _user_error(f"--agents must be >= 1, got {args.agents}")
+    if args.map_file:
+        if args.agents is None:
+            raise _user_error("--map needs --agents N")
+        return [map_case(args.map_file, args.agents)]
+    if args.scen:
+        return [scen_case(args.scen, args.agents)]
+    if args.agents is not None:
+        raise _user_error("--agents applies only to --map or --scen")
+    which = args.cases or "paper"
+    if which == "paper":
+        return paper_cases()
+    if which == "train":
+        return [train_case()]
+    if not Path(which).is_file():
+        raise _user_error(f"--cases: {which!r} is neither 'paper', 'train' nor a YAML file")
+    try:
+        return load_cases(which)
+    except ValueError as exc:
+        raise _user_error(str(exc)) from None
+
+
+def _policy(args: argparse.Namespace) -> tuple[Policy, str]:
+    if args.checkpoint:
+        try:
+            from poaql_dist.policies.learned import load_policy
+        except ImportError as exc:
+            raise _user_error(f"--checkpoint: cannot import the learned policies: {exc}") from None
+        name = args.name or Path(args.checkpoint).stem or "learned"
+        policy: Policy = load_policy(args.checkpoint)
+        return policy, name
+    from poaql_dist.policies.reference import make_policy
+
+    try:
+        return make_policy(args.policy, seed=args.seed), args.name or args.policy
+    except ValueError as exc:
+        raise _user_error(str(exc)) from None
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Run the evaluation protocol and print the summary table."""
+    if args.episodes < 1:
+        raise _user_error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.batch is not None and args.batch < 1:
+        raise _user_error(f"--batch must be >= 1, got {args.batch}")
+    cases = _cases(args)
+    policy, name = _policy(args)
+    from poaql_dist.evaluation.runner import evaluate, summarize, summary_markdown
+
+    out = Path(args.out or f"runs/eval-{name}")
+    table = evaluate(
+        policy,
+        name,
+        cases,
+        args.episodes,
+        out,
+        batch=args.batch,
+        base_seed=args.seed,
+        conflict_mode=args.conflict_mode,
+    )
+    print(summary_markdown(summarize(table)))
+    print(f"wrote {out}/episodes.parquet, summary.md, summary.json, criteria.png")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """Learning curves of one run, or criteria of several evaluation outputs side by side."""
+    if bool(args.run_dir) == bool(args.compare):
+        raise _user_error("give either RUN_DIR or --compare DIR1 DIR2 ...")
+    if args.run_dir:
+        from poaql_dist.evaluation.plots import plot_learning_curves
+
+        metrics = Path(args.run_dir) / "metrics.parquet"
+        if not metrics.is_file():
+            raise _user_error(f"{metrics}: no such file (is {args.run_dir} a training run?)")
+        try:
+            out = plot_learning_curves(
+                metrics, Path(args.out or args.run_dir) / "learning_curves.png"
+            )
+        except ValueError as exc:
+            raise _user_error(str(exc)) from None
+        print(f"wrote {out}")
+        return 0
+    import pyarrow.parquet as pq
+
+    from poaql_dist.evaluation.runner import combine, write_report
+
+    try:
+        table = combine(args.compare)
+    except (FileNotFoundError, ValueError) as exc:
+        raise _user_error(str(exc)) from None
+    out_dir = Path(args.out or "runs/compare")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, out_dir / "episodes.parquet")
+    write_report(table, out_dir)
+    print(f"wrote {out_dir}/criteria.png, summary.md, summary.json, episodes.parquet")
+    return 0
+
+
+def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `poaql eval` on the top-level subparsers."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "eval",
+        help="evaluate a policy on fixed-seed instances (the paper's protocol)",
+        description="Run greedy episodes of a policy on fixed-seed instances and report mean "
+        "SoC, complete rate, success rate, SoC/LB on successful episodes, makespan and wall "
+        "time per step, beside the paper's figures where the case matches. Writes "
+        "episodes.parquet, summary.md, summary.json and criteria.png into --out.",
+    )
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", metavar="PATH", help="a trained checkpoint")
+    who.add_argument("--policy", choices=["greedy", "pibt", "random"], help="a reference policy")
+    p.add_argument(
+        "--cases",
+        metavar="paper|train|FILE.yaml",
+        default=None,
+        help="paper: the 27 cases (size 10/40/100 x density 0.1/0.2/0.3 x agents/width "
+        "0.5/1/2); train: 10x10, density 0.2, 10 agents; or a YAML list of cases with keys "
+        "height, width (or size), density, agents, map_file, scen_file, name (paper)",
+    )
+    p.add_argument("--episodes", type=int, default=100, help="instances per case (100)")
+    p.add_argument("--map", dest="map_file", metavar="FILE.map", help="a MovingAI map: random "
+                   "starts and goals on it (needs --agents)")  # fmt: skip
+    p.add_argument("--scen", metavar="FILE.scen", help="a MovingAI scenario (one instance)")
+    p.add_argument("--agents", type=int, help="agents for --map, or the first N rows of --scen")
+    p.add_argument("--out", metavar="DIR", help="output folder (runs/eval-NAME)")
+    p.add_argument("--batch", type=int, metavar="B", help="envs stepped together (auto)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="base seed of the instances, and the policy's seed (0)"
+    )
+    p.add_argument("--name", help="policy name in the tables (the policy or checkpoint name)")
+    p.add_argument(
+        "--conflict-mode",
+        choices=["bans", "penalty"],
+        default="bans",
+        help="conflict resolution of the env: bans (paper) or penalty (bans)",
+    )
+    p.set_defaults(func=cmd_eval)
+    return p
+
+
+def add_plot_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `poaql plot` on the top-level subparsers."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "plot",
+        help="draw learning curves of a run, or compare evaluation outputs",
+        description="poaql plot RUN_DIR draws RUN_DIR/learning_curves.png from "
+        "RUN_DIR/metrics.parquet. poaql plot --compare DIR1 DIR2 ... merges the "
+        "episodes.parquet of several `poaql eval` outputs and draws their criteria side by "
+        "side (criteria.png, summary.md, summary.json) into --out.",
+    )
+    p.add_argument("run_dir", nargs="?", metavar="RUN_DIR", help="a training run folder")
+    p.add_argument("--compare", nargs="+", metavar="DIR", help="`poaql eval` output folders")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output folder (RUN_DIR itself, or runs/compare with --compare)",
+    )
+    p.set_defaults(func=cmd_plot)
+    return p

@@ -1,0 +1,156 @@
+"""Figures: the paper's Fig. 4-style criteria comparison and a run's learning curves.
+
+Matplotlib runs on the Agg backend, so plotting works on headless machines and inside Ray
+workers; pyplot is imported inside the functions so that importing this module stays cheap.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+CRITERIA = (
+    ("soc", "sum of costs"),
+    ("complete_rate", "complete rate"),
+    ("success_rate", "success rate"),
+)
+LEARNING_METRICS = (
+    "loss",
+    "loss_ego",
+    "loss_alt",
+    "epsilon",
+    "eval_complete_rate",
+    "eval_success_rate",
+    "eval_soc",
+    "wall_s",
+)
+_PAPER_METHOD = "POAQL"  # the paper's method drawn as markers beside our bars
+
+
+def _group(row: dict[str, Any]) -> str:
+    """Panel column of a case: its map size, or its map file for MovingAI cases."""
+    path = row.get("scen_file") or row.get("map_file")
+    return Path(path).stem if path else f"{row['height']}x{row['width']}"
+
+
+def _tick(row: dict[str, Any]) -> str:
+    if row.get("scen_file") or row.get("map_file"):
+        return f"n{row['agents']}"
+    return f"d{row['density']:g}\nn{row['agents']}"
+
+
+def plot_criteria(summary_rows: list[dict[str, Any]], out_png: str | Path) -> Path:
+    """A grid of criteria (rows) x map sizes (columns); each panel has grouped bars per case,
+    one bar per policy, and the paper's POAQL figure as a marker where the paper reports it.
+    """
+    import matplotlib.pyplot as plt
+
+    from poaql_dist.evaluation.runner import paper_figures_for
+
+    if not summary_rows:
+        raise ValueError("plot_criteria: no summary rows")
+    policies = list(dict.fromkeys(r["policy"] for r in summary_rows))
+    groups: dict[str, list[str]] = {}
+    rows_by: dict[tuple[str, str], dict[str, Any]] = {}
+    for r in summary_rows:
+        cases = groups.setdefault(_group(r), [])
+        if r["case"] not in cases:
+            cases.append(r["case"])
+        rows_by[(r["policy"], r["case"])] = r
+    ncols = len(groups)
+    widest = max(len(c) for c in groups.values())
+    fig, axes = plt.subplots(
+        len(CRITERIA),
+        ncols,
+        figsize=(max(4.0, 0.6 * widest * max(len(policies), 2) ** 0.5) * ncols, 8.0),
+        squeeze=False,
+    )
+    width = 0.8 / len(policies)
+    for col, (group, cases) in enumerate(groups.items()):
+        first = {c: next(r for r in summary_rows if r["case"] == c) for c in cases}
+        for row_i, (key, label) in enumerate(CRITERIA):
+            ax = axes[row_i][col]
+            for p_i, policy in enumerate(policies):
+                xs = [x + (p_i - (len(policies) - 1) / 2) * width for x in range(len(cases))]
+                ys = [rows_by.get((policy, c), {}).get(key, math.nan) for c in cases]
+                ax.bar(xs, ys, width, label=policy)
+            paper_i = {"soc": 0, "complete_rate": 1, "success_rate": 2}[key]
+            for x, c in enumerate(cases):
+                fig_vals = paper_figures_for(first[c]).get(_PAPER_METHOD)
+                if fig_vals is not None:
+                    ax.plot([x], [fig_vals[paper_i]], "k*", ms=10, label=f"paper {_PAPER_METHOD}")
+            ax.set_xticks(range(len(cases)), [_tick(first[c]) for c in cases], fontsize=7)
+            if key != "soc":
+                ax.set_ylim(0, 1.05)
+            if col == 0:
+                ax.set_ylabel(label)
+            if row_i == 0:
+                ax.set_title(group)
+            ax.grid(axis="y", alpha=0.3)
+    handles: dict[str, Any] = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    fig.legend(handles.values(), handles.keys(), loc="upper center", ncol=len(handles))
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_learning_curves(metrics_parquet: str | Path, out_png: str | Path) -> Path:
+    """One panel per metric of a run's metrics.parquet against env steps.
+
+    Columns that are missing are skipped, and so are each column's NaN/null rows: eval
+    metrics are logged only every few updates, so they are sparse beside the losses.
+    """
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(metrics_parquet)
+    if "env_steps" not in table.column_names:
+        raise ValueError(f"{metrics_parquet}: no 'env_steps' column")
+
+    def column(name: str) -> np.ndarray:
+        # Casting first turns nulls into NaN, whatever the column's stored type.
+        return np.asarray(table.column(name).cast(pa.float64()).to_numpy(zero_copy_only=False))
+
+    steps = column("env_steps")
+    series = []
+    for name in LEARNING_METRICS:
+        if name not in table.column_names:
+            continue
+        ys = column(name)
+        keep = ~np.isnan(ys) & ~np.isnan(steps)
+        if keep.any():
+            series.append((name, steps[keep], ys[keep]))
+    if not series:
+        raise ValueError(
+            f"{metrics_parquet}: none of the metric columns {', '.join(LEARNING_METRICS)} "
+            "has a value"
+        )
+    ncols = min(3, len(series))
+    nrows = math.ceil(len(series) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.5 * ncols, 3.0 * nrows), squeeze=False)
+    for ax, (name, xs, ys) in zip(axes.flat, series, strict=False):
+        ax.plot(xs, ys, marker="." if len(xs) < 50 else None, lw=1)
+        ax.set_title(name)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(series) :]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

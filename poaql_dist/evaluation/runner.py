@@ -1,0 +1,299 @@
+"""Greedy evaluation of a policy on fixed-seed cases (SPEC section 8), and its reports.
+
+Every case runs as batched envs without auto-reset: env b plays instance b once and then
+stands still, so one `WarehouseEnv` evaluates a whole chunk of episodes in lock-step and the
+numbers are a pure function of (policy, case, episodes, base seed). One row per episode goes
+to `episodes.parquet`; `summary.md` / `summary.json` aggregate them per (policy, case) and put
+the paper's figures beside ours where the case is one of the paper's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from poaql_dist.env.batched import EpisodeStats, WarehouseEnv, fixed_source
+from poaql_dist.env.config import EnvConfig
+from poaql_dist.evaluation.cases import (
+    PAPER_FIGURES,
+    EvalCase,
+    case_instances,
+    episode_seeds,
+    paper_key,
+)
+from poaql_dist.policies.reference import Policy
+
+# Cells of PIBT's per-agent BFS maps (B x N x H x W int32) allowed in one chunk, ~128 MiB:
+# 100 episodes of the 100 x 100, 200-agent case at once would need 800 MB.
+_CHUNK_CELLS = 1 << 25
+
+EPISODE_SCHEMA = pa.schema(
+    [
+        ("policy", pa.string()),
+        ("case", pa.string()),
+        ("height", pa.int32()),
+        ("width", pa.int32()),
+        ("density", pa.float64()),
+        ("agents", pa.int32()),
+        ("map_file", pa.string()),
+        ("scen_file", pa.string()),
+        ("episode", pa.int32()),
+        ("seed", pa.int64()),
+        ("soc", pa.int64()),
+        ("complete_rate", pa.float64()),
+        ("success", pa.bool_()),
+        ("makespan", pa.int64()),
+        ("lower_bound", pa.int64()),
+        ("soc_over_lb", pa.float64()),
+        ("length", pa.int64()),
+        ("terminated", pa.bool_()),
+        ("wall_s_per_step", pa.float64()),
+    ]
+)
+
+
+def default_batch(case: EvalCase, episodes: int) -> int:
+    """Episodes per env: all of them unless the chunk's BFS maps would exceed the budget."""
+    return max(1, min(episodes, _CHUNK_CELLS // (case.agents * case.height * case.width)))
+
+
+def _run_chunk(
+    policy: Policy, config: EnvConfig, instances: list[Any], seeds: list[int]
+) -> tuple[list[EpisodeStats], float]:
+    """Play one batch of episodes to the end; returns their stats and wall s per env-step."""
+    env = WarehouseEnv(config, len(instances), fixed_source(instances), autoreset=False)
+    obs = env.reset(seed=seeds)
+    stats: list[EpisodeStats] = []
+    env_steps = 0
+    start = time.perf_counter()
+    while not env.done.all():
+        env_steps += int(env.active.sum())
+        res = env.step(*policy.act(env, obs))
+        obs = res.obs
+        stats.extend(res.episodes)
+    wall = time.perf_counter() - start
+    return sorted(stats, key=lambda s: s.env_index), wall / max(env_steps, 1)
+
+
+def evaluate_case(
+    policy: Policy,
+    case: EvalCase,
+    episodes: int,
+    batch: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    *,
+    policy_name: str | None = None,
+    base_seed: int = 0,
+    conflict_mode: str = "bans",
+) -> list[dict[str, Any]]:
+    """One row per episode of `policy` on the case's fixed instances.
+
+    `batch` caps the envs stepped together (default: `default_batch`); `progress(done, total)`
+    is called after each chunk. Row `seed` is the episode's env seed (`episode_seeds`), and
+    `episode` k names instance k of `case_instances(case, episodes, base_seed)`.
+    `wall_s_per_step` is the chunk's wall time over its live env-steps: the policy's and
+    env's cost of one step of one episode, roughly.
+    """
+    instances = case_instances(case, episodes, base_seed)
+    seeds = episode_seeds(case, episodes, base_seed)
+    config = EnvConfig(
+        height=case.height,
+        width=case.width,
+        density=case.density,
+        num_agents=case.agents,
+        conflict_mode=conflict_mode,
+    )
+    name = policy_name or type(policy).__name__
+    chunk = batch or default_batch(case, len(instances))
+    rows: list[dict[str, Any]] = []
+    for lo in range(0, len(instances), chunk):
+        stats, wall_per_step = _run_chunk(
+            policy, config, instances[lo : lo + chunk], seeds[lo : lo + chunk]
+        )
+        for s in stats:
+            k = lo + s.env_index
+            rows.append(
+                {
+                    "policy": name,
+                    "case": case.name,
+                    "height": case.height,
+                    "width": case.width,
+                    "density": case.density,
+                    "agents": case.agents,
+                    "map_file": case.map_file,
+                    "scen_file": case.scen_file,
+                    "episode": k,
+                    "seed": seeds[k],
+                    "soc": s.soc,
+                    "complete_rate": s.complete_rate,
+                    "success": s.success,
+                    "makespan": s.makespan,
+                    "lower_bound": s.lower_bound,
+                    "soc_over_lb": s.soc_over_lb,
+                    "length": s.length,
+                    "terminated": s.terminated,
+                    "wall_s_per_step": wall_per_step,
+                }
+            )
+        if progress is not None:
+            progress(len(rows), len(instances))
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+def _mean(values: Sequence[float]) -> float:
+    return float(np.mean(values)) if len(values) else math.nan
+
+
+def summarize(table: pa.Table) -> list[dict[str, Any]]:
+    """Aggregates per (policy, case), in order of first appearance.
+
+    SoC/LB is averaged over successful episodes only: on failures SoC counts truncated agents
+    to the horizon, so the ratio would measure the horizon, not the plan's quality.
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in table.to_pylist():
+        groups.setdefault((row["policy"], row["case"]), []).append(row)
+    out = []
+    for (policy, case), rows in groups.items():
+        first = rows[0]
+        wins = [r["soc_over_lb"] for r in rows if r["success"]]
+        out.append(
+            {
+                "policy": policy,
+                "case": case,
+                **{k: first[k] for k in ("height", "width", "density", "agents")},
+                **{k: first[k] for k in ("map_file", "scen_file")},
+                "episodes": len(rows),
+                "soc": _mean([r["soc"] for r in rows]),
+                "complete_rate": _mean([r["complete_rate"] for r in rows]),
+                "success_rate": _mean([float(r["success"]) for r in rows]),
+                "soc_over_lb": _mean(wins),
+                "makespan": _mean([r["makespan"] for r in rows]),
+                "wall_s_per_step": _mean([r["wall_s_per_step"] for r in rows]),
+            }
+        )
+    return out
+
+
+def paper_figures_for(row: dict[str, Any]) -> dict[str, tuple[float, float, float]]:
+    """The paper's (SoC, complete, success) per method for this summary row's case."""
+    case = EvalCase(
+        row["case"], row["height"], row["width"], row["density"], row["agents"],
+        row["map_file"], row["scen_file"],
+    )  # fmt: skip
+    key = paper_key(case)
+    if key is None:
+        return {}
+    return {m: v for (s, d, n, m), v in PAPER_FIGURES.items() if (s, d, n) == key}
+
+
+def _fmt(value: float, spec: str) -> str:
+    return "-" if value is None or math.isnan(value) else format(value, spec)
+
+
+def summary_markdown(summary: list[dict[str, Any]]) -> str:
+    """A table per case: our policies, then the paper's methods where it reports the case."""
+    by_case: dict[str, list[dict[str, Any]]] = {}
+    for row in summary:
+        by_case.setdefault(row["case"], []).append(row)
+    lines = ["# Evaluation summary", ""]
+    head = "| method | SoC | complete | success | SoC/LB (success) | makespan | wall ms/step |"
+    for case, rows in by_case.items():
+        r0 = rows[0]
+        lines += [
+            f"## {case}: {r0['height']}x{r0['width']}, density {r0['density']:g}, "
+            f"{r0['agents']} agents, {r0['episodes']} episodes",
+            "",
+            head,
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r['policy']} | {_fmt(r['soc'], '.1f')} | {_fmt(r['complete_rate'], '.2f')} "
+                f"| {_fmt(r['success_rate'], '.2f')} | {_fmt(r['soc_over_lb'], '.3f')} "
+                f"| {_fmt(r['makespan'], '.1f')} | {_fmt(1e3 * r['wall_s_per_step'], '.3f')} |"
+            )
+        for method, (soc, complete, success) in paper_figures_for(r0).items():
+            lines.append(f"| paper {method} | {soc:g} | {complete:g} | {success:g} | | | |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _json_safe(row: dict[str, Any]) -> dict[str, Any]:
+    # JSON has no NaN: an undefined mean (no successful episode) becomes null.
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}
+
+
+def write_report(table: pa.Table, out_dir: str | Path) -> list[dict[str, Any]]:
+    """summary.md, summary.json and criteria.png of an episodes table into out_dir."""
+    from poaql_dist.evaluation.plots import plot_criteria
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(table)
+    (out / "summary.md").write_text(summary_markdown(summary))
+    rows = [{**_json_safe(r), "paper": paper_figures_for(r)} for r in summary]
+    (out / "summary.json").write_text(json.dumps(rows, indent=1))
+    plot_criteria(summary, out / "criteria.png")
+    return summary
+
+
+def evaluate(
+    policy: Policy,
+    policy_name: str,
+    cases: Sequence[EvalCase],
+    episodes: int,
+    out_dir: str | Path,
+    *,
+    batch: int | None = None,
+    base_seed: int = 0,
+    conflict_mode: str = "bans",
+) -> pa.Table:
+    """Evaluate on every case; write episodes.parquet and the report into out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    start = time.perf_counter()
+    for case in cases:
+        case_rows = evaluate_case(
+            policy,
+            case,
+            episodes,
+            batch,
+            policy_name=policy_name,
+            base_seed=base_seed,
+            conflict_mode=conflict_mode,
+        )
+        rows += case_rows
+        complete = _mean([r["complete_rate"] for r in case_rows])
+        elapsed = time.perf_counter() - start
+        print(
+            f"{policy_name} {case.name}: complete {complete:.3f} ({elapsed:.1f} s)", file=sys.stderr
+        )
+    table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
+    pq.write_table(table, out / "episodes.parquet")
+    write_report(table, out)
+    return table
+
+
+def combine(out_dirs: Sequence[str | Path]) -> pa.Table:
+    """The episodes of several evaluation outputs in one table (e.g. one per policy)."""
+    tables = []
+    for d in out_dirs:
+        path = Path(d) / "episodes.parquet"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no episodes.parquet (not an evaluation output?)")
+        tables.append(pq.read_table(path).select(EPISODE_SCHEMA.names).cast(EPISODE_SCHEMA))
+    if not tables:
+        raise ValueError("combine: no evaluation outputs given")
+    return pa.concat_tables(tables)

@@ -1,0 +1,1 @@
+"""Learning: T-step samples, targets, replay, losses, learner, rollout, the training loop."""

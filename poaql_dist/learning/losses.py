@@ -1,0 +1,111 @@
+"""One small loss per method: `loss(online, target, ego_batch, alt_batch) -> (loss, metrics)`.
+
+Targets come from the pure functions in `targets.py`, evaluated with the target networks under
+no_grad; the online networks are evaluated at the sampled actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+
+from poaql_dist.learning.samples import AltSamples, EgoSamples
+from poaql_dist.learning.targets import (
+    altruistic_target,
+    egoistic_target,
+    independent_target,
+    vdn_target,
+)
+from poaql_dist.policies.features import AgentRecord
+from poaql_dist.policies.qmodel import QModel
+
+Metrics = dict[str, float]
+LossFn = Callable[[QModel, QModel, EgoSamples, AltSamples | None], tuple[torch.Tensor, Metrics]]
+
+
+def _t(a) -> torch.Tensor:
+    return torch.from_numpy(a)
+
+
+def _at(q: torch.Tensor, action) -> torch.Tensor:
+    return q.gather(-1, _t(action).long().unsqueeze(-1)).squeeze(-1)
+
+
+def poaql_loss(
+    online: QModel, target: QModel, ego: EgoSamples, alt: AltSamples | None
+) -> tuple[torch.Tensor, Metrics]:
+    """MSE of Q_e against the egoistic target plus MSE of Q_a against eq. 4 / eq. 5."""
+    assert online.alt is not None and target.alt is not None
+    x = online.inputs(ego.obs)
+    q = _at(online.ego(x), ego.action)
+    with torch.no_grad():
+        xn = target.inputs(ego.next_obs)
+        qn = _at(target.ego(xn), ego.next_action)
+        y = egoistic_target(_t(ego.ret), _t(ego.discount), qn, xn.moving)
+    loss_ego = F.mse_loss(q, y)
+    metrics = {"loss_ego": loss_ego.item(), "q_ego": q.mean().item()}
+    loss = loss_ego
+    if alt is not None and alt.ret.shape[0]:
+        radius = online.radius
+        xa = online.inputs(alt.obs)
+        rel = _t(alt.relative).float() / radius
+        qa = _at(online.alt(xa, rel), alt.action)
+        with torch.no_grad():
+            xan = target.inputs(alt.next_obs)
+            rel_n = _t(alt.next_relative).float() / radius
+            q_alt_next = _at(target.alt(xan, rel_n), alt.next_action)
+            q_ego_next = _at(target.ego(xan), alt.next_action)
+            ya = altruistic_target(
+                _t(alt.ret),
+                _t(alt.discount),
+                q_alt_next,
+                q_ego_next,
+                _t(alt.observed),
+                xan.moving,
+            )
+        loss_alt = F.mse_loss(qa, ya)
+        loss = loss + loss_alt
+        metrics.update(loss_alt=loss_alt.item(), q_alt=qa.mean().item())
+    return loss, metrics
+
+
+def iql_loss(
+    online: QModel, target: QModel, ego: EgoSamples, alt: AltSamples | None
+) -> tuple[torch.Tensor, Metrics]:
+    """Independent Q-learning on the team (iql-team) or individual (iql-penalty) return."""
+    q = _at(online.ego(online.inputs(ego.obs)), ego.action)
+    with torch.no_grad():
+        qn = _at(target.ego(target.inputs(ego.next_obs)), ego.next_action)
+        y = independent_target(_t(ego.ret), _t(ego.discount), qn)
+    loss = F.mse_loss(q, y)
+    return loss, {"loss_ego": loss.item(), "q_ego": q.mean().item()}
+
+
+def _flat(rec: AgentRecord) -> AgentRecord:
+    return rec.reshape_flat(2)
+
+
+def vdn_loss(
+    online: QModel, target: QModel, ego: EgoSamples, alt: AltSamples | None
+) -> tuple[torch.Tensor, Metrics]:
+    """VDN: Q_tot = sum_i Q_i(O_i, A_i) against the team return (joint samples [S, N])."""
+    s, n = ego.action.shape
+    mask = torch.ones(s, n)  # every agent is real here; padding would be False
+    q = _at(online.ego(online.inputs(_flat(ego.obs))), ego.action.reshape(-1)).reshape(s, n)
+    q_tot = (q * mask).sum(-1)
+    with torch.no_grad():
+        qn = _at(target.ego(target.inputs(_flat(ego.next_obs))), ego.next_action.reshape(-1))
+        y = vdn_target(_t(ego.ret), _t(ego.discount), qn.reshape(s, n), mask)
+    loss = F.mse_loss(q_tot, y)
+    return loss, {"loss_ego": loss.item(), "q_tot": q_tot.mean().item()}
+
+
+LOSSES: dict[str, LossFn] = {
+    "poaql": poaql_loss,
+    "poaql-penalty": poaql_loss,
+    "iql-team": iql_loss,
+    "iql-penalty": iql_loss,
+    "vdn": vdn_loss,
+}

@@ -1,0 +1,129 @@
+"""Decoding compact agent records into network inputs (SPEC section 4).
+
+The env and the replay keep small integer codes; only here do they become floats, on the
+device that runs the network.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from poaql_dist.env.batched import AgentObs
+from poaql_dist.env.rules import CELL_VALUES, MOVING, NUM_ACTIONS, NUM_STATUSES
+
+
+class AgentRecord(NamedTuple):
+    """One agent's compact observation (AgentObs minus the neighbour list), any leading shape.
+
+    view uint8 [..., F, F]; obstacle_history uint8 [..., P+1, NB]; action_history int8 [..., P];
+    goal_offset int16 [..., 2]; status int8 [...]; position int16 [..., 2]; valid bool [..., 6].
+    """
+
+    view: np.ndarray
+    obstacle_history: np.ndarray
+    action_history: np.ndarray
+    goal_offset: np.ndarray
+    status: np.ndarray
+    position: np.ndarray
+    valid: np.ndarray
+
+    @staticmethod
+    def of(obs: AgentObs) -> AgentRecord:
+        return AgentRecord(*obs[:7])
+
+    def index(self, *idx: np.ndarray | slice | int) -> AgentRecord:
+        return AgentRecord(*(a[idx] for a in self))
+
+    def reshape_flat(self, lead: int) -> AgentRecord:
+        """Merge the leading `lead` axes into one."""
+        return AgentRecord(*(a.reshape(-1, *a.shape[lead:]) for a in self))
+
+
+class Inputs(NamedTuple):
+    """Float network inputs for S agents (torch).
+
+    view [S, 1, F, F]; diffs [S, P, F*F] oldest first; actions [S, 6] discounted sum;
+    goal [S, 3] = (unit vector, distance / F); status [S, 3] one-hot; moving [S] bool;
+    goal_offset [S, 2] float; valid [S, 6] bool.
+    """
+
+    view: torch.Tensor
+    diffs: torch.Tensor
+    actions: torch.Tensor
+    goal: torch.Tensor
+    status: torch.Tensor
+    moving: torch.Tensor
+    goal_offset: torch.Tensor
+    valid: torch.Tensor
+
+
+_CELL_VALUES = torch.from_numpy(CELL_VALUES)
+_SHIFTS = torch.arange(7, -1, -1, dtype=torch.uint8)
+
+
+def _t(a: np.ndarray, device: torch.device | str) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+
+def decode(
+    rec: AgentRecord,
+    fov: int,
+    action_discount: float,
+    device: torch.device | str = "cpu",
+    need_history: bool = True,
+) -> Inputs:
+    """AgentRecord with one leading axis [S] -> Inputs."""
+    view_codes = _t(rec.view, device).long()
+    view = _CELL_VALUES.to(device)[view_codes].unsqueeze(1)
+    s = view.shape[0]
+    if need_history:
+        packed = _t(rec.obstacle_history, device)  # [S, P+1, NB]
+        bits = (packed.unsqueeze(-1) >> _SHIFTS.to(device)) & 1  # [S, P+1, NB, 8]
+        bits = bits.reshape(s, packed.shape[1], -1)[..., : fov * fov].float()
+        diffs = bits[:, :-1] - bits[:, 1:]  # slot d minus slot d+1: newest first
+        diffs = diffs.flip(1)  # the GRU reads oldest first
+        hist = _t(rec.action_history, device).long()  # [S, P], -1 = none
+        p = hist.shape[1]
+        onehot = torch.nn.functional.one_hot(hist.clamp(min=0), NUM_ACTIONS).float()
+        onehot = onehot * (hist >= 0).unsqueeze(-1)
+        weights = action_discount ** torch.arange(p, device=device, dtype=torch.float32)
+        actions = (onehot * weights[None, :, None]).sum(1)
+    else:
+        diffs = torch.zeros(s, 0, fov * fov, device=device)
+        actions = torch.zeros(s, NUM_ACTIONS, device=device)
+    off = _t(rec.goal_offset, device).float()
+    norm = off.norm(dim=-1, keepdim=True)
+    unit = torch.where(norm > 0, off / norm.clamp(min=1e-6), torch.zeros_like(off))
+    goal = torch.cat([unit, norm.clamp(max=float(fov)) / fov], dim=-1)
+    status_idx = _t(rec.status, device).long()
+    status = torch.nn.functional.one_hot(status_idx, NUM_STATUSES).float()
+    return Inputs(
+        view=view,
+        diffs=diffs,
+        actions=actions,
+        goal=goal,
+        status=status,
+        moving=status_idx == MOVING,
+        goal_offset=off,
+        valid=_t(rec.valid, device).bool(),
+    )
+
+
+# Action displacements as float for the heuristic.
+_DELTAS = torch.tensor([[-1, 0], [1, 0], [0, -1], [0, 1], [0, 0], [0, 0]], dtype=torch.float32)
+
+
+def heuristic_egoistic(goal_offset: torch.Tensor) -> torch.Tensor:
+    """H_e(a) = -(1 + manhattan(pos + delta_a, goal)) for moves and stop, 0 for load: [S, 6]."""
+    off = goal_offset.unsqueeze(-2) - _DELTAS.to(goal_offset.device)
+    h = -(1.0 + off.abs().sum(-1))
+    h[..., -1] = 0.0
+    return h
+
+
+def heuristic_altruistic(goal_offset_j: torch.Tensor) -> torch.Tensor:
+    """H_a = -manhattan(pos_j, goal_j) for every action of i: [S, 6]."""
+    return (-goal_offset_j.abs().sum(-1, keepdim=True)).expand(-1, NUM_ACTIONS)

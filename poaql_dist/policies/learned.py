@@ -1,0 +1,25 @@
+"""Loading a trained checkpoint as a greedy `Policy`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from poaql_dist.config import Config, config_from_dict
+from poaql_dist.policies.qmodel import LearnedPolicy, QModel
+from poaql_dist.runtime.checkpoint import load_checkpoint
+
+
+def load_model(path: str | Path) -> tuple[QModel, Config]:
+    """The online networks and config of a checkpoint file, a checkpoints/ dir or a run dir."""
+    data = load_checkpoint(path)
+    cfg = config_from_dict(data["config"])
+    model = QModel(cfg)
+    model.load_state_dict(data["learner"]["online"])
+    model.requires_grad_(False)
+    model.eval()
+    return model, cfg
+
+
+def load_policy(path: str | Path, epsilon: float = 0.0) -> LearnedPolicy:
+    model, _ = load_model(path)
+    return LearnedPolicy(model, epsilon=epsilon)

@@ -1,0 +1,123 @@
+"""Egoistic and altruistic Q-networks (paper Fig. 2, SPEC section 5).
+
+Both end in a dueling head plus a Manhattan heuristic, so the network learns only the residual
+from the exact single-agent optimum. The zeros of SPEC section 5 (Q_e = 0 unless i is moving,
+Q_a = 0 unless j is moving) are applied by the callers as masks, never learned.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from poaql_dist.config import ModelConfig
+from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.rules import NUM_ACTIONS, NUM_STATUSES
+from poaql_dist.policies.features import Inputs, heuristic_altruistic, heuristic_egoistic
+
+
+class ResidualViewEncoder(nn.Module):
+    """Local view [S, 1, F, F] -> [S, d]: a conv stem and one residual block of two convs."""
+
+    def __init__(self, fov: int, channels: int, out_dim: int) -> None:
+        super().__init__()
+        self.stem = nn.Conv2d(1, channels, 3, padding=1)
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.out = nn.Linear(channels * fov * fov, out_dim)
+
+    def forward(self, view: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.stem(view))
+        x = torch.relu(x + self.conv2(torch.relu(self.conv1(x))))
+        return torch.relu(self.out(x.flatten(1)))
+
+
+class DuelingHead(nn.Module):
+    """Features -> V + (A - mean A): [S, 6]."""
+
+    def __init__(self, in_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.value = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        self.advantage = nn.Sequential(
+            nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, NUM_ACTIONS)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self.advantage(x)
+        return self.value(x) + a - a.mean(-1, keepdim=True)
+
+
+class EgoisticNet(nn.Module):
+    """Q_e(O_ii, .): view (residual conv), view differences (GRU), discounted action history,
+    goal vector and distance, each to d features, concatenated, dueling head, plus H_e.
+
+    `with_status` adds the status input for the IQL/VDN baselines, whose values must cover
+    loading and idle agents too (paper section V.A).
+    """
+
+    def __init__(self, env: EnvConfig, model: ModelConfig, with_status: bool = False) -> None:
+        super().__init__()
+        d = model.feature_dim
+        self.with_status = with_status
+        self.view = ResidualViewEncoder(env.fov, model.conv_channels, d)
+        self.gru = nn.GRU(env.fov * env.fov, model.gru_hidden, batch_first=True)
+        self.history = nn.Linear(model.gru_hidden, d)
+        self.actions = nn.Linear(NUM_ACTIONS, d)
+        self.goal = nn.Linear(3, d)
+        self.status = nn.Linear(NUM_STATUSES, d) if with_status else None
+        self.head = DuelingHead(d * (5 if with_status else 4), model.head_hidden)
+
+    def forward(self, x: Inputs) -> torch.Tensor:
+        _, h = self.gru(x.diffs)
+        parts = [
+            self.view(x.view),
+            torch.relu(self.history(h[-1])),
+            torch.relu(self.actions(x.actions)),
+            torch.relu(self.goal(x.goal)),
+        ]
+        if self.status is not None:
+            parts.append(torch.relu(self.status(x.status)))
+        return self.head(torch.cat(parts, -1)) + heuristic_egoistic(x.goal_offset)
+
+
+class AltruisticNet(nn.Module):
+    """Q_a(O_ij, .): j's view (residual conv), j's goal, j's status, relative position,
+    dueling head, plus H_a.
+
+    Split in two so that a batch evaluates each agent's own features once and every pair only
+    adds its relative position: `agent_features` per agent, `pair_values` per pair.
+    """
+
+    def __init__(self, env: EnvConfig, model: ModelConfig) -> None:
+        super().__init__()
+        d = model.feature_dim
+        self.view = ResidualViewEncoder(env.fov, model.conv_channels, d)
+        self.goal = nn.Linear(3, d)
+        self.status = nn.Linear(NUM_STATUSES, d)
+        self.relative = nn.Linear(2, d)
+        self.head = DuelingHead(4 * d, model.head_hidden)
+
+    def agent_features(self, x: Inputs) -> torch.Tensor:
+        """[S, 3d] features of agent j that do not depend on the observer."""
+        return torch.cat(
+            [
+                self.view(x.view),
+                torch.relu(self.goal(x.goal)),
+                torch.relu(self.status(x.status)),
+            ],
+            -1,
+        )
+
+    def pair_values(
+        self, features_j: torch.Tensor, relative: torch.Tensor, goal_offset_j: torch.Tensor
+    ) -> torch.Tensor:
+        """features_j [P, 3d], relative [P, 2] = (pos_j - pos_i) / radius -> Q_a [P, 6]."""
+        x = torch.cat([features_j, torch.relu(self.relative(relative))], -1)
+        return self.head(x) + heuristic_altruistic(goal_offset_j)
+
+    def forward(self, x: Inputs, relative: torch.Tensor) -> torch.Tensor:
+        return self.pair_values(self.agent_features(x), relative, x.goal_offset)
+
+
+def parameter_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

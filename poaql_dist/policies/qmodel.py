@@ -1,0 +1,93 @@
+"""The networks of one method, and the values they act on (paper eq. 3).
+
+POAQL: Q(O_i, a) = Q_e(O_ii, a) * [i moving] + sum_{j in view} Q_a(O_ij, a) * [j moving].
+IQL and VDN: Q_i(O_i, a) from the egoistic structure with the status input.
+One batched forward evaluates every agent and every neighbour pair of a batch of envs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from poaql_dist.config import Config
+from poaql_dist.env.batched import AgentObs, WarehouseEnv
+from poaql_dist.policies.features import AgentRecord, Inputs, decode
+from poaql_dist.policies.networks import AltruisticNet, EgoisticNet, parameter_count
+from poaql_dist.policies.selection import epsilon_greedy, rank_actions
+
+ACTION_HISTORY_DISCOUNT = 0.9
+
+
+class QModel(nn.Module):
+    """Egoistic (and, for POAQL, altruistic) networks of a method."""
+
+    def __init__(self, cfg: Config) -> None:
+        super().__init__()
+        self.method = cfg.train.method
+        self.altruistic = self.method.startswith("poaql")
+        self.fov = cfg.env.fov
+        self.radius = cfg.env.radius
+        self.ego = EgoisticNet(cfg.env, cfg.model, with_status=not self.altruistic)
+        self.alt = AltruisticNet(cfg.env, cfg.model) if self.altruistic else None
+
+    def inputs(self, rec: AgentRecord, device: torch.device | str = "cpu") -> Inputs:
+        return decode(rec, self.fov, ACTION_HISTORY_DISCOUNT, device)
+
+    def parameter_counts(self) -> dict[str, int]:
+        counts = {"egoistic": parameter_count(self.ego)}
+        if self.alt is not None:
+            counts["altruistic"] = parameter_count(self.alt)
+        return counts
+
+    def agent_values(self, obs: AgentObs) -> torch.Tensor:
+        """Values every agent acts on: float [B, N, 6] (POAQL: the subteam value)."""
+        b, n = obs.status.shape
+        rec = AgentRecord.of(obs).reshape_flat(2)
+        x = self.inputs(rec)
+        q = self.ego(x)
+        if self.alt is None:
+            return q.reshape(b, n, -1)
+        q = q * x.moving.unsqueeze(-1)
+        nb = obs.neighbors.reshape(b * n, -1).astype(np.int64)
+        i_idx, k_idx = np.nonzero(nb >= 0)
+        if i_idx.size:
+            j_idx = (i_idx // n) * n + nb[i_idx, k_idx]
+            pos = rec.position.astype(np.float32)
+            rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius)
+            features = self.alt.agent_features(x)
+            j_t = torch.from_numpy(j_idx)
+            qa = self.alt.pair_values(features[j_t], rel, x.goal_offset[j_t])
+            qa = qa * x.moving[j_t].unsqueeze(-1)
+            q = q.index_add(0, torch.from_numpy(i_idx), qa)
+        return q.reshape(b, n, -1)
+
+
+class LearnedPolicy:
+    """A QModel as a `Policy`: epsilon-greedy (greedy when epsilon is 0) over the valid mask.
+
+    After `act`, `last_greedy` holds the greedy actions (the bootstrap actions for
+    `bootstrap = greedy` and at final observations).
+    """
+
+    def __init__(self, model: QModel, epsilon: float = 0.0, seed: int = 0) -> None:
+        self.model = model
+        self.epsilon = epsilon
+        self.rng = np.random.default_rng(seed)
+        self.last_greedy: np.ndarray | None = None
+
+    @torch.no_grad()
+    def values(self, obs: AgentObs) -> np.ndarray:
+        return self.model.agent_values(obs).numpy()
+
+    def greedy(self, obs: AgentObs) -> np.ndarray:
+        return rank_actions(self.values(obs), obs.valid)[0]
+
+    def act(self, env: WarehouseEnv | None, obs: AgentObs) -> tuple[np.ndarray, np.ndarray]:
+        q = self.values(obs)
+        greedy, ranking = rank_actions(q, obs.valid)
+        self.last_greedy = greedy
+        if self.epsilon > 0:
+            return epsilon_greedy(q, obs.valid, self.epsilon, self.rng)
+        return greedy, ranking

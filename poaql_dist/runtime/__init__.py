@@ -1,0 +1,1 @@
+"""Runtime: checkpoints, metrics, the driver loop, and (in one module) the Ray wrappers."""

@@ -1,0 +1,234 @@
+"""The learner: it fits a fixed batch for each method family, copies into the target networks
+only every `target_update` updates, publishes versioned weights, resumes identically from its
+state dict; and the Q_e / Q_a masks of the POAQL subteam value (SPEC section 5)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from poaql_dist.config import Config, load_config
+from poaql_dist.env.batched import AgentObs, WarehouseEnv
+from poaql_dist.env.rules import IDLE, LOADING, MOVING
+from poaql_dist.learning.learner import Learner, load_weights
+from poaql_dist.learning.replay import Replay
+from poaql_dist.learning.rollout import Rollout
+from poaql_dist.learning.samples import AltSamples, EgoSamples
+from poaql_dist.policies.features import AgentRecord, decode
+from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel
+
+TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
+# Smaller networks than the defaults keep 150 CPU updates to a second or two.
+SMALL = ["model.conv_channels=8", "model.feature_dim=32", "model.gru_hidden=32"]
+SMALL += ["model.head_hidden=64"]
+
+
+def _cfg(method: str = "poaql", *extra: str) -> Config:
+    return load_config(None, [*TINY, *SMALL, f"train.method={method}", *extra])
+
+
+_BATCHES: dict[str, list[tuple[EgoSamples, AltSamples | None]]] = {}
+
+
+def _batches(method: str, count: int = 2) -> list[tuple[EgoSamples, AltSamples | None]]:
+    """Fixed batches of 64 (per buffer) from a short rollout of the method's sample stream."""
+    if method not in _BATCHES:
+        torch.set_num_threads(1)
+        cfg = _cfg(method)
+        chunk = Rollout(cfg).collect(40, epsilon=0.8)
+        replay = Replay(2000, seed=1)
+        replay.add(chunk.ego, chunk.alt)
+        _BATCHES[method] = [replay.sample(64) for _ in range(3)]
+    return _BATCHES[method][:count]
+
+
+def _params(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("method", ["poaql", "vdn", "iql-team"])
+def test_the_loss_falls_on_a_fixed_batch(method: str) -> None:
+    ego, alt = _batches(method, 1)[0]
+    if method == "poaql":
+        assert alt is not None and alt.ret.shape == (64,)
+    else:
+        assert alt is None
+    if method == "vdn":
+        assert ego.action.shape == (64, 3)  # joint samples: one per env step, all agents
+    learner = Learner(_cfg(method))
+    first = learner.update(ego, alt)
+    assert np.isfinite(first["loss"]) and first["loss"] > 0
+    if method == "poaql":
+        assert {"loss_ego", "loss_alt", "grad_norm"} <= first.keys()
+        assert first["loss"] == pytest.approx(first["loss_ego"] + first["loss_alt"], rel=1e-5)
+    last = first
+    for _ in range(149):
+        last = learner.update(ego, alt)
+    assert learner.updates == 150
+    assert last["loss"] < 0.5 * first["loss"], (first["loss"], last["loss"])
+
+
+def test_targets_change_only_every_target_update() -> None:
+    ego, alt = _batches("poaql", 1)[0]
+    learner = Learner(_cfg("poaql", "train.target_update=5"))
+    initial = _params(learner.target)
+    assert _equal(initial, _params(learner.online))
+    for k in range(1, 5):
+        learner.update(ego, alt)
+        assert _equal(_params(learner.target), initial), k
+        assert not _equal(_params(learner.online), initial), k
+    learner.update(ego, alt)  # update 5: hard copy
+    at_five = _params(learner.target)
+    assert _equal(at_five, _params(learner.online))
+    assert not _equal(at_five, initial)
+    learner.update(ego, alt)  # update 6: only the online nets move
+    assert _equal(_params(learner.target), at_five)
+    assert not _equal(_params(learner.online), at_five)
+    assert all(not p.requires_grad for p in learner.target.parameters())
+
+
+def _obs(cfg: Config) -> AgentObs:
+    env = WarehouseEnv(cfg.env, batch=2)
+    return env.reset(seed=5)
+
+
+def test_weights_are_versioned_and_load_into_a_fresh_model() -> None:
+    cfg = _cfg("poaql")
+    ego, alt = _batches("poaql", 1)[0]
+    learner = Learner(cfg)
+    for _ in range(3):
+        learner.update(ego, alt)
+    version, arrays = learner.weights()
+    assert version == learner.updates == 3
+    assert all(isinstance(a, np.ndarray) for a in arrays.values())
+    obs = _obs(cfg)
+    with torch.no_grad():
+        expected = learner.online.agent_values(obs)
+    torch.manual_seed(123)
+    fresh = QModel(cfg)
+    with torch.no_grad():
+        assert not torch.equal(fresh.agent_values(obs), expected)
+        load_weights(fresh, arrays)
+        assert torch.equal(fresh.agent_values(obs), expected)
+    learner.update(ego, alt)  # the published arrays are copies, not views of live tensors
+    assert learner.weights()[0] == 4
+    with torch.no_grad():
+        assert torch.equal(fresh.agent_values(obs), expected)
+
+
+def _serialised(state: dict) -> dict:
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=True)
+
+
+@pytest.mark.parametrize("through_bytes", [False, True], ids=["in-process", "serialised"])
+def test_state_dict_round_trip_continues_identically(through_bytes: bool) -> None:
+    (ego, alt), (ego2, alt2) = _batches("poaql", 2)
+    a = Learner(_cfg("poaql", "train.target_update=4"))
+    for _ in range(3):
+        a.update(ego, alt)
+    state = a.state_dict()
+    b = Learner(_cfg("poaql", "train.target_update=4", "train.seed=9"))  # other init
+    assert not _equal(_params(a.online), _params(b.online))
+    b.load_state_dict(_serialised(state) if through_bytes else state)
+    assert b.updates == 3
+    assert _equal(_params(a.online), _params(b.online))
+    assert _equal(_params(a.target), _params(b.target))
+    for batch in ((ego2, alt2), (ego, alt), (ego2, alt2)):  # crosses the copy at update 4
+        ma, mb = a.update(*batch), b.update(*batch)
+        assert ma["loss"] == mb["loss"]
+        assert _equal(_params(a.online), _params(b.online))
+        assert _equal(_params(a.target), _params(b.target))
+    assert a.updates == b.updates == 6
+
+
+# ---- the masks of the subteam value -------------------------------------------------------
+def _with(obs: AgentObs, status: list[int], neighbors: list[list[int]]) -> AgentObs:
+    """Env 0 of `obs` with the given statuses and neighbour lists (-1 padded)."""
+    out = obs.copy()
+    out.status[0] = np.array(status, np.int8)
+    k = out.neighbors.shape[-1]
+    out.neighbors[0] = np.array([nb + [-1] * (k - len(nb)) for nb in neighbors], np.int16)
+    return out
+
+
+def _by_hand(model: QModel, obs: AgentObs, i: int) -> torch.Tensor:
+    """Q_e(O_ii) [i moving] + sum over i's moving neighbours j of Q_a(O_ij), pair by pair."""
+    rec = AgentRecord.of(obs)
+
+    def inputs(j: int):
+        return decode(rec.index(np.array([0]), np.array([j])), model.fov, ACTION_HISTORY_DISCOUNT)
+
+    assert model.alt is not None
+    total = torch.zeros(6)
+    if obs.status[0, i] == MOVING:
+        total = total + model.ego(inputs(i))[0]
+    pos = obs.position[0].astype(np.float32)
+    for j in obs.neighbors[0, i]:
+        if j < 0 or obs.status[0, j] != MOVING:
+            continue
+        rel = torch.from_numpy((pos[j] - pos[i])[None] / model.radius)
+        total = total + model.alt(inputs(int(j)), rel)[0]
+    return total
+
+
+@torch.no_grad()
+def test_poaql_values_are_masked_sums_of_pair_values() -> None:
+    cfg = _cfg("poaql")
+    torch.manual_seed(0)
+    model = QModel(cfg)
+    base = _obs(cfg)
+    assert base.neighbors.shape[-1] == 2
+
+    # Idle (or loading) with no neighbours: exactly zero for every action.
+    for status in (IDLE, LOADING):
+        obs = _with(base, [status, MOVING, MOVING], [[], [0, 2], [0, 1]])
+        q = model.agent_values(obs)
+        assert torch.equal(q[0, 0], torch.zeros(6)), status
+        assert torch.count_nonzero(q[0, 1]) > 0
+
+    # Moving with two moving neighbours: Q_e + Q_a(O_01) + Q_a(O_02).
+    obs = _with(base, [MOVING, MOVING, MOVING], [[1, 2], [0, 2], [0, 1]])
+    q = model.agent_values(obs)
+    for i in range(3):
+        torch.testing.assert_close(q[0, i], _by_hand(model, obs, i), rtol=1e-5, atol=1e-5)
+    rec = AgentRecord.of(obs).index(np.array([0]), np.array([0]))
+    q_ego = model.ego(decode(rec, model.fov, ACTION_HISTORY_DISCOUNT))[0]
+    assert (q[0, 0] - q_ego).abs().max() > 1e-3  # the pair terms are not negligible
+
+    # A loading and an idle neighbour contribute exactly nothing.
+    obs = _with(base, [MOVING, LOADING, IDLE], [[1, 2], [0, 2], [0, 1]])
+    q = model.agent_values(obs)
+    torch.testing.assert_close(q[0, 0], q_ego, rtol=1e-6, atol=1e-6)
+    # (agents 1 and 2 still value their moving neighbour 0)
+    torch.testing.assert_close(q[0, 1], _by_hand(model, obs, 1), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(q[0, 2], _by_hand(model, obs, 2), rtol=1e-5, atol=1e-5)
+    obs = _with(base, [IDLE, LOADING, MOVING], [[1], [0, 2], [0, 1]])
+    assert torch.equal(model.agent_values(obs)[0, 0], torch.zeros(6))  # idle i, loading j
+    # ... while a moving neighbour of an idle agent does contribute.
+    obs = _with(base, [IDLE, LOADING, MOVING], [[1, 2], [0, 2], [0, 1]])
+    q = model.agent_values(obs)
+    torch.testing.assert_close(q[0, 0], _by_hand(model, obs, 0), rtol=1e-5, atol=1e-5)
+    assert torch.count_nonzero(q[0, 0]) == 6
+    # Env 1 was left alone and is unaffected by env 0's edits.
+    torch.testing.assert_close(q[1], model.agent_values(base)[1], rtol=1e-5, atol=1e-5)
+
+
+@torch.no_grad()
+def test_baseline_values_cover_every_status() -> None:
+    """IQL/VDN nets take the status as input and are not masked."""
+    cfg = _cfg("iql-team")
+    model = QModel(cfg)
+    assert model.alt is None
+    base = _obs(cfg)
+    obs = _with(base, [IDLE, LOADING, MOVING], [[], [], []])
+    assert torch.count_nonzero(model.agent_values(obs)[0]) == 18
