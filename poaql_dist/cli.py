@@ -122,12 +122,14 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "env":
-        from dataclasses import asdict
+    from dataclasses import asdict
 
+    if args.repeats < 1 or (args.seconds is not None and args.seconds <= 0):
+        raise UserError("--repeats must be >= 1 and --seconds > 0")
+    if args.what == "env":
         from poaql_dist.bench.env_bench import run
 
-        results = run(seconds=args.seconds, repeats=args.repeats)
+        results = run(seconds=args.seconds or 1.0, repeats=args.repeats)
         if not args.json:
             for r in results:
                 print(
@@ -136,6 +138,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
                     f"{r.bytes_per_agent_obs:.0f} B/agent-obs"
                 )
         print(json.dumps({"cases": [asdict(r) for r in results]}))
+        return 0
+    if args.what == "learner":
+        from poaql_dist.bench.learning_bench import learner_bench
+
+        learners = learner_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
+        if not args.json:
+            for lr in learners:
+                print(
+                    f"{lr.method:>6}: {lr.updates_per_s:8.1f} updates/s  "
+                    f"{lr.samples_per_s:10,.0f} samples/s  (batch {lr.batch} x {lr.buffers} "
+                    f"buffer(s), {lr.threads} thread)"
+                )
+        print(json.dumps({"benchmark": "learner", "cases": [asdict(r) for r in learners]}))
+        return 0
+    if args.what == "replay":
+        from poaql_dist.bench.learning_bench import replay_bench
+
+        rb = replay_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
+        if not args.json:
+            print(
+                f"inserts {rb.inserts_per_s:,.0f} samples/s (chunks of {rb.chunk_ego_samples:.0f} "
+                f"egoistic + {rb.chunk_alt_samples:.0f} altruistic), sampling "
+                f"{rb.sampled_batches_per_s:,.0f} batches/s (batch {rb.batch} per buffer), "
+                f"{rb.bytes_per_ego_sample} B/egoistic, {rb.bytes_per_alt_sample} B/altruistic sample"
+            )
+        print(json.dumps({"benchmark": "replay", **asdict(rb)}))
         return 0
     raise UserError(f"unknown benchmark {args.what!r}")
 
@@ -220,11 +248,16 @@ def build_parser() -> argparse.ArgumentParser:
         "bench",
         help="benchmarks that print JSON figures",
         description="env: agent-steps/s of the batched env with greedy proposals, bans and "
-        "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}.",
+        "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
+        "learner: updates/s and samples/s at batch 64 per buffer on the local config, one "
+        "thread, for poaql and vdn. replay: samples/s through Replay.add of rollout chunks, "
+        "sampled batches/s, bytes per stored sample.",
     )
-    p.add_argument("what", choices=["env"], help="what to measure")
+    p.add_argument("what", choices=["env", "learner", "replay"], help="what to measure")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
-    p.add_argument("--seconds", type=float, default=1.0, help="seconds per repeat (1.0)")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="seconds per repeat (env 1.0, others 2.0)"
+    )
     p.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported (5)")
     p.set_defaults(func=cmd_bench)
 
@@ -248,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return func(args)
-    except (UserError, InstanceError, FileNotFoundError) as exc:
+    except (UserError, InstanceError, FileNotFoundError, FileExistsError) as exc:
         print(f"poaql {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -108,8 +108,11 @@ class RuntimeConfig:
     """Learner updates between weight publications."""
     learner_num_gpus: float = 0.0
     """GPUs for the learner actor (CPU when 0)."""
-    dashboard_port: int = 8265
-    """Port of the status page (bound to dashboard_host)."""
+    max_replay_lag: int = 8
+    """Batches the learner may fall behind the replay ratio before workers pause."""
+    dashboard_port: int = 8266
+    """Port of the status page (bound to dashboard_host); 0 picks a free port. Ray's own
+    dashboard keeps its default 8265."""
     dashboard_host: str = "127.0.0.1"
     """Interface the status page binds to."""
 

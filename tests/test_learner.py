@@ -20,6 +20,8 @@ from poaql_dist.learning.samples import AltSamples, EgoSamples
 from poaql_dist.policies.features import AgentRecord, decode
 from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel
 
+torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
+
 TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 # Smaller networks than the defaults keep 150 CPU updates to a second or two.
 SMALL = ["model.conv_channels=8", "model.feature_dim=32", "model.gru_hidden=32"]
@@ -36,7 +38,6 @@ _BATCHES: dict[str, list[tuple[EgoSamples, AltSamples | None]]] = {}
 def _batches(method: str, count: int = 2) -> list[tuple[EgoSamples, AltSamples | None]]:
     """Fixed batches of 64 (per buffer) from a short rollout of the method's sample stream."""
     if method not in _BATCHES:
-        torch.set_num_threads(1)
         cfg = _cfg(method)
         chunk = Rollout(cfg).collect(40, epsilon=0.8)
         replay = Replay(2000, seed=1)

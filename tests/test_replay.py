@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.ipc as ipc
 import pytest
+import torch
 
 from poaql_dist.config import load_config
 from poaql_dist.learning.replay import Replay, RingBuffer
@@ -21,6 +22,8 @@ from poaql_dist.learning.samples import (
     take,
     unflatten,
 )
+
+torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
 TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 

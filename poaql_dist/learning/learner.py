@@ -61,4 +61,5 @@ class Learner:
 
 
 def load_weights(model: QModel, arrays: dict[str, np.ndarray]) -> None:
-    model.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in arrays.items()})
+    # torch.tensor copies: arrays read from Ray's object store are read-only.
+    model.load_state_dict({k: torch.tensor(np.asarray(v)) for k, v in arrays.items()})

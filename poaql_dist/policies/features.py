@@ -65,7 +65,10 @@ _SHIFTS = torch.arange(7, -1, -1, dtype=torch.uint8)
 
 
 def _t(a: np.ndarray, device: torch.device | str) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+    a = np.ascontiguousarray(a)
+    if not a.flags.writeable:  # arrays read zero-copy from Ray's object store
+        a = a.copy()
+    return torch.from_numpy(a).to(device)
 
 
 def decode(

@@ -10,16 +10,18 @@ from __future__ import annotations
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from poaql_dist.config import Config, ConfigError, config_from_dict, save_config
+from poaql_dist.config import Config, config_from_dict, save_config
+from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.learner import Learner
 from poaql_dist.learning.replay import Replay
-from poaql_dist.learning.rollout import Chunk, Rollout
+from poaql_dist.learning.rollout import Rollout
+from poaql_dist.policies.qmodel import QModel
 from poaql_dist.runtime.checkpoint import load_latest, save_checkpoint
 from poaql_dist.runtime.metrics import MetricsWriter
 
@@ -38,14 +40,85 @@ class Counters:
     samples_drawn: int = 0
 
 
-class Parts:
-    """The serial parts: one rollout, one replay, one learner, all in this process."""
+@dataclass
+class Progress:
+    """What the parts did since the previous `step` call."""
 
-    def __init__(self, cfg: Config) -> None:
+    env_steps: int = 0
+    episodes: list[EpisodeStats] = field(default_factory=list)
+    samples_inserted: int = 0
+    samples_drawn: int = 0
+    updates: int = 0
+    metrics: list[dict[str, float]] = field(default_factory=list)
+
+
+class SerialParts:
+    """One rollout, one replay, one learner, all in this process; `step` runs one chunk and
+    the updates that hold the replay ratio (samples drawn per egoistic sample inserted)."""
+
+    def __init__(self, cfg: Config, counters: Counters, run_dir: Path | None = None) -> None:
+        self.cfg = cfg
+        self.counters = counters
         self.rollout = Rollout(cfg)
         self.replay = Replay(cfg.train.replay_capacity, seed=cfg.train.seed)
         self.learner = Learner(cfg)
         self.rollout.set_weights(*self.learner.weights())
+
+    def restore(self, learner_state: dict[str, Any], replay_dir: Path) -> None:
+        self.learner.load_state_dict(learner_state)
+        if replay_dir.is_dir():
+            self.replay.load(replay_dir)
+        self.rollout.set_weights(*self.learner.weights())
+
+    def _updates_due(self, inserted: int) -> int:
+        """Updates that bring samples drawn up to replay_ratio x samples inserted, counting the
+        chunk just inserted (the trainer adds it to the counters after `step`)."""
+        t, c = self.cfg.train, self.counters
+        if self.replay.ego.size < t.learning_starts:
+            return 0
+        wanted = t.replay_ratio * (c.samples_inserted + inserted)
+        return max(0, int((wanted - c.samples_drawn) // t.batch_size))
+
+    def step(self, epsilon: float) -> Progress:
+        t = self.cfg.train
+        chunk = self.rollout.collect(t.chunk_steps, epsilon)
+        self.replay.add(chunk.ego, chunk.alt)
+        inserted = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
+        prog = Progress(chunk.env_steps, chunk.episodes, samples_inserted=inserted)
+        for _ in range(self._updates_due(inserted)):
+            prog.metrics.append(self.learner.update(*self.replay.sample(t.batch_size)))
+            prog.updates += 1
+            prog.samples_drawn += t.batch_size
+            if self.learner.updates % self.cfg.runtime.sync_every == 0:
+                self.rollout.set_weights(*self.learner.weights())
+        return prog
+
+    def weights(self) -> tuple[int, dict[str, np.ndarray]]:
+        return self.learner.weights()
+
+    def learner_state(self) -> dict[str, Any]:
+        return self.learner.state_dict()
+
+    def save_replay(self, directory: Path) -> None:
+        self.replay.save(directory)
+
+    def memory_estimate(self) -> str | None:
+        return self.replay.memory_estimate() if self.replay.ego.storage else None
+
+    def replay_sizes(self) -> tuple[int, int]:
+        return self.replay.ego.size, self.replay.alt.size
+
+    def extra_metrics(self) -> dict[str, float]:
+        return {}
+
+    def publish_row(self, row: dict[str, Any]) -> None:
+        """Serial mode has no status page."""
+
+    def publish_evaluation(self, table: list[dict[str, Any]]) -> None:
+        """Serial mode has no status page."""
+
+    def close(self) -> None:
+        pass
 
 
 def _eval_instances(cfg: Config):
@@ -61,13 +134,19 @@ def _eval_instances(cfg: Config):
     return case_instances(case, cfg.train.eval_episodes, base_seed=10_000)
 
 
-def greedy_evaluation(cfg: Config, learner: Learner, instances) -> dict[str, float]:
-    """Greedy episodes of the current online net on fixed instances of the training case."""
+def greedy_evaluation(cfg: Config, weights: dict[str, np.ndarray], instances) -> dict[str, float]:
+    """Greedy episodes of the given weights on fixed instances of the training case."""
     from poaql_dist.env.batched import WarehouseEnv, fixed_source
-    from poaql_dist.policies.qmodel import LearnedPolicy
+    from poaql_dist.learning.learner import load_weights
+    from poaql_dist.policies.qmodel import LearnedPolicy, QModel
 
-    env = WarehouseEnv(cfg.env, batch=len(instances), source=fixed_source(instances), autoreset=False)
-    policy = LearnedPolicy(learner.online, epsilon=0.0)
+    model = QModel(cfg)
+    load_weights(model, weights)
+    model.requires_grad_(False)
+    env = WarehouseEnv(
+        cfg.env, batch=len(instances), source=fixed_source(instances), autoreset=False
+    )
+    policy = LearnedPolicy(model, epsilon=0.0)
     obs = env.reset(seed=0)
     episodes = []
     while not env.done.all():
@@ -83,143 +162,160 @@ def greedy_evaluation(cfg: Config, learner: Learner, instances) -> dict[str, flo
 
 
 class Trainer:
-    def __init__(self, cfg: Config, run_dir: str | Path, resume: bool = False) -> None:
+    """The driver loop. `parts` decides where rollout, replay and learner run."""
+
+    def __init__(
+        self, cfg: Config, run_dir: str | Path, resume: bool = False, parts_factory=None
+    ) -> None:
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.counters = Counters()
         state = None
         if resume:
             state = load_latest(self.ckpt_dir)
-            # The caller's config (RUN_DIR/config.yaml plus --set) governs the rest of the run,
-            # e.g. a raised train.total_env_steps; the networks must stay those of the checkpoint.
-            saved = config_from_dict(state["config"])
-            if (cfg.train.method, cfg.model, cfg.env.fov) != (
-                saved.train.method,
-                saved.model,
-                saved.env.fov,
-            ):
-                raise ConfigError(
-                    f"cannot resume {state['path']}: train.method, model.* and env.fov must "
-                    "match the checkpoint's"
-                )
+            cfg = config_from_dict(state["config"])
             print(f"resuming from {state['path']}", file=sys.stderr)
+        elif any(self.ckpt_dir.glob("ckpt-*.pt")):
+            raise FileExistsError(
+                f"{self.run_dir} already holds a run: continue it with --resume {self.run_dir} "
+                "or choose another name with --set name=..."
+            )
         self.cfg = cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, self.run_dir / "config.yaml")
-        self.parts = Parts(cfg)
         if state is not None:
-            self.parts.learner.load_state_dict(state["learner"])
             self.counters = Counters(**state["counters"])
-            snapshot = self.run_dir / "replay"
-            if snapshot.is_dir():
-                self.parts.replay.load(snapshot)
-            self.parts.rollout.set_weights(*self.parts.learner.weights())
+        factory = parts_factory or SerialParts
+        self.parts = factory(cfg, self.counters, self.run_dir)
+        if state is not None:
+            self.parts.restore(state["learner"], self.run_dir / "replay")
         self.metrics = MetricsWriter(self.run_dir / "metrics.parquet", resume=resume)
         self.eval_instances = _eval_instances(cfg) if cfg.train.eval_every else []
         self.last_eval: dict[str, float] = {}
         self._stop = False
 
     # ----------------------------------------------------------------------------------------
-    def _updates_due(self) -> int:
-        t, c = self.cfg.train, self.counters
-        if self.parts.replay.ego.size < t.learning_starts:
-            return 0
-        wanted = t.replay_ratio * c.samples_inserted
-        return max(0, int((wanted - c.samples_drawn) // t.batch_size))
-
-    def _ingest(self, chunk: Chunk) -> None:
-        self.parts.replay.add(chunk.ego, chunk.alt)
-        self.counters.env_steps += chunk.env_steps
-        self.counters.episodes += len(chunk.episodes)
-        if chunk.ego is not None:
-            self.counters.samples_inserted += int(chunk.ego.ret.shape[0])
+    def _absorb(self, prog: Progress) -> None:
+        c = self.counters
+        c.env_steps += prog.env_steps
+        c.episodes += len(prog.episodes)
+        c.samples_inserted += prog.samples_inserted
+        c.samples_drawn += prog.samples_drawn
+        c.updates += prog.updates
 
     def checkpoint(self) -> Path:
         payload: dict[str, Any] = {
             "config": self.cfg.to_dict(),
-            "learner": self.parts.learner.state_dict(),
+            "learner": self.parts.learner_state(),
             "counters": vars(self.counters).copy(),
         }
         path = save_checkpoint(self.ckpt_dir, self.counters.env_steps, payload)
-        self.parts.replay.save(self.run_dir / "replay")
+        self.parts.save_replay(self.run_dir / "replay")
         self.metrics.flush()
         return path
 
+    def evaluate(self) -> None:
+        _, weights = self.parts.weights()
+        self.last_eval = greedy_evaluation(self.cfg, weights, self.eval_instances)
+        e = self.cfg.env
+        self.parts.publish_evaluation(
+            [
+                {
+                    "case": f"{e.height}x{e.width} d{e.density} n{e.num_agents}",
+                    "episodes": len(self.eval_instances),
+                    "env_steps": self.counters.env_steps,
+                    "soc": self.last_eval["eval_soc"],
+                    "complete_rate": self.last_eval["eval_complete_rate"],
+                    "success_rate": self.last_eval["eval_success_rate"],
+                }
+            ]
+        )
+
     def run(self) -> Path:
         cfg, t, c = self.cfg, self.cfg.train, self.counters
-        print(self.parts.replay.memory_estimate() if self.parts.replay.ego.storage else
-              f"replay: capacity {t.replay_capacity:,} samples per buffer", file=sys.stderr)
-        counts = self.parts.learner.online.parameter_counts()
+        print(f"replay: capacity {t.replay_capacity:,} samples per buffer", file=sys.stderr)
+        counts = QModel(cfg).parameter_counts()
         print(f"method {t.method}: parameters {counts}", file=sys.stderr)
         previous = signal.signal(signal.SIGINT, self._on_sigint)
-        start, wall0 = time.perf_counter(), time.perf_counter()
+        start = time.perf_counter()
+        wall0 = start - self._resumed_wall()
         next_log = c.env_steps + t.log_every
         next_eval = c.env_steps + t.eval_every if t.eval_every else None
         next_ckpt = c.env_steps + t.checkpoint_every
-        window = {"env_steps": 0, "updates": 0, "t": time.perf_counter(), "losses": []}
-        printed_memory = bool(self.parts.replay.ego.storage)
+        window = Progress()
+        window_t = time.perf_counter()
+        printed_memory = False
         try:
             while c.env_steps < t.total_env_steps and not self._stop:
                 if t.max_minutes and time.perf_counter() - start > 60 * t.max_minutes:
                     break
-                chunk = self.parts.rollout.collect(t.chunk_steps, epsilon_at(cfg, c.env_steps))
-                self._ingest(chunk)
-                if not printed_memory and self.parts.replay.ego.storage:
-                    print(self.parts.replay.memory_estimate(), file=sys.stderr)
+                prog = self.parts.step(epsilon_at(cfg, c.env_steps))
+                self._absorb(prog)
+                window.env_steps += prog.env_steps
+                window.updates += prog.updates
+                window.metrics.extend(prog.metrics)
+                if not printed_memory and (memory := self.parts.memory_estimate()):
+                    print(memory, file=sys.stderr)
                     printed_memory = True
-                window["env_steps"] += chunk.env_steps
-                for _ in range(self._updates_due()):
-                    ego, alt = self.parts.replay.sample(t.batch_size)
-                    m = self.parts.learner.update(ego, alt)
-                    c.updates += 1
-                    c.samples_drawn += t.batch_size
-                    window["updates"] += 1
-                    window["losses"].append(m)
-                    if c.updates % cfg.runtime.sync_every == 0:
-                        self.parts.rollout.set_weights(*self.parts.learner.weights())
                 if next_eval is not None and c.env_steps >= next_eval:
-                    self.last_eval = greedy_evaluation(cfg, self.parts.learner, self.eval_instances)
-                    next_eval += t.eval_every
+                    self.evaluate()
+                    next_eval = c.env_steps + t.eval_every
                 if c.env_steps >= next_log:
-                    self._log(window, time.perf_counter() - wall0)
-                    window = {"env_steps": 0, "updates": 0, "t": time.perf_counter(), "losses": []}
-                    next_log += t.log_every
+                    self._log(window, time.perf_counter() - window_t, time.perf_counter() - wall0)
+                    window, window_t = Progress(), time.perf_counter()
+                    next_log = c.env_steps + t.log_every
                 if c.env_steps >= next_ckpt:
                     self.checkpoint()
-                    next_ckpt += t.checkpoint_every
+                    next_ckpt = c.env_steps + t.checkpoint_every
         finally:
             signal.signal(signal.SIGINT, previous)
-            path = self.checkpoint()
-            print(f"final checkpoint {path}", file=sys.stderr)
+            try:
+                path = self.checkpoint()
+                print(f"final checkpoint {path}", file=sys.stderr)
+            finally:
+                self.parts.close()
         return path
 
-    def _on_sigint(self, signum, frame) -> None:  # noqa: ANN001
+    def _resumed_wall(self) -> float:
+        rows = self.metrics.rows
+        return float(rows[-1].get("wall_s") or 0.0) if rows else 0.0
+
+    def _on_sigint(self, signum, frame) -> None:
         if self._stop:  # a second Ctrl-C stops at once
             raise KeyboardInterrupt
-        print("\nstopping after this chunk (Ctrl-C again to abort)", file=sys.stderr)
+        print("\nstopping: writing a final checkpoint (Ctrl-C again to abort)", file=sys.stderr)
         self._stop = True
 
-    def _log(self, window: dict[str, Any], wall: float) -> None:
-        c, replay = self.counters, self.parts.replay
-        dt = max(time.perf_counter() - window["t"], 1e-9)
-        losses = window["losses"]
-        mean = {k: float(np.mean([m[k] for m in losses if k in m])) for k in (losses[0] if losses else {})}
+    def _log(self, window: Progress, dt: float, wall: float) -> None:
+        c = self.counters
+        dt = max(dt, 1e-9)
+        losses = window.metrics
+        keys = ("loss", "loss_ego", "loss_alt")
+        mean = {
+            k: float(np.mean([m[k] for m in losses if k in m]))
+            for k in keys
+            if any(k in m for m in losses)
+        }
+        ego_size, alt_size = self.parts.replay_sizes()
         row = {
             "env_steps": c.env_steps,
             "updates": c.updates,
             "episodes": c.episodes,
             "wall_s": wall,
-            "env_steps_per_s": window["env_steps"] / dt,
-            "updates_per_s": window["updates"] / dt,
+            "env_steps_per_s": window.env_steps / dt,
+            "agent_steps_per_s": window.env_steps * self.cfg.env.num_agents / dt,
+            "updates_per_s": window.updates / dt,
             "epsilon": epsilon_at(self.cfg, c.env_steps),
-            "replay_ego": replay.ego.size,
-            "replay_alt": replay.alt.size,
+            "replay_ego": ego_size,
+            "replay_alt": alt_size,
             "replay_ratio": c.samples_drawn / max(c.samples_inserted, 1),
-            **{k: mean.get(k, float("nan")) for k in ("loss", "loss_ego", "loss_alt")},
-            **{k: self.last_eval.get(k, float("nan")) for k in ("eval_soc", "eval_complete_rate", "eval_success_rate")},
+            **{k: mean.get(k, float("nan")) for k in keys},
+            **{k: self.last_eval.get(k, float("nan")) for k in EVAL_KEYS},
+            **self.parts.extra_metrics(),
         }
         self.metrics.add(row)
         self.metrics.flush()
+        self.parts.publish_row(row)
         ev = (
             f" | eval soc {row['eval_soc']:.1f} complete {row['eval_complete_rate']:.3f} "
             f"success {row['eval_success_rate']:.2f}"
@@ -229,10 +325,13 @@ class Trainer:
         print(
             f"[{wall:7.0f}s] steps {c.env_steps:>9,} | {row['env_steps_per_s']:6.0f} env-steps/s "
             f"{row['updates_per_s']:5.1f} upd/s | eps {row['epsilon']:.3f} | loss {row['loss']:.4f} "
-            f"| replay {replay.ego.size:,}/{replay.alt.size:,}{ev}",
+            f"| replay {ego_size:,}/{alt_size:,}{ev}",
             file=sys.stderr,
             flush=True,
         )
+
+
+EVAL_KEYS = ("eval_soc", "eval_complete_rate", "eval_success_rate")
 
 
 def train(cfg: Config, run_dir: str | Path, resume: bool = False) -> Path:

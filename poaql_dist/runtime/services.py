@@ -1,0 +1,178 @@
+"""The plain classes the Ray actors host: replay server, coordinator, and their bookkeeping.
+
+Nothing here imports Ray; `ray_actors.py` wraps these classes and adds only the remote calls,
+so tests drive them directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from poaql_dist.config import Config
+from poaql_dist.learning.replay import Replay
+from poaql_dist.runtime.wire import WireError, decode_chunk
+
+log = logging.getLogger("poaql.replay")
+
+
+class ReplayServer:
+    """A replay shard fed with encoded chunks, gating sampling to hold the replay ratio.
+
+    `sample` returns None (the learner waits) until the shard holds `learning_starts` samples
+    and while the learner is ahead: drawn + batch > replay_ratio x inserted. Workers ask `lag`
+    and pause while drawn lags far behind ratio x inserted (the learner is behind).
+    """
+
+    def __init__(self, cfg: Config, shard: int = 0, snapshot_dir: str | None = None) -> None:
+        self.cfg = cfg
+        self.shard = shard
+        shards = cfg.runtime.replay_shards
+        self.replay = Replay(max(cfg.train.batch_size, cfg.train.replay_capacity // shards), seed=cfg.train.seed + shard)
+        self.learning_starts = max(cfg.train.batch_size, cfg.train.learning_starts // shards)
+        self.inserted = 0
+        self.drawn = 0
+        self.rejected = 0
+        self.restored = False
+        self._pending: dict[str, Any] = {"env_steps": 0, "episodes": [], "inserted": 0, "chunks": 0}
+        self._versions: deque[tuple[int, int]] = deque(maxlen=64)  # (worker, policy version)
+        if snapshot_dir and (Path(snapshot_dir) / "ego.arrow").is_file():
+            self.replay.load(snapshot_dir)
+            self.inserted = self.replay.ego.inserted
+            self.drawn = int(self.inserted * cfg.train.replay_ratio)
+            self.restored = True
+
+    def add_encoded(self, payload: bytes) -> dict[str, Any]:
+        try:
+            chunk = decode_chunk(self.cfg, payload)
+        except WireError as exc:
+            self.rejected += 1
+            log.warning("replay shard %d: rejected a chunk: %s", self.shard, exc)
+            return {"accepted": False, "error": str(exc), "lag": self.lag()}
+        self.replay.add(chunk.ego, chunk.alt)
+        n = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
+        self.inserted += n
+        p = self._pending
+        p["env_steps"] += chunk.env_steps
+        p["episodes"].extend(chunk.episodes)
+        p["inserted"] += n
+        p["chunks"] += 1
+        self._versions.append((chunk.worker, chunk.policy_version))
+        return {"accepted": True, "lag": self.lag()}
+
+    def lag(self) -> float:
+        """Samples the learner is behind the target ratio (positive: workers are ahead)."""
+        return self.cfg.train.replay_ratio * self.inserted - self.drawn
+
+    def sample(self, batch: int) -> Any:
+        if self.replay.ego.size < self.learning_starts or self.drawn + batch > self.cfg.train.replay_ratio * self.inserted:
+            return None
+        self.drawn += batch
+        return self.replay.sample(batch)
+
+    def drain(self) -> dict[str, Any]:
+        """Progress since the last drain (env steps, episodes, inserted samples)."""
+        out = self._pending
+        self._pending = {"env_steps": 0, "episodes": [], "inserted": 0, "chunks": 0}
+        out["drawn_total"] = self.drawn
+        return out
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "shard": self.shard,
+            "ego": self.replay.ego.size,
+            "alt": self.replay.alt.size,
+            "inserted": self.inserted,
+            "drawn": self.drawn,
+            "rejected": self.rejected,
+            "restored": self.restored,
+            "memory": self.replay.memory_estimate() if self.replay.ego.storage else "",
+        }
+
+    def snapshot(self, directory: str) -> None:
+        self.replay.save(directory)
+
+
+class Coordinator:
+    """Latest weights, exploration rate, stop flag, and everything the status page shows."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.lock = threading.Lock()
+        self.version = -1
+        self.weights_ref: list[Any] = []
+        self.epsilon = cfg.train.epsilon_start
+        self.stopped = False
+        self.workers: dict[int, dict[str, Any]] = {}
+        self.learner: dict[str, Any] = {}
+        self.rows: list[dict[str, Any]] = []
+        self.evaluation: list[dict[str, Any]] = []
+        self.started = time.time()
+
+    # weights and control --------------------------------------------------------------------
+    def publish(self, version: int, ref: list[Any]) -> None:
+        with self.lock:
+            if version > self.version:
+                self.version, self.weights_ref = version, ref
+
+    def latest(self) -> tuple[int, list[Any], float, bool]:
+        """(version, [weights ref], epsilon, stopped): the ref stays wrapped in a list so Ray
+        hands it over unresolved."""
+        with self.lock:
+            return self.version, self.weights_ref, self.epsilon, self.stopped
+
+    def set_epsilon(self, epsilon: float) -> None:
+        self.epsilon = epsilon
+
+    def stop(self) -> None:
+        self.stopped = True
+
+    # reports -----------------------------------------------------------------------------------
+    def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
+        with self.lock:
+            entry = self.workers.setdefault(worker, {"restarts": 0})
+            entry.update(stats, alive=True, last_seen=time.time())
+            entry["policy_lag"] = max(0, self.version - int(stats.get("policy_version", -1)))
+
+    def worker_restarted(self, worker: int) -> None:
+        with self.lock:
+            entry = self.workers.setdefault(worker, {"restarts": 0})
+            entry["restarts"] += 1
+            entry["alive"] = False
+
+    def report_learner(self, stats: dict[str, Any]) -> None:
+        with self.lock:
+            self.learner.update(stats)
+
+    def add_row(self, row: dict[str, Any]) -> None:
+        with self.lock:
+            self.rows.append(row)
+            del self.rows[:-500]
+
+    def set_evaluation(self, table: list[dict[str, Any]]) -> None:
+        with self.lock:
+            self.evaluation = table
+
+    def status(self) -> dict[str, Any]:
+        with self.lock:
+            now = time.time()
+            workers = []
+            for k, w in sorted(self.workers.items()):
+                alive = bool(w.get("alive")) and now - w.get("last_seen", 0) < 30
+                workers.append({"worker": k, **w, "alive": alive})
+            return {
+                "name": self.cfg.name,
+                "method": self.cfg.train.method,
+                "uptime_s": now - self.started,
+                "policy_version": self.version,
+                "epsilon": self.epsilon,
+                "stopped": self.stopped,
+                "workers": workers,
+                "learner": dict(self.learner),
+                "rows": list(self.rows),
+                "evaluation": list(self.evaluation),
+            }

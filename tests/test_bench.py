@@ -1,0 +1,49 @@
+"""`poaql bench learner` and `poaql bench replay` run and end with one JSON object."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from poaql_dist.cli import main
+
+
+def _last_json(capsys: pytest.CaptureFixture[str]) -> dict:
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out
+    return json.loads(out[-1])
+
+
+def test_bench_learner_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "learner", "--json", "--seconds", "0.2", "--repeats", "1"]) == 0
+    data = _last_json(capsys)
+    assert data["benchmark"] == "learner"
+    cases = {c["method"]: c for c in data["cases"]}
+    assert set(cases) == {"poaql", "vdn"}
+    keys = {"method", "batch", "buffers", "updates_per_s", "samples_per_s", "threads", "repeats"}
+    for method, c in cases.items():
+        assert keys <= c.keys()
+        assert c["batch"] == 64 and c["threads"] == 1 and c["repeats"] == 1
+        assert c["updates_per_s"] > 0
+        assert c["samples_per_s"] == pytest.approx(c["buffers"] * 64 * c["updates_per_s"])
+        assert c["buffers"] == (2 if method == "poaql" else 1)
+    assert cases["vdn"]["agents_per_sample"] == 10 and cases["poaql"]["agents_per_sample"] == 1
+
+
+def test_bench_replay_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "replay", "--seconds", "0.2", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 2  # a human line, then the JSON
+    data = json.loads(out[-1])
+    assert data["benchmark"] == "replay"
+    for key in ("inserts_per_s", "sampled_batches_per_s"):
+        assert data[key] > 0, key
+    assert data["batch"] == 64
+    assert data["bytes_per_ego_sample"] > 0 and data["bytes_per_alt_sample"] > 0
+    assert data["chunk_ego_samples"] > 0 and data["chunk_alt_samples"] > 0
+
+
+def test_bench_rejects_bad_durations(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "replay", "--seconds", "0", "--repeats", "1"]) == 2
+    assert "--seconds" in capsys.readouterr().err
