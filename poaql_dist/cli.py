@@ -30,7 +30,9 @@ def _env_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--agents", type=int, default=10, help="number of agents (10)")
     g.add_argument("--seed", type=int, default=0, help="instance seed (0)")
     g.add_argument("--map", dest="map_file", help="a MovingAI .map file instead of a random map")
-    g.add_argument("--scen", help="a MovingAI .scen file (starts and goals; --agents takes the first N)")
+    g.add_argument(
+        "--scen", help="a MovingAI .scen file (starts and goals; --agents takes the first N)"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -79,13 +81,15 @@ def _instance_env(args: argparse.Namespace):
     if args.scen:
         inst = load_scen(args.scen, num_agents=args.agents)
     elif args.map_file:
-        inst = instance_from_map(load_map(args.map_file), args.agents, np.random.default_rng(args.seed))
+        inst = instance_from_map(
+            load_map(args.map_file), args.agents, np.random.default_rng(args.seed)
+        )
     else:
-        cfg = EnvConfig(height=args.size, width=args.size, density=args.density, num_agents=args.agents)
+        cfg = EnvConfig(
+            height=args.size, width=args.size, density=args.density, num_agents=args.agents
+        )
         return WarehouseEnv(cfg, batch=1, autoreset=False)
-    cfg = EnvConfig(
-        height=inst.height, width=inst.width, density=0.0, num_agents=inst.num_agents
-    )
+    cfg = EnvConfig(height=inst.height, width=inst.width, density=0.0, num_agents=inst.num_agents)
     return WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
 
 
@@ -165,14 +169,40 @@ def cmd_bench(args: argparse.Namespace) -> int:
             )
         print(json.dumps({"benchmark": "replay", **asdict(rb)}))
         return 0
+    if args.what == "pipeline":
+        from poaql_dist.bench.pipeline_bench import overlap_limit, run_one
+
+        try:
+            settings = [int(w) for w in args.workers.split(",")]
+        except ValueError:
+            raise UserError(f"--workers expects a list like 0,1,2, got {args.workers!r}") from None
+        seconds = args.seconds or 120.0
+        runs = []
+        for w in settings:
+            print(f"pipeline: workers={w} for {seconds:.0f} s ...", file=sys.stderr, flush=True)
+            runs.append(run_one(w, seconds, args.replay_ratio))
+        serial = next((r for r in runs if r.workers == 0), None)
+        limit = overlap_limit(serial) if serial else float("nan")
+        if not args.json:
+            for r in runs:
+                speedup = r.env_steps_per_s / serial.env_steps_per_s if serial else float("nan")
+                print(
+                    f"workers {r.workers}: {r.env_steps_per_s:7.1f} env-steps/s "
+                    f"({speedup:.2f}x serial), {r.updates_per_s:5.1f} updates/s, replay ratio "
+                    f"{r.replay_ratio:.2f}, learner idle {r.learner_idle:.2f}, lag {r.policy_lag:.1f}"
+                )
+            if serial:
+                print(
+                    f"serial: act {serial.act_s_per_step * 1e3:.2f} ms + learn "
+                    f"{serial.learn_s_per_step * 1e3:.2f} ms per env step; overlap limit L = {limit:.2f}"
+                )
+        print(json.dumps({"runs": [asdict(r) for r in runs], "overlap_limit": limit}))
+        return 0
     raise UserError(f"unknown benchmark {args.what!r}")
 
 
 def cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
-
-    from poaql_dist.env.config import EnvConfig
-
     import torch
 
     from poaql_dist.config import METHODS, ConfigError, load_config
@@ -183,11 +213,15 @@ def cmd_info(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise UserError(str(exc)) from None
     e = cfg.env
-    print(f"env: {e.height}x{e.width}, density {e.density}, {e.num_agents} agents, fov {e.fov}, "
-          f"history {e.history}, horizon {e.horizon}, conflicts {e.conflict_mode}")
+    print(
+        f"env: {e.height}x{e.width}, density {e.density}, {e.num_agents} agents, fov {e.fov}, "
+        f"history {e.history}, horizon {e.horizon}, conflicts {e.conflict_mode}"
+    )
     for method in METHODS:
         mode = "penalty" if method.endswith("penalty") else "bans"
-        m = load_config(args.config, [*args.set, f"train.method={method}", f"env.conflict_mode={mode}"])
+        m = load_config(
+            args.config, [*args.set, f"train.method={method}", f"env.conflict_mode={mode}"]
+        )
         counts = QModel(m).parameter_counts()
         print(f"{method:>14}: " + ", ".join(f"{k} net {v:,} parameters" for k, v in counts.items()))
     print(f"numpy {np.__version__}, torch {torch.__version__}")
@@ -231,6 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parser(sub)
     add_plot_parser(sub)
 
+    from poaql_dist.runtime.status_cli import add_status_parser
+
+    add_status_parser(sub)
+
     p = sub.add_parser(
         "render",
         help="animate one episode of a policy to a GIF (or a PNG still)",
@@ -251,9 +289,15 @@ def build_parser() -> argparse.ArgumentParser:
         "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
         "learner: updates/s and samples/s at batch 64 per buffer on the local config, one "
         "thread, for poaql and vdn. replay: samples/s through Replay.add of rollout chunks, "
-        "sampled batches/s, bytes per stored sample.",
+        "sampled batches/s, bytes per stored sample. pipeline: end-to-end training throughput "
+        "for each --workers setting (0 = serial) at the same replay ratio, with the serial "
+        "run's seconds per env step spent acting and learning.",
     )
-    p.add_argument("what", choices=["env", "learner", "replay"], help="what to measure")
+    p.add_argument("what", choices=["env", "learner", "replay", "pipeline"], help="what to measure")
+    p.add_argument("--workers", default="0,1,2", help="pipeline: worker counts, 0 = serial (0,1,2)")
+    p.add_argument(
+        "--replay-ratio", type=float, default=1.0, help="pipeline: replay ratio held (1.0)"
+    )
     p.add_argument("--json", action="store_true", help="print only the JSON line")
     p.add_argument(
         "--seconds", type=float, default=None, help="seconds per repeat (env 1.0, others 2.0)"

@@ -108,6 +108,12 @@ class RuntimeConfig:
     """Learner updates between weight publications."""
     learner_num_gpus: float = 0.0
     """GPUs for the learner actor (CPU when 0)."""
+    worker_cpus: float = 1.0
+    """Logical CPUs each rollout worker actor asks Ray for."""
+    learner_cpus: float = 1.0
+    """Logical CPUs the learner actor asks for."""
+    replay_cpus: float = 0.5
+    """Logical CPUs each replay shard asks for."""
     max_replay_lag: int = 8
     """Batches the learner may fall behind the replay ratio before workers pause."""
     dashboard_port: int = 8266
@@ -220,7 +226,10 @@ def _with_base(data: dict[str, Any], path: Path, depth: int = 0) -> dict[str, An
     base_path = path.parent / str(base)
     if not base_path.is_file():
         raise ConfigError(f"{path}: base config not found: {base_path}")
-    loaded = yaml.safe_load(base_path.read_text()) or {}
+    try:
+        loaded = yaml.safe_load(base_path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{base_path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(loaded, dict):
         raise ConfigError(f"{base_path}: the top level must be a mapping")
     loaded.pop("name", None)

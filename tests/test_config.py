@@ -85,6 +85,9 @@ def test_bad_files_are_config_errors(tmp_path: Path) -> None:
     (tmp_path / "broken.yaml").write_text("env: {height: [\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(tmp_path / "broken.yaml")
+    (tmp_path / "child.yaml").write_text("base: broken.yaml\n")
+    with pytest.raises(ConfigError, match=r"broken\.yaml: not valid YAML"):
+        load_config(tmp_path / "child.yaml")
     (tmp_path / "section.yaml").write_text("env: 3\n")
     with pytest.raises(ConfigError, match="env"):
         load_config(tmp_path / "section.yaml")

@@ -20,7 +20,13 @@ from poaql_dist.env.batched import AgentObs, StepResult
 from poaql_dist.env.rules import LOADING, MOVING
 from poaql_dist.learning.emitter import EmitterSpec, SampleEmitter
 
-STATUS = {0: (MOVING, MOVING), 1: (MOVING, MOVING), 2: (MOVING, LOADING), 3: (MOVING, LOADING), 4: (MOVING, LOADING)}
+STATUS = {
+    0: (MOVING, MOVING),
+    1: (MOVING, MOVING),
+    2: (MOVING, LOADING),
+    3: (MOVING, LOADING),
+    4: (MOVING, LOADING),
+}
 SEES = {0: (True, True), 1: (True, True), 2: (False, True), 3: (True, True), 4: (True, True)}
 ACTIONS = {0: (3, 1), 1: (3, 5), 2: (0, 5), 3: (2, 5)}
 REWARDS = {0: (-1, -1), 1: (-1, 0), 2: (-1, 0), 3: (-1, 0)}
@@ -64,7 +70,12 @@ def ego_rows(ego):
     return {
         (int(p[0]), int(p[1]), float(r), float(d), int(n[1]), int(a))
         for p, r, d, n, a in zip(
-            ego.obs.position, ego.ret, ego.discount, ego.next_obs.position, ego.next_action, strict=True
+            ego.obs.position,
+            ego.ret,
+            ego.discount,
+            ego.next_obs.position,
+            ego.next_action,
+            strict=True,
         )
     }
 
@@ -147,7 +158,7 @@ def test_truncation_flushes_shorter_windows_with_bootstrap():
 
 def test_termination_zeroes_the_bootstrap():
     _, out = run("terminated")
-    ego, alt = out[3]
+    ego, _ = out[3]
     flushed = {r for r in ego_rows(ego) if r[1] >= 2}
     assert flushed == {(0, 2, -2.0, 0.0, 4, 1), (0, 3, -1.0, 0.0, 4, 1)}
     # The full window t=1 ended before the termination: it keeps its bootstrap.
@@ -166,7 +177,9 @@ def test_no_window_spans_two_episodes():
 
 @pytest.mark.parametrize("team", [False, True])
 def test_team_reward_and_all_statuses_for_iql(team):
-    spec = EmitterSpec(n_step=2, gamma=1.0, radius=4, team_reward=team, all_statuses=True, altruistic=False)
+    spec = EmitterSpec(
+        n_step=2, gamma=1.0, radius=4, team_reward=team, all_statuses=True, altruistic=False
+    )
     em = SampleEmitter(spec, obs_at(0))
     for t in range(2):
         em.add(step(t), np.zeros((1, 2), np.int8), None)
@@ -177,7 +190,9 @@ def test_team_reward_and_all_statuses_for_iql(team):
 
 
 def test_joint_samples_for_vdn():
-    spec = EmitterSpec(n_step=2, gamma=1.0, radius=4, team_reward=True, altruistic=False, joint=True)
+    spec = EmitterSpec(
+        n_step=2, gamma=1.0, radius=4, team_reward=True, altruistic=False, joint=True
+    )
     em = SampleEmitter(spec, obs_at(0))
     for t in range(2):
         em.add(step(t), np.zeros((1, 2), np.int8), None)

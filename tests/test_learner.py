@@ -16,7 +16,7 @@ from poaql_dist.env.rules import IDLE, LOADING, MOVING
 from poaql_dist.learning.learner import Learner, load_weights
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
-from poaql_dist.learning.samples import AltSamples, EgoSamples
+from poaql_dist.learning.samples import AltSamples, EgoSamples, take
 from poaql_dist.policies.features import AgentRecord, decode
 from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel
 
@@ -63,6 +63,9 @@ def test_the_loss_falls_on_a_fixed_batch(method: str) -> None:
         assert alt is None
     if method == "vdn":
         assert ego.action.shape == (64, 3)  # joint samples: one per env step, all agents
+    # Half a batch per buffer halves the CPU time; the fit is the same exercise.
+    half = np.arange(32)
+    ego, alt = take(ego, half), (take(alt, half) if alt is not None else None)
     learner = Learner(_cfg(method))
     first = learner.update(ego, alt)
     assert np.isfinite(first["loss"]) and first["loss"] > 0

@@ -35,7 +35,7 @@ def unpack(hist: np.ndarray, fov: int) -> np.ndarray:
 
 
 def test_local_view_codes_with_fov_3():
-    env, obs = make(
+    _, obs = make(
         """
         A # .
         B . a
@@ -43,11 +43,11 @@ def test_local_view_codes_with_fov_3():
         """,
         fov=3,
     )
-    O, E, M = CELL_OBSTACLE, CELL_EMPTY, CELL_MOVING
+    X, E, M = CELL_OBSTACLE, CELL_EMPTY, CELL_MOVING
     # Agent A at (0,0): the row above and the column left are outside the grid.
-    assert obs.view[0, 0].tolist() == [[O, O, O], [O, M, O], [O, M, E]]
+    assert obs.view[0, 0].tolist() == [[X, X, X], [X, M, X], [X, M, E]]
     # Agent B at (1,0) sees A above, the obstacle, and C diagonally below right.
-    assert obs.view[0, 1].tolist() == [[O, M, O], [O, M, E], [O, E, M]]
+    assert obs.view[0, 1].tolist() == [[X, M, X], [X, M, E], [X, E, M]]
     assert obs.goal_offset[0].tolist() == [[1, 2], [1, 0], [0, 1]]
     assert obs.neighbors[0].tolist() == [[1, -1], [0, 2], [1, -1]]
 
@@ -66,7 +66,7 @@ def test_status_codes_in_views():
 
 def test_neighbors_are_agents_within_chebyshev_radius():
     # 1 x 11 corridor: A at col 0, B at col 4, C at col 5, D at col 10.
-    env, obs = make("A . . . B C . . . . D\na b c d . . . . . . .")
+    _, obs = make("A . . . B C . . . . D\na b c d . . . . . . .")
     nb = obs.neighbors[0]
     assert nb.shape == (4, 3)
     assert nb[0].tolist() == [1, -1, -1]  # C is 5 columns away
@@ -76,7 +76,7 @@ def test_neighbors_are_agents_within_chebyshev_radius():
 
 
 def test_max_neighbors_keeps_the_nearest_ties_by_index():
-    env, obs = make(". B .\nC A D\n. E .\na b c\nd e .", max_neighbors=2)
+    _, obs = make(". B .\nC A D\n. E .\na b c\nd e .", max_neighbors=2)
     # A at the centre: B, C, D, E all at distance 1, ties by index -> B, C.
     assert obs.neighbors[0, 0].tolist() == [1, 2]
 

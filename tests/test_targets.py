@@ -79,7 +79,9 @@ def test_altruistic_target_table(lib):
 
 
 def test_independent_and_vdn_targets():
-    assert independent_target(np.array([-10.0]), np.array([1.0]), np.array([-3.0])).tolist() == [-13.0]
+    assert independent_target(np.array([-10.0]), np.array([1.0]), np.array([-3.0])).tolist() == [
+        -13.0
+    ]
     q_next = np.array([[-1.0, -2.0, -4.0]])
     mask = np.array([[True, True, False]])  # the third agent is padding
     assert vdn_target(np.array([-5.0]), np.array([1.0]), q_next, mask).tolist() == [-8.0]

@@ -99,9 +99,7 @@ def random_source(config: EnvConfig) -> InstanceSource:
     """A new random instance each episode (the training case)."""
 
     def draw(index: int, rng: np.random.Generator) -> Instance:
-        return random_instance(
-            config.height, config.width, config.density, config.num_agents, rng
-        )
+        return random_instance(config.height, config.width, config.density, config.num_agents, rng)
 
     return draw
 

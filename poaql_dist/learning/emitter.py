@@ -110,7 +110,9 @@ class SampleEmitter:
                 discount = bootstrap_discount(
                     steps, np.full(w, bool(res.terminated[b])), spec.gamma
                 )
-                parts.append(self._windows(envs, start, steps, boot_rec, boot_nb, boot_act, discount))
+                parts.append(
+                    self._windows(envs, start, steps, boot_rec, boot_nb, boot_act, discount)
+                )
 
         self.step += 1
         self.step[ended] = 0

@@ -30,7 +30,9 @@ class Learner:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.cfg.train.grad_clip > 0:
-            norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.train.grad_clip)
+            norm = torch.nn.utils.clip_grad_norm_(
+                self.online.parameters(), self.cfg.train.grad_clip
+            )
             metrics["grad_norm"] = float(norm)
         self.optimizer.step()
         self.updates += 1
@@ -41,7 +43,9 @@ class Learner:
 
     def weights(self) -> tuple[int, dict[str, np.ndarray]]:
         """(policy version = updates so far, online parameters as numpy arrays)."""
-        return self.updates, {k: v.detach().numpy().copy() for k, v in self.online.state_dict().items()}
+        return self.updates, {
+            k: v.detach().numpy().copy() for k, v in self.online.state_dict().items()
+        }
 
     def state_dict(self) -> dict[str, Any]:
         return {

@@ -20,7 +20,9 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be read."""
 
 
-def save_checkpoint(directory: str | Path, env_steps: int, payload: dict[str, Any], keep: int = 3) -> Path:
+def save_checkpoint(
+    directory: str | Path, env_steps: int, payload: dict[str, Any], keep: int = 3
+) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / f"ckpt-{env_steps:012d}.pt"
@@ -42,9 +44,13 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for corrupt files
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated ({first[:120]})") from None
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or truncated ({first[:120]})"
+        ) from None
     if not isinstance(data, dict) or data.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {path} is not a poaql-dist checkpoint (format {FORMAT_VERSION})")
+        raise CheckpointError(
+            f"checkpoint {path} is not a poaql-dist checkpoint (format {FORMAT_VERSION})"
+        )
     return data
 
 

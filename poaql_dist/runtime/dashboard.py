@@ -49,7 +49,11 @@ table{border-collapse:collapse;margin-top:1em} td,th{border:1px solid #ddd;paddi
 const CHARTS = __CHARTS__;
 let refreshes = 0;
 function fmt(v){ if(v===null||v===undefined||Number.isNaN(v)) return "-";
+  if(typeof v==='object') return JSON.stringify(v);
+  if(typeof v!=='number') return String(v);
+  if(Number.isInteger(v)) return String(v);
   return Math.abs(v)>=100? v.toFixed(0) : v.toPrecision(3); }
+function esc(v){ return String(v).replace(/[&<>"']/g, c=>({'&':'&amp;','<':'&lt;','>':'&gt;','"':'&quot;',"'":'&#39;'})[c]); }
 function chart(rows, key, title){
   const pts = rows.map(r=>[r.env_steps, r[key]]).filter(p=>p[1]!==null && p[1]!==undefined && !Number.isNaN(p[1]));
   let svg = '<svg width="280" height="90" style="background:#fafafa">';
@@ -67,8 +71,8 @@ function chart(rows, key, title){
 function table(el, rows){
   if(!rows.length){ el.innerHTML='<tr><td>none yet</td></tr>'; return; }
   const cols = Object.keys(rows[0]);
-  el.innerHTML = '<tr>'+cols.map(c=>'<th>'+c+'</th>').join('')+'</tr>' + rows.map(r=>
-    '<tr class="'+(r.alive===false?'dead':'')+'">'+cols.map(c=>'<td>'+(typeof r[c]==='number'?fmt(r[c]):String(r[c]))+'</td>').join('')+'</tr>').join('');
+  el.innerHTML = '<tr>'+cols.map(c=>'<th>'+esc(c)+'</th>').join('')+'</tr>' + rows.map(r=>
+    '<tr class="'+(r.alive===false?'dead':'')+'">'+cols.map(c=>'<td>'+esc(fmt(r[c]))+'</td>').join('')+'</tr>').join('');
 }
 async function refresh(){
   try{
@@ -109,11 +113,13 @@ def _clean(value: Any) -> Any:
 class StatusServer:
     """Serves `/` (the page) and `/api/status` (JSON from `get_status()`) in a thread."""
 
-    def __init__(self, get_status: Callable[[], dict[str, Any]], host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(
+        self, get_status: Callable[[], dict[str, Any]], host: str = "127.0.0.1", port: int = 0
+    ) -> None:
         page = PAGE.replace("__CHARTS__", json.dumps([list(c) for c in CHARTS])).encode()
 
         class Handler(BaseHTTPRequestHandler):
-            def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+            def do_GET(self) -> None:  # the name http.server calls
                 path = self.path.split("?")[0]
                 if path in ("/", "/index.html"):
                     body, kind = page, "text/html; charset=utf-8"
@@ -140,6 +146,8 @@ class StatusServer:
     @property
     def url(self) -> str:
         host, port = self.httpd.server_address[:2]
+        if isinstance(host, bytes):  # typeshed allows bytes for AF_UNIX addresses
+            host = host.decode()
         return f"http://{host}:{port}/"
 
     def close(self) -> None:

@@ -88,7 +88,10 @@ class RayParts:
                 continue  # finished normally (stop)
             except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as exc:
                 self.restarts[w] += 1
-                print(f"rollout worker {w} failed ({type(exc).__name__}); Ray restarts it", file=sys.stderr)
+                print(
+                    f"rollout worker {w} failed ({type(exc).__name__}); Ray restarts it",
+                    file=sys.stderr,
+                )
                 self.coordinator.worker_restarted.remote(w)
                 self.worker_runs[w] = self.workers[w].run.remote(self.coordinator, self.shards)
         if self.learner_run is not None:
@@ -100,8 +103,10 @@ class RayParts:
                     self.learner_restarts += 1
                     if self.learner_restarts > 5:
                         raise RuntimeError("the learner failed 5 times; stopping the run") from exc
-                    print(f"learner failed ({type(exc).__name__}); restarting from the latest checkpoint",
-                          file=sys.stderr)
+                    print(
+                        f"learner failed ({type(exc).__name__}); restarting from the latest checkpoint",
+                        file=sys.stderr,
+                    )
                     self.learner_run = self.learner.run.remote(self.coordinator, self.shards)
 
     def step(self, epsilon: float) -> Progress:
@@ -118,7 +123,11 @@ class RayParts:
             prog.samples_inserted += reply["inserted"]
         try:
             lr = ray.get(self.learner.drain.remote(), timeout=30)
-            prog.updates, prog.samples_drawn, prog.metrics = lr["updates"], lr["drawn"], lr["metrics"]
+            prog.updates, prog.samples_drawn, prog.metrics = (
+                lr["updates"],
+                lr["drawn"],
+                lr["metrics"],
+            )
             self.last_idle = lr["idle_fraction"]
         except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
             pass
@@ -167,7 +176,9 @@ class RayParts:
         ray = self.ray
         try:
             ray.get(self.coordinator.stop.remote(), timeout=10)
-            refs = list(self.worker_runs.values()) + ([self.learner_run] if self.learner_run else [])
+            refs = list(self.worker_runs.values()) + (
+                [self.learner_run] if self.learner_run else []
+            )
             ray.wait(refs, num_returns=len(refs), timeout=30)
         except Exception as exc:  # shutting down: report, never hang
             print(f"warning while stopping actors: {exc}", file=sys.stderr)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from poaql_dist.config import Config, config_from_dict, save_config
+from poaql_dist.config import Config, ConfigError, config_from_dict, save_config
 from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.learner import Learner
 from poaql_dist.learning.replay import Replay
@@ -63,6 +63,8 @@ class SerialParts:
         self.replay = Replay(cfg.train.replay_capacity, seed=cfg.train.seed)
         self.learner = Learner(cfg)
         self.rollout.set_weights(*self.learner.weights())
+        self.act_s = 0.0  # seconds spent acting (rollout) and learning (sample + update)
+        self.learn_s = 0.0
 
     def restore(self, learner_state: dict[str, Any], replay_dir: Path) -> None:
         self.learner.load_state_dict(learner_state)
@@ -85,12 +87,15 @@ class SerialParts:
         self.replay.add(chunk.ego, chunk.alt)
         inserted = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
         prog = Progress(chunk.env_steps, chunk.episodes, samples_inserted=inserted)
+        self.act_s += chunk.act_seconds
+        learn_start = time.perf_counter()
         for _ in range(self._updates_due(inserted)):
             prog.metrics.append(self.learner.update(*self.replay.sample(t.batch_size)))
             prog.updates += 1
             prog.samples_drawn += t.batch_size
             if self.learner.updates % self.cfg.runtime.sync_every == 0:
                 self.rollout.set_weights(*self.learner.weights())
+        self.learn_s += time.perf_counter() - learn_start
         return prog
 
     def weights(self) -> tuple[int, dict[str, np.ndarray]]:
@@ -109,7 +114,7 @@ class SerialParts:
         return self.replay.ego.size, self.replay.alt.size
 
     def extra_metrics(self) -> dict[str, float]:
-        return {}
+        return {"act_s": self.act_s, "learn_s": self.learn_s}
 
     def publish_row(self, row: dict[str, Any]) -> None:
         """Serial mode has no status page."""
@@ -173,7 +178,18 @@ class Trainer:
         state = None
         if resume:
             state = load_latest(self.ckpt_dir)
-            cfg = config_from_dict(state["config"])
+            # The caller's config (RUN_DIR/config.yaml plus --set) governs the rest of the run,
+            # e.g. a raised train.total_env_steps; the networks must stay those of the checkpoint.
+            saved = config_from_dict(state["config"])
+            if (cfg.train.method, cfg.model, cfg.env.fov) != (
+                saved.train.method,
+                saved.model,
+                saved.env.fov,
+            ):
+                raise ConfigError(
+                    f"cannot resume {state['path']}: train.method, model.* and env.fov must "
+                    "match the checkpoint's"
+                )
             print(f"resuming from {state['path']}", file=sys.stderr)
         elif any(self.ckpt_dir.glob("ckpt-*.pt")):
             raise FileExistsError(

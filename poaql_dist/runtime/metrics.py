@@ -20,7 +20,9 @@ class MetricsWriter:
             self.rows = pq.read_table(self.path).to_pylist()
 
     def add(self, row: dict[str, Any]) -> None:
-        self.rows.append({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()})
+        self.rows.append(
+            {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+        )
 
     def flush(self) -> None:
         if not self.rows:

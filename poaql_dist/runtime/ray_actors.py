@@ -80,7 +80,11 @@ class _RolloutWorker:
             self.env_steps += chunk.env_steps
             coordinator.report_worker.remote(
                 self.worker,
-                {"env_steps": self.env_steps, "policy_version": self.rollout.version, "pid": os.getpid()},
+                {
+                    "env_steps": self.env_steps,
+                    "policy_version": self.rollout.version,
+                    "pid": os.getpid(),
+                },
             )
             while len(inflight) >= max_inflight:
                 try:
@@ -103,13 +107,20 @@ class _RolloutWorker:
 
 
 class _ReplayShard(ReplayServer):
-    def __init__(self, cfg_dict: dict[str, Any], shard: int, snapshot_dir: str, resume: bool) -> None:
+    def __init__(
+        self, cfg_dict: dict[str, Any], shard: int, snapshot_dir: str, resume: bool
+    ) -> None:
         # A fresh run ignores old snapshots; a resumed run, or a shard that Ray restarted
         # after a crash, restores from the latest one.
         restarted = _restarted()
-        super().__init__(config_from_dict(cfg_dict), shard, snapshot_dir if resume or restarted else None)
+        super().__init__(
+            config_from_dict(cfg_dict), shard, snapshot_dir if resume or restarted else None
+        )
         if restarted:
             log.warning("replay shard %d restarted; restored=%s", shard, self.restored)
+
+    def pid(self) -> int:
+        return os.getpid()
 
 
 class _LearnerWorker:
@@ -211,6 +222,9 @@ class _LearnerWorker:
     def restored(self) -> str | None:
         return self.restored_from
 
+    def pid(self) -> int:
+        return os.getpid()
+
 
 class _CoordinatorActor(Coordinator):
     """The coordinator, its status page, and Ray custom metrics (Prometheus endpoint)."""
@@ -257,7 +271,8 @@ class _CoordinatorActor(Coordinator):
         self.restart_counter.inc(1.0, tags={"run": self.cfg.name})
 
 
-RolloutWorker = ray.remote(num_cpus=1, max_restarts=-1)(_RolloutWorker)
+# Threaded so that pid() and other small calls are served while run() loops.
+RolloutWorker = ray.remote(num_cpus=1, max_restarts=-1, max_concurrency=2)(_RolloutWorker)
 ReplayShard = ray.remote(num_cpus=0.5, max_restarts=-1)(_ReplayShard)
 LearnerWorker = ray.remote(num_cpus=1, max_restarts=-1, max_concurrency=4)(_LearnerWorker)
 CoordinatorActor = ray.remote(num_cpus=0, max_restarts=-1, max_concurrency=8)(_CoordinatorActor)
@@ -273,16 +288,27 @@ def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
     cfg_dict = cfg.to_dict()
     here = ray.get_runtime_context().get_node_id()
     near = NodeAffinitySchedulingStrategy(node_id=here, soft=True)
+    rt = cfg.runtime
     coordinator = CoordinatorActor.options(scheduling_strategy=near).remote(cfg_dict)
     shards = []
     for k in range(cfg.runtime.replay_shards):
-        snap = run_dir / "replay" if cfg.runtime.replay_shards == 1 else run_dir / "replay" / f"shard-{k}"
-        shards.append(ReplayShard.options(scheduling_strategy=near).remote(cfg_dict, k, str(snap), resume))
+        snap = (
+            run_dir / "replay"
+            if cfg.runtime.replay_shards == 1
+            else run_dir / "replay" / f"shard-{k}"
+        )
+        shards.append(
+            ReplayShard.options(scheduling_strategy=near, num_cpus=rt.replay_cpus).remote(
+                cfg_dict, k, str(snap), resume
+            )
+        )
     learner = LearnerWorker.options(
-        scheduling_strategy=near, num_gpus=cfg.runtime.learner_num_gpus
+        scheduling_strategy=near, num_gpus=rt.learner_num_gpus, num_cpus=rt.learner_cpus
     ).remote(cfg_dict, str(run_dir / "checkpoints"), resume)
     workers = [
-        RolloutWorker.options(scheduling_strategy="SPREAD").remote(cfg_dict, w)
+        RolloutWorker.options(scheduling_strategy="SPREAD", num_cpus=rt.worker_cpus).remote(
+            cfg_dict, w
+        )
         for w in range(cfg.runtime.workers)
     ]
     return {"coordinator": coordinator, "shards": shards, "learner": learner, "workers": workers}

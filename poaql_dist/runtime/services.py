@@ -32,7 +32,10 @@ class ReplayServer:
         self.cfg = cfg
         self.shard = shard
         shards = cfg.runtime.replay_shards
-        self.replay = Replay(max(cfg.train.batch_size, cfg.train.replay_capacity // shards), seed=cfg.train.seed + shard)
+        self.replay = Replay(
+            max(cfg.train.batch_size, cfg.train.replay_capacity // shards),
+            seed=cfg.train.seed + shard,
+        )
         self.learning_starts = max(cfg.train.batch_size, cfg.train.learning_starts // shards)
         self.inserted = 0
         self.drawn = 0
@@ -69,7 +72,10 @@ class ReplayServer:
         return self.cfg.train.replay_ratio * self.inserted - self.drawn
 
     def sample(self, batch: int) -> Any:
-        if self.replay.ego.size < self.learning_starts or self.drawn + batch > self.cfg.train.replay_ratio * self.inserted:
+        if (
+            self.replay.ego.size < self.learning_starts
+            or self.drawn + batch > self.cfg.train.replay_ratio * self.inserted
+        ):
             return None
         self.drawn += batch
         return self.replay.sample(batch)

@@ -1,0 +1,197 @@
+"""`poaql status`: a terminal view of a running job's status page (`/api/status`).
+
+Only the standard library: it talks to the coordinator's StatusServer over HTTP, so it works
+from any shell that can reach the port (ssh -L 8266:127.0.0.1:8266 for a remote head node).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import urllib.error
+import urllib.request
+from typing import Any
+
+DEFAULT_URL = "http://127.0.0.1:8266/"
+TIMEOUT_S = 5.0
+
+
+def add_status_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `poaql status` on an argparse subparsers object."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "status",
+        help="print a running job's status (from its status page)",
+        description="Fetch <url>api/status from a run's status page and print a summary: run "
+        "name, method, uptime, policy version, epsilon, the latest metric row (env steps/s, "
+        "updates/s, loss, replay sizes, replay ratio, policy lag), the latest evaluation and "
+        "the rollout workers. Exit 2 when the page cannot be reached.",
+    )
+    p.add_argument("--url", default=DEFAULT_URL, help=f"the status page's address ({DEFAULT_URL})")
+    p.add_argument("--json", action="store_true", help="print the raw JSON instead")
+    p.add_argument(
+        "--watch",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="refresh every SECONDS until Ctrl-C",
+    )
+    p.add_argument(
+        "--count", type=int, default=None, metavar="N", help="with --watch: stop after N prints"
+    )
+    p.set_defaults(func=cmd_status)
+    return p
+
+
+# ---- fetching -------------------------------------------------------------------------------
+def api_url(url: str) -> str:
+    """The JSON endpoint under a status page address (with or without the trailing slash)."""
+    url = url.strip()
+    if url.rstrip("/").endswith("/api/status"):
+        return url
+    return (url if url.endswith("/") else url + "/") + "api/status"
+
+
+def fetch_status(url: str, timeout: float = TIMEOUT_S) -> dict[str, Any]:
+    """GET <url>api/status; any failure is a one-line UserError."""
+    from poaql_dist.cli import UserError
+
+    target = api_url(url)
+    try:
+        with urllib.request.urlopen(target, timeout=timeout) as response:
+            body = response.read()
+    except urllib.error.HTTPError as exc:
+        raise UserError(f"{target}: HTTP {exc.code} {exc.reason}") from None
+    except urllib.error.URLError as exc:
+        raise UserError(f"cannot reach the status page at {target} ({exc.reason})") from None
+    except (TimeoutError, OSError) as exc:
+        raise UserError(f"cannot reach the status page at {target} ({exc})") from None
+    except ValueError as exc:  # not a URL at all
+        raise UserError(f"bad --url {url!r} ({exc})") from None
+    try:
+        status = json.loads(body)
+    except ValueError:
+        raise UserError(f"{target}: the reply is not JSON (is this a poaql status page?)") from None
+    if not isinstance(status, dict):
+        raise UserError(f"{target}: the reply is not a status object")
+    return status
+
+
+# ---- formatting -----------------------------------------------------------------------------
+def fmt(value: Any) -> str:
+    """Numbers the way the page shows them; None (NaN on the wire) is '-'."""
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "-"
+        if value.is_integer() and abs(value) < 1e15:
+            return f"{int(value):,}"
+        return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3g}"
+    return str(value)
+
+
+def fmt_duration(seconds: Any) -> str:
+    if not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
+        return "-"
+    s = int(seconds)
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    widths = [max(len(h), *(len(r[k]) for r in rows)) for k, h in enumerate(header)]
+    lines = ["  " + "  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))]
+    lines += ["  " + "  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return lines
+
+
+def format_status(status: dict[str, Any]) -> str:
+    """A readable multi-line summary of an /api/status reply."""
+    lines = [
+        f"run {status.get('name', '?')}  method {status.get('method', '?')}  "
+        f"uptime {fmt_duration(status.get('uptime_s'))}  "
+        f"policy version {fmt(status.get('policy_version'))}  epsilon {fmt(status.get('epsilon'))}"
+        + ("  (stopping)" if status.get("stopped") else "")
+    ]
+    rows = status.get("rows") or []
+    if rows:
+        r = rows[-1]
+        lines.append(f"latest row at {fmt(r.get('env_steps'))} env steps:")
+        lines.append(
+            f"  env steps/s {fmt(r.get('env_steps_per_s'))}  "
+            f"updates/s {fmt(r.get('updates_per_s'))}  loss {fmt(r.get('loss'))}"
+        )
+        lines.append(
+            f"  replay ego {fmt(r.get('replay_ego'))} / alt {fmt(r.get('replay_alt'))}  "
+            f"replay ratio {fmt(r.get('replay_ratio'))}  policy lag {fmt(r.get('policy_lag'))}"
+        )
+    else:
+        lines.append("no metric rows yet")
+    evaluation = status.get("evaluation") or []
+    if evaluation:
+        lines.append("latest evaluation:")
+        for e in evaluation:
+            if isinstance(e, dict):
+                lines.append("  " + "  ".join(f"{k} {fmt(v)}" for k, v in e.items()))
+    else:
+        lines.append("no evaluation yet")
+    workers = status.get("workers") or []
+    if workers:
+        lines.append(f"workers ({len(workers)}):")
+        lines += _table(
+            ["worker", "alive", "restarts", "policy lag", "env steps"],
+            [
+                [
+                    fmt(w.get("worker")),
+                    fmt(bool(w.get("alive"))),
+                    fmt(w.get("restarts", 0)),
+                    fmt(w.get("policy_lag")),
+                    fmt(w.get("env_steps")),
+                ]
+                for w in workers
+                if isinstance(w, dict)
+            ],
+        )
+    else:
+        lines.append("no workers reported (a serial run, or not started yet)")
+    return "\n".join(lines)
+
+
+# ---- the command ----------------------------------------------------------------------------
+def cmd_status(args: argparse.Namespace) -> int:
+    from poaql_dist.cli import UserError
+
+    watch: float | None = args.watch
+    count: int | None = getattr(args, "count", None)
+    if watch is not None and not (watch > 0 and math.isfinite(watch)):
+        raise UserError(f"--watch must be a positive number of seconds, got {watch}")
+    if count is not None and count < 1:
+        raise UserError(f"--count must be >= 1, got {count}")
+    printed = 0
+    while True:
+        try:
+            status = fetch_status(args.url)
+        except UserError as exc:
+            if watch is None or printed == 0:
+                raise
+            print(f"poaql status: {exc}", file=sys.stderr, flush=True)  # keep watching
+        else:
+            if args.json:
+                text = json.dumps(status, indent=None if watch else 2)
+            else:
+                text = format_status(status)
+                if watch is not None and sys.stdout.isatty():
+                    text = "\x1b[H\x1b[2J" + text  # redraw in place
+            print(text, flush=True)
+        printed += 1
+        if watch is None or (count is not None and printed >= count):
+            return 0
+        time.sleep(watch)

@@ -1,0 +1,158 @@
+"""The Ray runtime: one shared local Ray instance (num_cpus=2), a short end-to-end training,
+a rollout worker killed with SIGKILL, a crashed replay shard and learner, malformed chunks."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from poaql_dist.config import load_config  # noqa: E402
+from poaql_dist.runtime.checkpoint import save_checkpoint  # noqa: E402
+from poaql_dist.runtime.driver import Counters, Trainer  # noqa: E402
+from poaql_dist.runtime.wire import encode_chunk  # noqa: E402
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+TINY = [
+    "env.height=6",
+    "env.width=6",
+    "env.density=0.1",
+    "env.num_agents=3",
+    "model.feature_dim=16",
+    "model.conv_channels=4",
+    "model.gru_hidden=16",
+    "model.head_hidden=32",
+    "train.num_envs=2",
+    "train.chunk_steps=8",
+    "train.replay_capacity=4000",
+    "train.learning_starts=100",
+    "train.eval_every=0",
+    "train.log_every=200",
+    "train.checkpoint_every=100000",
+    "runtime.workers=2",
+    "runtime.sync_every=5",
+    "runtime.worker_cpus=0.5",
+    "runtime.learner_cpus=0.5",
+    "runtime.replay_cpus=0.25",
+    "runtime.dashboard_port=0",
+]
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def get_when_up(method, timeout=60.0):
+    """ray.get(method.remote()), retried while the actor restarts."""
+    deadline = time.time() + timeout
+    while True:
+        try:
+            return ray.get(method.remote(), timeout=30)
+        except ray.exceptions.RayActorError:
+            assert time.time() < deadline, "actor did not come back"
+            time.sleep(0.5)
+
+
+def steps_until(parts, predicate, timeout=90.0):
+    """Call parts.step until predicate(progress totals) holds; returns the totals."""
+    totals = {"env_steps": 0, "updates": 0, "inserted": 0}
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        prog = parts.step(0.5)
+        totals["env_steps"] += prog.env_steps
+        totals["updates"] += prog.updates
+        totals["inserted"] += prog.samples_inserted
+        if predicate(totals):
+            return totals
+    raise AssertionError(f"timed out: {totals}")
+
+
+def test_end_to_end_training_writes_the_run_directory(ray_session, tmp_path):
+    from poaql_dist.runtime.distributed import RayParts
+
+    cfg = load_config(None, [*TINY, "train.total_env_steps=800", "name=e2e"])
+    trainer = Trainer(cfg, tmp_path / "e2e", parts_factory=RayParts)
+    trainer.run()
+    run = tmp_path / "e2e"
+    assert (run / "config.yaml").is_file()
+    assert list((run / "checkpoints").glob("ckpt-*.pt"))
+    assert (run / "replay" / "ego.arrow").is_file()
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(run / "metrics.parquet")
+    assert {"env_steps", "updates_per_s", "policy_lag", "learner_idle"} <= set(table.column_names)
+    assert trainer.counters.env_steps >= 800
+    assert trainer.counters.updates > 0
+
+
+def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
+    from poaql_dist.runtime.distributed import RayParts
+
+    cfg = load_config(None, [*TINY, "name=faults"])
+    parts = RayParts(cfg, Counters(), tmp_path / "faults")
+    try:
+        steps_until(parts, lambda t: t["updates"] > 5 and t["env_steps"] > 200)
+        ego_before, _ = parts.replay_sizes()
+        pid = ray.get(parts.workers[0].pid.remote())
+        os.kill(pid, signal.SIGKILL)
+        # The supervisor sees the failed loop, Ray restarts the actor, the loop resumes.
+        after = steps_until(parts, lambda t: t["env_steps"] > 300 and parts.restarts[0] >= 1)
+        assert parts.restarts == {0: 1, 1: 0}
+        new_pid = get_when_up(parts.workers[0].pid)
+        assert new_pid != pid
+        ego_after, _ = parts.replay_sizes()
+        assert ego_after >= ego_before  # nothing already in replay was lost
+        status = ray.get(parts.coordinator.status.remote())
+        assert [w["restarts"] for w in status["workers"]] == [1, 0]
+        # The restarted worker adopted current weights (a version newer than the initial one).
+        steps_until(
+            parts,
+            lambda t: (
+                ray.get(parts.coordinator.status.remote())["workers"][0].get("policy_version", -1)
+                >= 0
+            ),
+        )
+        assert after["updates"] > 0
+
+        # Malformed chunks are rejected, counted, and change nothing.
+        shard = parts.shards[0]
+        good = ray.get(shard.stats.remote())
+        from poaql_dist.learning.rollout import Rollout
+
+        payload = encode_chunk(Rollout(cfg).collect(2, 0.5))
+        for bad in (
+            b"garbage",
+            payload[: len(payload) // 2],
+            payload.replace(b"schema", b"schemX"),
+        ):
+            reply = ray.get(shard.add_encoded.remote(bad))
+            assert reply["accepted"] is False
+        stats = ray.get(shard.stats.remote())
+        assert stats["rejected"] == good["rejected"] + 3
+
+        # A crashed replay shard restores from its latest snapshot.
+        parts.save_replay(tmp_path / "faults" / "replay")
+        saved = ray.get(shard.stats.remote())["ego"]
+        os.kill(get_when_up(shard.pid), signal.SIGKILL)
+        restored = get_when_up(shard.stats)
+        assert restored["restored"] is True and restored["ego"] >= saved
+
+        # A crashed learner restarts from the latest checkpoint and the run continues.
+        save_checkpoint(
+            tmp_path / "faults" / "checkpoints",
+            123,
+            {"config": cfg.to_dict(), "learner": parts.learner_state(), "counters": {}},
+        )
+        os.kill(get_when_up(parts.learner.pid), signal.SIGKILL)
+        steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 3, timeout=120)
+        assert get_when_up(parts.learner.restored).endswith("ckpt-000000000123.pt")
+    finally:
+        parts.close()
