@@ -35,8 +35,13 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/poaql bench env --json
 
+# RESUME=runs/<name> continues a run instead of starting one.
 train-local: $(STAMP)
+ifdef RESUME
+	$(BIN)/poaql train --resume $(RESUME) --workers $(WORKERS)
+else
 	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS)
+endif
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -12,6 +12,10 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from poaql_dist.policies.reference import Policy
 
 # One thread per process: the env is single-threaded by design, and on a shared 2-core machine
 # oversubscribed BLAS/torch threads only add noise. Users can override these.
@@ -40,20 +44,20 @@ def cmd_train(args: argparse.Namespace) -> int:
     from poaql_dist.config import ConfigError, load_config
     from poaql_dist.runtime.checkpoint import CheckpointError
 
+    overrides = list(args.set)
+    if args.workers is not None:
+        overrides.append(f"runtime.workers={args.workers}")
+    if args.serial:
+        overrides.append("runtime.workers=0")
     try:
         if args.resume:
-            from poaql_dist.runtime.driver import train
-
-            cfg = load_config(Path(args.resume) / "config.yaml", args.set)
             run_dir = Path(args.resume)
+            if not (run_dir / "config.yaml").is_file():
+                raise UserError(f"--resume {run_dir}: not a run directory (no config.yaml)")
+            cfg = load_config(run_dir / "config.yaml", overrides)
         else:
             if not args.config:
                 raise UserError("give --config FILE (or --resume RUN_DIR)")
-            overrides = list(args.set)
-            if args.workers is not None:
-                overrides.append(f"runtime.workers={args.workers}")
-            if args.serial:
-                overrides.append("runtime.workers=0")
             cfg = load_config(args.config, overrides)
             run_dir = Path(args.runs) / cfg.name
         if cfg.runtime.workers > 0:
@@ -100,6 +104,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         env = _instance_env(args)
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    policy: Policy
     if args.checkpoint:
         from poaql_dist.policies.learned import load_policy
         from poaql_dist.runtime.checkpoint import CheckpointError
@@ -125,80 +130,105 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
+def _bench_env(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
+    from poaql_dist.bench.env_bench import run
+
+    results = run(seconds=args.seconds or 1.0, repeats=args.repeats)
+    if not args.json:
+        for r in results:
+            print(
+                f"{r.size:>3}x{r.size:<3} d={r.density} N={r.agents:<3} B={r.batch:<2} "
+                f"{r.agent_steps_per_s:>12,.0f} agent-steps/s  "
+                f"{r.bytes_per_agent_obs:.0f} B/agent-obs"
+            )
+    print(json.dumps({"cases": [asdict(r) for r in results]}))
+    return 0
+
+
+def _bench_learner(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.learning_bench import learner_bench
+
+    learners = learner_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
+    if not args.json:
+        for lr in learners:
+            print(
+                f"{lr.method:>6}: {lr.updates_per_s:8.1f} updates/s  "
+                f"{lr.samples_per_s:10,.0f} samples/s  (batch {lr.batch} x {lr.buffers} "
+                f"buffer(s), {lr.threads} thread)"
+            )
+    print(json.dumps({"benchmark": "learner", "cases": [asdict(r) for r in learners]}))
+    return 0
+
+
+def _bench_replay(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.learning_bench import replay_bench
+
+    rb = replay_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
+    if not args.json:
+        print(
+            f"inserts {rb.inserts_per_s:,.0f} samples/s (chunks of {rb.chunk_ego_samples:.0f} "
+            f"egoistic + {rb.chunk_alt_samples:.0f} altruistic), sampling "
+            f"{rb.sampled_batches_per_s:,.0f} batches/s (batch {rb.batch} per buffer), "
+            f"{rb.bytes_per_ego_sample} B/egoistic, {rb.bytes_per_alt_sample} B/altruistic sample"
+        )
+    print(json.dumps({"benchmark": "replay", **asdict(rb)}))
+    return 0
+
+
+def _bench_pipeline(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.pipeline_bench import overlap_limit, run_one
+
+    try:
+        settings = [int(w) for w in args.workers.split(",")]
+    except ValueError:
+        raise UserError(f"--workers expects a list like 0,1,2, got {args.workers!r}") from None
+    seconds = args.seconds or 120.0
+    runs = []
+    for w in settings:
+        print(f"pipeline: workers={w} for {seconds:.0f} s ...", file=sys.stderr, flush=True)
+        runs.append(run_one(w, seconds, args.replay_ratio))
+    serial = next((r for r in runs if r.workers == 0), None)
+    limit = overlap_limit(serial) if serial else float("nan")
+    if not args.json:
+        for r in runs:
+            speedup = r.env_steps_per_s / serial.env_steps_per_s if serial else float("nan")
+            print(
+                f"workers {r.workers}: {r.env_steps_per_s:7.1f} env-steps/s "
+                f"({speedup:.2f}x serial), {r.updates_per_s:5.1f} updates/s, replay ratio "
+                f"{r.replay_ratio:.2f}, learner idle {r.learner_idle:.2f}, lag {r.policy_lag:.1f}"
+            )
+        if serial:
+            print(
+                f"serial: act {serial.act_s_per_step * 1e3:.2f} ms + learn "
+                f"{serial.learn_s_per_step * 1e3:.2f} ms per env step; overlap limit L = {limit:.2f}"
+            )
+    print(json.dumps({"runs": [asdict(r) for r in runs], "overlap_limit": limit}))
+    return 0
+
+
+_BENCHMARKS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "env": _bench_env,
+    "learner": _bench_learner,
+    "replay": _bench_replay,
+    "pipeline": _bench_pipeline,
+}
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
     if args.repeats < 1 or (args.seconds is not None and args.seconds <= 0):
         raise UserError("--repeats must be >= 1 and --seconds > 0")
-    if args.what == "env":
-        from poaql_dist.bench.env_bench import run
-
-        results = run(seconds=args.seconds or 1.0, repeats=args.repeats)
-        if not args.json:
-            for r in results:
-                print(
-                    f"{r.size:>3}x{r.size:<3} d={r.density} N={r.agents:<3} B={r.batch:<2} "
-                    f"{r.agent_steps_per_s:>12,.0f} agent-steps/s  "
-                    f"{r.bytes_per_agent_obs:.0f} B/agent-obs"
-                )
-        print(json.dumps({"cases": [asdict(r) for r in results]}))
-        return 0
-    if args.what == "learner":
-        from poaql_dist.bench.learning_bench import learner_bench
-
-        learners = learner_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
-        if not args.json:
-            for lr in learners:
-                print(
-                    f"{lr.method:>6}: {lr.updates_per_s:8.1f} updates/s  "
-                    f"{lr.samples_per_s:10,.0f} samples/s  (batch {lr.batch} x {lr.buffers} "
-                    f"buffer(s), {lr.threads} thread)"
-                )
-        print(json.dumps({"benchmark": "learner", "cases": [asdict(r) for r in learners]}))
-        return 0
-    if args.what == "replay":
-        from poaql_dist.bench.learning_bench import replay_bench
-
-        rb = replay_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
-        if not args.json:
-            print(
-                f"inserts {rb.inserts_per_s:,.0f} samples/s (chunks of {rb.chunk_ego_samples:.0f} "
-                f"egoistic + {rb.chunk_alt_samples:.0f} altruistic), sampling "
-                f"{rb.sampled_batches_per_s:,.0f} batches/s (batch {rb.batch} per buffer), "
-                f"{rb.bytes_per_ego_sample} B/egoistic, {rb.bytes_per_alt_sample} B/altruistic sample"
-            )
-        print(json.dumps({"benchmark": "replay", **asdict(rb)}))
-        return 0
-    if args.what == "pipeline":
-        from poaql_dist.bench.pipeline_bench import overlap_limit, run_one
-
-        try:
-            settings = [int(w) for w in args.workers.split(",")]
-        except ValueError:
-            raise UserError(f"--workers expects a list like 0,1,2, got {args.workers!r}") from None
-        seconds = args.seconds or 120.0
-        runs = []
-        for w in settings:
-            print(f"pipeline: workers={w} for {seconds:.0f} s ...", file=sys.stderr, flush=True)
-            runs.append(run_one(w, seconds, args.replay_ratio))
-        serial = next((r for r in runs if r.workers == 0), None)
-        limit = overlap_limit(serial) if serial else float("nan")
-        if not args.json:
-            for r in runs:
-                speedup = r.env_steps_per_s / serial.env_steps_per_s if serial else float("nan")
-                print(
-                    f"workers {r.workers}: {r.env_steps_per_s:7.1f} env-steps/s "
-                    f"({speedup:.2f}x serial), {r.updates_per_s:5.1f} updates/s, replay ratio "
-                    f"{r.replay_ratio:.2f}, learner idle {r.learner_idle:.2f}, lag {r.policy_lag:.1f}"
-                )
-            if serial:
-                print(
-                    f"serial: act {serial.act_s_per_step * 1e3:.2f} ms + learn "
-                    f"{serial.learn_s_per_step * 1e3:.2f} ms per env step; overlap limit L = {limit:.2f}"
-                )
-        print(json.dumps({"runs": [asdict(r) for r in runs], "overlap_limit": limit}))
-        return 0
-    raise UserError(f"unknown benchmark {args.what!r}")
+    bench = _BENCHMARKS.get(args.what)
+    if bench is None:
+        raise UserError(f"unknown benchmark {args.what!r}")
+    return bench(args)
 
 
 def cmd_info(args: argparse.Namespace) -> int:

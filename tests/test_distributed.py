@@ -156,3 +156,42 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
         assert get_when_up(parts.learner.restored).endswith("ckpt-000000000123.pt")
     finally:
         parts.close()
+
+
+def test_status_page_in_a_real_browser_during_a_run(ray_session, tmp_path):
+    import re
+    import threading
+
+    from poaql_dist.runtime.browser import dump_dom, find_chromium
+    from poaql_dist.runtime.distributed import RayParts
+
+    if find_chromium() is None:
+        pytest.skip("headless Chromium is not installed (Debian: apt-get install -y chromium)")
+    cfg = load_config(
+        None, [*TINY, "train.total_env_steps=100000", "train.log_every=100", "name=ui"]
+    )
+    trainer = Trainer(cfg, tmp_path / "ui", parts_factory=RayParts)
+    thread = threading.Thread(target=trainer.run, daemon=True)
+    thread.start()
+    try:
+
+        def figures():
+            dom = dump_dom(trainer.parts.url, budget_ms=2500)
+            steps = re.search(r'id="env-steps">([^<]*)<', dom)
+            assert steps is not None, dom[:500]
+            return int(steps.group(1) or 0), dom
+
+        deadline = time.time() + 90
+        first, _ = figures()
+        while first == 0 and time.time() < deadline:
+            time.sleep(2)
+            first, _ = figures()
+        time.sleep(6)
+        second, dom = figures()
+        assert second > first > 0  # the rendered figures change while the run goes on
+        assert 'id="v-env_steps_per_s"' in dom and "<polyline" in dom
+        assert re.search(r"<th>worker</th>", dom)  # the workers table rendered
+    finally:
+        trainer._stop = True
+        thread.join(timeout=120)
+    assert not thread.is_alive()

@@ -170,7 +170,7 @@ def _by_hand(model: QModel, obs: AgentObs, i: int) -> torch.Tensor:
     rec = AgentRecord.of(obs)
 
     def inputs(j: int):
-        return decode(rec.index(np.array([0]), np.array([j])), model.fov, ACTION_HISTORY_DISCOUNT)
+        return decode(rec.select(np.array([0]), np.array([j])), model.fov, ACTION_HISTORY_DISCOUNT)
 
     assert model.alt is not None
     total = torch.zeros(6)
@@ -205,7 +205,7 @@ def test_poaql_values_are_masked_sums_of_pair_values() -> None:
     q = model.agent_values(obs)
     for i in range(3):
         torch.testing.assert_close(q[0, i], _by_hand(model, obs, i), rtol=1e-5, atol=1e-5)
-    rec = AgentRecord.of(obs).index(np.array([0]), np.array([0]))
+    rec = AgentRecord.of(obs).select(np.array([0]), np.array([0]))
     q_ego = model.ego(decode(rec, model.fov, ACTION_HISTORY_DISCOUNT))[0]
     assert (q[0, 0] - q_ego).abs().max() > 1e-3  # the pair terms are not negligible
 

@@ -84,7 +84,7 @@ class SampleEmitter:
         full = np.flatnonzero(self.step >= spec.n_step)
         if full.size:
             u_slot = slot[full]
-            boot_rec = self.rec.index(u_slot, full)
+            boot_rec = self.rec.select(u_slot, full)
             boot_nb = self.neighbors[u_slot, full]
             ring_actions = self.greedy if spec.bootstrap_greedy else self.action
             boot_act = ring_actions[u_slot, full]
@@ -136,7 +136,7 @@ class SampleEmitter:
         records [R, N, ...], neighbour lists [R, N, K], actions [R, N], discounts [R]."""
         spec, t_len = self.spec, self.spec.n_step
         s_slot = start % self.slots
-        rec = self.rec.index(s_slot, envs)  # [R, N, ...]
+        rec = self.rec.select(s_slot, envs)  # [R, N, ...]
         act = self.action[s_slot, envs]  # [R, N]
         k = np.arange(t_len)
         r_slots = (start[:, None] + k[None, :]) % self.slots  # [R, T]
@@ -164,11 +164,11 @@ class SampleEmitter:
         ego_mask = np.ones_like(moving) if spec.all_statuses else moving
         w_idx, i_idx = np.nonzero(ego_mask)
         ego = EgoSamples(
-            obs=rec.index(w_idx, i_idx),
+            obs=rec.select(w_idx, i_idx),
             action=act[w_idx, i_idx],
             ret=ret[w_idx, i_idx],
             discount=discount[w_idx],
-            next_obs=boot_rec.index(w_idx, i_idx),
+            next_obs=boot_rec.select(w_idx, i_idx),
             next_action=boot_act[w_idx, i_idx],
         )
         if not spec.altruistic:
@@ -184,12 +184,12 @@ class SampleEmitter:
         observed = (boot_nb[w_idx, i_idx] == j_idx[:, None]).any(-1)
         next_action = np.where(observed, boot_act[w_idx, i_idx], boot_act[w_idx, j_idx])
         alt = AltSamples(
-            obs=rec.index(w_idx, j_idx),
+            obs=rec.select(w_idx, j_idx),
             relative=(pos[w_idx, j_idx] - pos[w_idx, i_idx]).astype(np.int16),
             action=act[w_idx, i_idx],
             ret=ret[w_idx, j_idx],
             discount=discount[w_idx],
-            next_obs=boot_rec.index(w_idx, j_idx),
+            next_obs=boot_rec.select(w_idx, j_idx),
             next_relative=(next_pos[w_idx, j_idx] - next_pos[w_idx, i_idx]).astype(np.int16),
             observed=observed,
             next_action=next_action.astype(np.int8),

@@ -2,24 +2,27 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 from poaql_dist.config import Config
 from poaql_dist.learning.emitter import EmitterSpec
 
 
 def emitter_spec(cfg: Config) -> EmitterSpec:
     m, t = cfg.train.method, cfg.train
-    common = dict(
+    spec = partial(
+        EmitterSpec,
         n_step=t.n_step,
         gamma=t.gamma,
         radius=cfg.env.radius,
         bootstrap_greedy=t.bootstrap == "greedy",
     )
     if m in ("poaql", "poaql-penalty"):
-        return EmitterSpec(**common, altruistic=True)
+        return spec(altruistic=True)
     if m == "iql-team":
-        return EmitterSpec(**common, team_reward=True, all_statuses=True, altruistic=False)
+        return spec(team_reward=True, all_statuses=True, altruistic=False)
     if m == "iql-penalty":
-        return EmitterSpec(**common, all_statuses=True, altruistic=False)
+        return spec(all_statuses=True, altruistic=False)
     if m == "vdn":
-        return EmitterSpec(**common, team_reward=True, altruistic=False, joint=True)
+        return spec(team_reward=True, altruistic=False, joint=True)
     raise ValueError(f"unknown method {m!r}")

@@ -149,7 +149,9 @@ class Replay:
                 with pa.memory_map(str(directory / f"{name}.arrow"), "r") as source:
                     table = ipc.open_file(source).read_all()
             except (OSError, pa.ArrowInvalid) as exc:
-                raise ValueError(f"replay snapshot {directory}: cannot read {name}.arrow ({exc})") from None
+                raise ValueError(
+                    f"replay snapshot {directory}: cannot read {name}.arrow ({exc})"
+                ) from None
             meta = json.loads(table.schema.metadata[b"poaql"])
             if meta["size"]:
                 buf.load_arrow(table)

@@ -57,6 +57,7 @@ class Rollout:
         for _ in range(steps):
             proposed, ranking = self.policy.act(self.env, self.obs)
             greedy = self.policy.last_greedy
+            assert greedy is not None  # act() sets it
             res = self.env.step(proposed, ranking)
             final_greedy = None
             if res.final_obs is not None:

@@ -34,7 +34,8 @@ class AgentRecord(NamedTuple):
     def of(obs: AgentObs) -> AgentRecord:
         return AgentRecord(*obs[:7])
 
-    def index(self, *idx: np.ndarray | slice | int) -> AgentRecord:
+    def select(self, *idx: np.ndarray | slice | int) -> AgentRecord:
+        """`a[idx]` for every field (named `select`: a NamedTuple's `index` is tuple.index)."""
         return AgentRecord(*(a[idx] for a in self))
 
     def reshape_flat(self, lead: int) -> AgentRecord:

@@ -175,6 +175,14 @@ class RayParts:
     def close(self) -> None:
         ray = self.ray
         try:
+            # Keep the final worker table (nodes, restarts, steps) with the run.
+            import json
+
+            status = ray.get(self.coordinator.status.remote(), timeout=10)
+            (self.run_dir / "workers.json").write_text(json.dumps(status["workers"], indent=1))
+        except Exception as exc:  # shutting down: report, never hang
+            print(f"warning: could not save the worker table: {exc}", file=sys.stderr)
+        try:
             ray.get(self.coordinator.stop.remote(), timeout=10)
             refs = list(self.worker_runs.values()) + (
                 [self.learner_run] if self.learner_run else []

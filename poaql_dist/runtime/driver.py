@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -252,7 +253,9 @@ class Trainer:
         print(f"replay: capacity {t.replay_capacity:,} samples per buffer", file=sys.stderr)
         counts = QModel(cfg).parameter_counts()
         print(f"method {t.method}: parameters {counts}", file=sys.stderr)
-        previous = signal.signal(signal.SIGINT, self._on_sigint)
+        # Ctrl-C stops cleanly with a final checkpoint; signals only reach the main thread.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, self._on_sigint) if main else None
         start = time.perf_counter()
         wall0 = start - self._resumed_wall()
         next_log = c.env_steps + t.log_every
@@ -284,7 +287,10 @@ class Trainer:
                     self.checkpoint()
                     next_ckpt = c.env_steps + t.checkpoint_every
         finally:
-            signal.signal(signal.SIGINT, previous)
+            if main:
+                signal.signal(signal.SIGINT, previous)
+            if window.env_steps:  # the last partial window still gets its metric row
+                self._log(window, time.perf_counter() - window_t, time.perf_counter() - wall0)
             try:
                 path = self.checkpoint()
                 print(f"final checkpoint {path}", file=sys.stderr)

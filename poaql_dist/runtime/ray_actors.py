@@ -20,9 +20,10 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import ray
+from ray.actor import ActorClass
 from ray.util import metrics as ray_metrics
 
 from poaql_dist.config import Config, config_from_dict
@@ -33,6 +34,8 @@ from poaql_dist.runtime.services import Coordinator, ReplayServer
 from poaql_dist.runtime.wire import encode_chunk
 
 log = logging.getLogger("poaql.ray")
+
+_T = TypeVar("_T")
 
 
 def _restarted() -> bool:
@@ -55,6 +58,7 @@ class _RolloutWorker:
         _one_thread()
         self.cfg = config_from_dict(cfg_dict)
         self.worker = worker
+        self.node = ray.get_runtime_context().get_node_id()
         self.rollout = Rollout(self.cfg, worker=worker + 1)
         self.env_steps = 0
 
@@ -84,6 +88,7 @@ class _RolloutWorker:
                     "env_steps": self.env_steps,
                     "policy_version": self.rollout.version,
                     "pid": os.getpid(),
+                    "node": self.node,
                 },
             )
             while len(inflight) >= max_inflight:
@@ -271,11 +276,17 @@ class _CoordinatorActor(Coordinator):
         self.restart_counter.inc(1.0, tags={"run": self.cfg.name})
 
 
+def _actor_class(cls: type[_T], **options: Any) -> ActorClass[_T]:
+    """`ray.remote(**options)(cls)`. Ray's stubs type the options form for remote functions
+    only (no `max_concurrency`), so the decorator is called through `Any`."""
+    return cast("ActorClass[_T]", cast(Any, ray.remote)(**options)(cls))
+
+
 # Threaded so that pid() and other small calls are served while run() loops.
-RolloutWorker = ray.remote(num_cpus=1, max_restarts=-1, max_concurrency=2)(_RolloutWorker)
-ReplayShard = ray.remote(num_cpus=0.5, max_restarts=-1)(_ReplayShard)
-LearnerWorker = ray.remote(num_cpus=1, max_restarts=-1, max_concurrency=4)(_LearnerWorker)
-CoordinatorActor = ray.remote(num_cpus=0, max_restarts=-1, max_concurrency=8)(_CoordinatorActor)
+RolloutWorker = _actor_class(_RolloutWorker, num_cpus=1, max_restarts=-1, max_concurrency=2)
+ReplayShard = _actor_class(_ReplayShard, num_cpus=0.5, max_restarts=-1)
+LearnerWorker = _actor_class(_LearnerWorker, num_cpus=1, max_restarts=-1, max_concurrency=4)
+CoordinatorActor = _actor_class(_CoordinatorActor, num_cpus=0, max_restarts=-1, max_concurrency=8)
 
 
 def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
