@@ -96,8 +96,11 @@ def plot_criteria(summary_rows: list[dict[str, Any]], out_png: str | Path) -> Pa
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    fig.legend(handles.values(), handles.keys(), loc="upper center", ncol=len(handles))
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    # Wrap the legend so it fits a narrow (single-case) figure instead of being clipped.
+    per_row = max(1, min(len(handles), int(fig.get_figwidth() // 1.3)))
+    rows = -(-len(handles) // per_row)
+    fig.legend(handles.values(), handles.keys(), loc="upper center", ncol=per_row, fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.035 * rows - 0.02))
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from poaql_dist.config import Config
-from poaql_dist.env.batched import EpisodeStats, WarehouseEnv
+from poaql_dist.env.batched import AgentObs, EpisodeStats, WarehouseEnv
 from poaql_dist.learning.emitter import SampleEmitter
 from poaql_dist.learning.learner import load_weights
 from poaql_dist.learning.methods import emitter_spec
@@ -61,7 +61,12 @@ class Rollout:
             res = self.env.step(proposed, ranking)
             final_greedy = None
             if res.final_obs is not None:
-                final_greedy = self.policy.greedy(res.final_obs)
+                # Greedy actions at the final observations, for the envs that ended only.
+                ended = np.flatnonzero(res.terminated | res.truncated)
+                final_greedy = np.zeros_like(res.actions)
+                final_greedy[ended] = self.policy.greedy(
+                    AgentObs(*(a[ended] for a in res.final_obs))
+                )
             ego, alt = self.emitter.add(res, greedy, final_greedy)
             if ego is not None:
                 egos.append(ego)

@@ -96,9 +96,14 @@ class _RolloutWorker:
                     reply = ray.get(inflight.popleft())
                 except ray.exceptions.RayActorError:
                     continue  # the shard restarted: that chunk is lost, training goes on
-                # Throttle while the learner is behind the replay ratio (it draws too few).
-                while reply["lag"] > max_lag and not ray.get(coordinator.latest.remote())[3]:
+                # Throttle while the learner is behind the replay ratio (it draws too few):
+                # poll the shard's lag every 20 ms, the stop flag every half second.
+                polls = 0
+                while reply["lag"] > max_lag:
                     time.sleep(0.02)
+                    polls += 1
+                    if polls % 25 == 0 and ray.get(coordinator.latest.remote())[3]:
+                        break
                     try:
                         reply = {"lag": ray.get(shard.lag.remote())}
                     except ray.exceptions.RayActorError:
