@@ -28,6 +28,10 @@ env_vars:
   OPENBLAS_NUM_THREADS: "1"
   NUMBA_NUM_THREADS: "1"
   PYTHONUNBUFFERED: "1"
+  # `ray job stop` sends SIGINT (Ctrl-C) instead of SIGTERM and waits up to 2 minutes: the
+  # trainer then stops its actors and writes a final checkpoint, as on Ctrl-C in a terminal.
+  RAY_JOB_STOP_SIGNAL: SIGINT
+  RAY_JOB_STOP_WAIT_TIME_S: "120"
 
 config:
   # The first job on a fresh node unpacks the working dir and JIT-compiles the numba kernels.

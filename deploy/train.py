@@ -17,9 +17,13 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from poaql_dist.config import Config
 
 
-def _resources_needed(cfg) -> dict[str, float]:  # type: ignore[no-untyped-def]
+def _resources_needed(cfg: Config) -> dict[str, float]:
     rt = cfg.runtime
     return {
         "CPU": rt.workers * rt.worker_cpus + rt.learner_cpus + rt.replay_shards * rt.replay_cpus,
@@ -34,9 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         default=os.environ.get("RAY_ADDRESS", "auto"),
         help="the cluster's GCS address (default: RAY_ADDRESS, else the cluster on this node)",
     )
-    parser.add_argument(
-        "--config", default=str(Path("~/poaql/configs/cluster.yaml").expanduser())
-    )
+    parser.add_argument("--config", default=str(Path("~/poaql/configs/cluster.yaml").expanduser()))
     parser.add_argument("--runs", default=str(Path("~/poaql-runs").expanduser()))
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--no-check", action="store_true", help="skip the resource check")

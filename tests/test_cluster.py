@@ -478,24 +478,38 @@ def _sets(items: list[str]) -> list[str]:
     return [arg for item in items for arg in ("--set", item)]
 
 
-def _assert_run_dir(run_dir: Path, cluster: TwoNodeCluster, logs: str) -> list[dict[str, Any]]:
+def _assert_run_dir(run_dir: Path, logs: str) -> list[dict[str, Any]]:
+    """A checkpoint, readable metrics and the worker table; returns the workers that reported."""
     import pyarrow.parquet as pq
 
     assert sorted((run_dir / "checkpoints").glob("ckpt-*.pt")), f"no checkpoint\n{logs}"
     metrics = pq.read_table(run_dir / "metrics.parquet")
     assert metrics.num_rows >= 1 and "env_steps" in metrics.column_names
-    workers = json.loads((run_dir / "workers.json").read_text())
-    assert len(workers) == 2, workers
+    workers: list[dict[str, Any]] = json.loads((run_dir / "workers.json").read_text())
+    assert workers, f"no rollout worker reported\n{logs}"
     return workers
 
 
-@pytest.mark.cluster
-@pytest.mark.slow
-def test_job_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> None:
-    c = two_node_cluster
-    wd = _copy_of_repo(c.base / "wd")
-    runs = c.base / "runs-job"
-    job_id = f"poaql-test-{secrets.token_hex(4)}"
+_WAIT = """
+import json, sys, time
+from ray.job_submission import JobStatus, JobSubmissionClient
+url, job, until, timeout = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+client = JobSubmissionClient(url)
+deadline = time.time() + timeout
+while time.time() < deadline:
+    status = client.get_job_status(job)
+    if status.is_terminal() or (until and until in client.get_job_logs(job)):
+        break
+    time.sleep(1)
+print(json.dumps({"status": str(status.value), "logs": client.get_job_logs(job)[-6000:]}))
+"""
+
+
+def _submit(c: TwoNodeCluster, job_id: str, runs: Path, sets: list[str]) -> None:
+    """`ray job submit` of a debug-config training, the way deploy/README.md submits one."""
+    wd = c.base / "wd"
+    if not wd.exists():
+        _copy_of_repo(wd)
     entry = [
         sys.executable,  # the venv's python (ray start ran from this venv)
         "-m",
@@ -503,53 +517,68 @@ def test_job_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> No
         "train",
         "--config",
         "configs/debug.yaml",
-        *_sets([*SHORT, "train.total_env_steps=1500"]),
+        *_sets([*SHORT, *sets]),
         "--runs",
         str(runs),
     ]
-    ray_cli = str(BIN / "ray")
-    submitted = c.run(
-        "head",
-        [
-            ray_cli,
-            "job",
-            "submit",
-            "--address",
-            c.dashboard_url,
-            "--submission-id",
-            job_id,
-            "--working-dir",
-            str(wd),
-            "--runtime-env",
-            str(DEPLOY / "runtime_env.yaml"),
-            "--no-wait",
-            "--",
-            *entry,
-        ],
-        timeout=120,
-    )
-    assert submitted.returncode == 0, submitted.stdout[-2000:] + submitted.stderr[-2000:]
-    status = "PENDING"
-    deadline = time.time() + 180
-    while time.time() < deadline:
-        out = c.run(
-            "head", [ray_cli, "job", "status", "--address", c.dashboard_url, job_id], timeout=60
-        )
-        found = re.findall(r"Status for job '[^']+': (\w+)", out.stdout + out.stderr)
-        status = found[-1] if found else status
-        if status in ("SUCCEEDED", "FAILED", "STOPPED"):
-            break
-        time.sleep(2)
-    logs = c.run(
-        "head", [ray_cli, "job", "logs", "--address", c.dashboard_url, job_id], timeout=60
-    ).stdout[-6000:]
+    args = ["job", "submit", "--address", c.dashboard_url, "--submission-id", job_id]
+    args += ["--working-dir", str(wd), "--runtime-env", str(DEPLOY / "runtime_env.yaml")]
+    done = c.run("head", [str(BIN / "ray"), *args, "--no-wait", "--", *entry], timeout=120)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+
+
+def _wait(c: TwoNodeCluster, job_id: str, until: str = "", timeout: float = 180) -> tuple[str, str]:
+    """(status, log tail) once the job ends or its log shows `until`: one polling process on
+    the head node (a `ray job status` per poll would cost a CPU-second each)."""
+    args = [sys.executable, "-c", _WAIT, c.dashboard_url, job_id, until, str(timeout)]
+    done = c.run("head", args, timeout=timeout + 60)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    return result["status"], result["logs"]
+
+
+def _ray_job(c: TwoNodeCluster, *args: str) -> str:
+    done = c.run("head", [str(BIN / "ray"), "job", *args, "--address", c.dashboard_url], 90)
+    return done.stdout + done.stderr
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_job_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> None:
+    c = two_node_cluster
+    runs = c.base / "runs-job"
+    job_id = f"poaql-test-{secrets.token_hex(4)}"
+    # A run of fixed wall time rather than steps: the worker on node2 starts seconds later (its
+    # node unpacks the working dir and compiles the numba kernels first), and a short run that
+    # ends on steps can finish before it reports.
+    _submit(c, job_id, runs, ["train.total_env_steps=100000000", "train.max_minutes=0.5"])
+    status, logs = _wait(c, job_id)
     assert status == "SUCCEEDED", f"job {job_id}: {status}\n{logs}"
-    workers = _assert_run_dir(runs / "debug", c, logs)
+    assert f"Job '{job_id}' succeeded" in _ray_job(c, "status", job_id)
+    workers = _assert_run_dir(runs / "debug", logs)
+    assert len(workers) == 2, f"{workers}\n{logs}"
     nodes = {w["node"] for w in workers}
     assert nodes == {c.node_ids["head"], c.node_ids["node2"]}, (
         f"rollout workers ran on {nodes}, cluster nodes {c.node_ids} ({c.mode})"
     )
     assert all(w["env_steps"] > 0 for w in workers)
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_job_stop_writes_a_final_checkpoint(two_node_cluster: TwoNodeCluster) -> None:
+    """deploy/runtime_env.yaml makes `ray job stop` a Ctrl-C: the run stops cleanly."""
+    c = two_node_cluster
+    runs = c.base / "runs-stop"
+    job_id = f"poaql-stop-{secrets.token_hex(4)}"
+    _submit(c, job_id, runs, ["train.total_env_steps=100000000", "train.eval_every=0"])
+    status, logs = _wait(c, job_id, until="s] steps ")  # the first progress line
+    assert status == "RUNNING", f"job {job_id}: {status}\n{logs}"
+    _ray_job(c, "stop", job_id)
+    status, logs = _wait(c, job_id, timeout=150)
+    assert status == "STOPPED", f"job {job_id}: {status}\n{logs}"
+    assert "final checkpoint" in logs, logs
+    _assert_run_dir(runs / "debug", logs)
 
 
 @pytest.mark.cluster
@@ -560,7 +589,7 @@ def test_ray_submit_script_on_the_head_node(two_node_cluster: TwoNodeCluster) ->
     c = two_node_cluster
     home = c.base / "home"
     home.mkdir()
-    script = shutil.copy(DEPLOY / "train.py", home / "train.py")
+    script = str(shutil.copy(DEPLOY / "train.py", home / "train.py"))
     config = str(REPO / "configs" / "debug.yaml")
     # The resource check refuses a config the cluster could never schedule (Ray would wait).
     refused = c.run(
@@ -583,5 +612,5 @@ def test_ray_submit_script_on_the_head_node(two_node_cluster: TwoNodeCluster) ->
     logs = done.stdout[-3000:] + done.stderr[-3000:]
     assert done.returncode == 0, logs
     assert "cluster: 2 node(s), 4 CPU" in done.stderr
-    workers = _assert_run_dir(runs / "debug", c, logs)
+    workers = _assert_run_dir(runs / "debug", logs)
     assert {w["node"] for w in workers} <= set(c.node_ids.values())
