@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 WORKERS ?= 2
 CONFIG  ?= configs/local.yaml
 
-.PHONY: venv test test-fast lint format bench train-local clean
+.PHONY: venv test test-cluster test-fast lint format bench train-local clean
 
 venv: $(STAMP)
 
@@ -17,8 +17,13 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
+# The two-node cluster test (tests/test_cluster.py, marker `cluster`) runs on its own:
+# `make test-cluster`.
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -m "not cluster"
+
+test-cluster: $(STAMP)
+	$(BIN)/python -m pytest -m cluster
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"

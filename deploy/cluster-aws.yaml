@@ -14,7 +14,9 @@
 # Placeholders (tests/test_cluster.py fills them and runs Ray's own validation):
 #   <UBUNTU_AMI>       an Ubuntu 22.04/24.04 x86_64 AMI in the region (Python comes from uv)
 #   <GPU_AMI>          an Ubuntu GPU AMI with NVIDIA drivers (only for ray.head.gpu)
-#   <YOUR_PUBLIC_IP>   the only address allowed to SSH in (the launcher's security group)
+#   <SECURITY_GROUP_ID> a security group you create first (deploy/README.md): SSH from your address
+#                      only, all traffic between its own members. Without SecurityGroupIds the
+#                      launcher makes its own group, which always admits SSH from 0.0.0.0/0.
 #   <REPO_URL>, <REV>  where to pip install poaql-dist from, and the commit to install
 #
 # Resources match what the actors ask for (configs/cluster.yaml: 64 workers x 1 CPU, 4 replay
@@ -35,16 +37,6 @@ provider:
   region: us-west-2
   availability_zone: us-west-2a,us-west-2b
   cache_stopped_nodes: false # `ray down` terminates: no stopped instances left to pay for
-  security_group:
-    GroupName: poaql-ray
-    # Inbound SSH from your address only; the launcher adds "all traffic within the group", so
-    # the nodes reach each other and nothing else reaches Ray's ports.
-    IpPermissions:
-      - IpProtocol: tcp
-        FromPort: 22
-        ToPort: 22
-        IpRanges:
-          - CidrIp: <YOUR_PUBLIC_IP>/32
 
 auth:
   ssh_user: ubuntu
@@ -55,6 +47,7 @@ available_node_types:
     node_config:
       InstanceType: m6i.2xlarge
       ImageId: <UBUNTU_AMI>
+      SecurityGroupIds: [<SECURITY_GROUP_ID>]
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 100}
@@ -65,6 +58,7 @@ available_node_types:
     node_config:
       InstanceType: g5.2xlarge
       ImageId: <GPU_AMI>
+      SecurityGroupIds: [<SECURITY_GROUP_ID>]
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 150}
@@ -75,6 +69,7 @@ available_node_types:
     node_config:
       InstanceType: c6i.8xlarge
       ImageId: <UBUNTU_AMI>
+      SecurityGroupIds: [<SECURITY_GROUP_ID>]
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 60}

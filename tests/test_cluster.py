@@ -7,9 +7,12 @@ when this process may create namespaces (root, `ip netns`), else both on loopbac
 node resources (`head`, `node2`), each with its own `--temp-dir` and free ports so that other Ray
 instances on the machine are never touched. Token authentication stays on (a token made for
 the test). Then:
+- a warm-up job: each node unpacks the working dir and compiles the numba kernels into it;
+- the job API answers 401 without the token, and (namespaces) is not reachable from node2;
 - `ray job submit --working-dir <copy of the repo> --runtime-env deploy/runtime_env.yaml` of a
-  short training: the job succeeds, a checkpoint and metrics.parquet are written, and
+  30-second training: the job succeeds, a checkpoint and metrics.parquet are written, and
   workers.json shows rollout workers on both nodes;
+- `ray job stop` of a running job: STOPPED, with a final checkpoint (SIGINT, runtime_env.yaml);
 - deploy/train.py, the script `ray submit` runs on the head node (`ray submit` itself needs SSH
   to the nodes, see deploy/README.md), run on the head node the way `ray submit` runs it.
 The fixture tears the cluster down whatever happens: it kills exactly the processes it started
@@ -60,7 +63,7 @@ ONPREM_VALUES = {
 AWS_VALUES = {
     "UBUNTU_AMI": "ami-0123456789abcdef0",
     "GPU_AMI": "ami-0fedcba9876543210",
-    "YOUR_PUBLIC_IP": "203.0.113.7",
+    "SECURITY_GROUP_ID": "sg-0123456789abcdef0",
     "REPO_URL": "https://example.org/poaql-dist.git",
     "REV": "0123456789abcdef0123456789abcdef01234567",
 }
@@ -121,9 +124,10 @@ def test_aws_cluster_yaml_passes_ray_validation_and_fits_the_actors() -> None:
     assert types["ray.head.gpu"]["max_workers"] == 0  # a head type only
     start = " ".join(prepared["head_start_ray_commands"])
     assert "--dashboard-host=127.0.0.1" in start and "RAY_AUTH_MODE=token" in start
-    assert prepared["provider"]["security_group"]["IpPermissions"][0]["IpRanges"] == [
-        {"CidrIp": "203.0.113.7/32"}
-    ]
+    # Our own security group on every node type: the launcher's default one admits SSH from
+    # anywhere.
+    for node_type in types.values():
+        assert node_type["node_config"]["SecurityGroupIds"] == ["sg-0123456789abcdef0"]
 
 
 def test_runtime_env_yaml_is_accepted_by_ray() -> None:
@@ -449,6 +453,8 @@ def two_node_cluster() -> Iterator[TwoNodeCluster]:
     try:
         cluster.start()
         print(f"\ntwo-node cluster: {cluster.mode} {cluster.note}".rstrip(), file=sys.stderr)
+        _copy_of_repo(cluster.base / "wd")
+        _warm_up(cluster)
         yield cluster
     finally:
         cluster.teardown()
@@ -505,11 +511,42 @@ print(json.dumps({"status": str(status.value), "logs": client.get_job_logs(job)[
 """
 
 
+_WARM = """
+import ray
+ray.init()
+
+
+@ray.remote(num_cpus=0)
+def warm() -> str:
+    from poaql_dist.config import load_config
+    from poaql_dist.learning.rollout import Rollout
+
+    Rollout(load_config("configs/debug.yaml")).collect(2, 0.5)
+    return ray.get_runtime_context().get_node_id()
+
+
+print(sorted(ray.get([warm.options(resources={r: 0.01}).remote() for r in ("head", "node2")])))
+"""
+
+
+def _warm_up(c: TwoNodeCluster) -> None:
+    """A first job with the same working dir: each node unpacks it once and compiles the numba
+    kernels into it (the cache lives beside the code), as the first job on a fresh cluster does.
+    Without it the node2 worker of a short run can still be compiling when the run ends."""
+    job_id = f"poaql-warm-{secrets.token_hex(4)}"
+    args = ["job", "submit", "--address", c.dashboard_url, "--submission-id", job_id]
+    args += ["--working-dir", str(c.base / "wd"), "--runtime-env", str(DEPLOY / "runtime_env.yaml")]
+    entry = [sys.executable, "-c", _WARM]
+    done = c.run("head", [str(BIN / "ray"), *args, "--no-wait", "--", *entry], timeout=120)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    status, logs = _wait(c, job_id, timeout=240)
+    assert status == "SUCCEEDED", f"warm-up job: {status}\n{logs}"
+    assert str(sorted(c.node_ids.values())) in logs, logs
+
+
 def _submit(c: TwoNodeCluster, job_id: str, runs: Path, sets: list[str]) -> None:
     """`ray job submit` of a debug-config training, the way deploy/README.md submits one."""
     wd = c.base / "wd"
-    if not wd.exists():
-        _copy_of_repo(wd)
     entry = [
         sys.executable,  # the venv's python (ray start ran from this venv)
         "-m",
@@ -542,15 +579,50 @@ def _ray_job(c: TwoNodeCluster, *args: str) -> str:
     return done.stdout + done.stderr
 
 
+_HTTP = """
+import sys, urllib.error, urllib.request
+url, token = sys.argv[1], sys.argv[2]
+for headers in ({}, {"x-ray-authorization": f"Bearer {token}"}):
+    try:
+        code = urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=20).status
+    except urllib.error.HTTPError as exc:
+        code = exc.code
+    print(code)
+"""
+
+_CONNECT = """
+import socket, sys
+try:
+    socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=5).close()
+    print("open")
+except OSError as exc:
+    print(type(exc).__name__)
+"""
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_the_job_api_needs_the_token_and_stays_on_loopback(
+    two_node_cluster: TwoNodeCluster,
+) -> None:
+    c = two_node_cluster
+    url = f"{c.dashboard_url}/api/jobs/"
+    done = c.run("head", [sys.executable, "-c", _HTTP, url, c.env["RAY_AUTH_TOKEN"]], 60)
+    assert done.stdout.split() == ["401", "200"], done.stdout + done.stderr
+    if c.mode == "netns":  # from the other node, the head's dashboard port is not there
+        probe = [sys.executable, "-c", _CONNECT, c.head_ip, str(c.dashboard_port)]
+        done = c.run("node2", probe, 30)
+        assert done.stdout.strip() == "ConnectionRefusedError", done.stdout + done.stderr
+
+
 @pytest.mark.cluster
 @pytest.mark.slow
 def test_job_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> None:
     c = two_node_cluster
     runs = c.base / "runs-job"
     job_id = f"poaql-test-{secrets.token_hex(4)}"
-    # A run of fixed wall time rather than steps: the worker on node2 starts seconds later (its
-    # node unpacks the working dir and compiles the numba kernels first), and a short run that
-    # ends on steps can finish before it reports.
+    # A run of fixed wall time rather than steps: a worker that starts late (busy machine) still
+    # gets to report before the end.
     _submit(c, job_id, runs, ["train.total_env_steps=100000000", "train.max_minutes=0.5"])
     status, logs = _wait(c, job_id)
     assert status == "SUCCEEDED", f"job {job_id}: {status}\n{logs}"
