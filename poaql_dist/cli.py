@@ -351,11 +351,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
+    from poaql_dist.config import ConfigError
     from poaql_dist.env.instance import InstanceError
+    from poaql_dist.runtime.checkpoint import CheckpointError
 
     try:
         return func(args)
-    except (UserError, InstanceError, FileNotFoundError, FileExistsError) as exc:
+    except (
+        UserError,
+        InstanceError,
+        ConfigError,
+        CheckpointError,
+        FileNotFoundError,
+        FileExistsError,
+    ) as exc:
         print(f"poaql {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
