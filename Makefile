@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 WORKERS ?= 2
 CONFIG  ?= configs/local.yaml
 
-.PHONY: venv test test-cluster test-fast lint format bench train-local clean
+.PHONY: venv test test-cluster test-fast lint format bench train-local reproduce clean
 
 venv: $(STAMP)
 
@@ -47,6 +47,13 @@ ifdef RESUME
 else
 	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS)
 endif
+
+# The paper's experiment (poaql experiment paper --help): BUDGET=1 gives every method 120 min of
+# training; BUDGET=0.25 a quicker look. Run it again to continue where it stopped.
+BUDGET   ?= 1
+PARALLEL ?= 1
+reproduce: $(STAMP)
+	$(BIN)/poaql experiment paper --budget $(BUDGET) --parallel $(PARALLEL)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -18,8 +18,11 @@ excludes:
   - .git/
   - .venv/
   - runs/
-  - "**/__pycache__/"
-  - "*.egg-info/"
+  # Without a trailing slash: gitwildmatch's "dir/" form does not match the directory itself
+  # when Ray tests the bare path, so bytecode caches could slip into the upload.
+  - "__pycache__"
+  - "*.pyc"
+  - "*.egg-info"
 
 env_vars:
   # One thread per process: each rollout worker and the learner ask Ray for one CPU.

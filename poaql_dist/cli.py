@@ -295,6 +295,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parser(sub)
     add_plot_parser(sub)
 
+    from poaql_dist.evaluation.experiment_cli import add_experiment_parser
+
+    add_experiment_parser(sub)
+
     from poaql_dist.runtime.status_cli import add_status_parser
 
     add_status_parser(sub)
@@ -350,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # recorded by `poaql experiment`
     func: Callable[[argparse.Namespace], int] = args.func
     from poaql_dist.config import ConfigError
     from poaql_dist.env.instance import InstanceError

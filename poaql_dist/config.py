@@ -77,7 +77,8 @@ class TrainConfig:
     total_env_steps: int = 400_000
     """Stop after this many env steps (over all envs)."""
     max_minutes: float = 0.0
-    """Also stop after this wall-clock time; 0 = no limit."""
+    """Also stop after this much training wall-clock time, summed over resumed pieces (a run
+    trained in pieces with --resume gets the same budget as one trained at once); 0 = none."""
     grad_clip: float = 10.0
     """Gradient norm clip; 0 disables."""
     eval_every: int = 20_000

@@ -160,7 +160,7 @@ def test_runtime_env_ships_the_package_and_not_the_venv(tmp_path: Path) -> None:
     assert "pyproject.toml" in names
     for bad in (".venv/", "runs/", ".git/"):
         assert not any(n.startswith(bad) for n in names), bad
-    assert not any("__pycache__" in n for n in names)
+    assert [n for n in names if "__pycache__" in n or n.endswith(".pyc")] == []
     assert out.stat().st_size < 20 * 2**20
 
 

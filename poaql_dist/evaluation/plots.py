@@ -108,6 +108,67 @@ def plot_criteria(summary_rows: list[dict[str, Any]], out_png: str | Path) -> Pa
     return out
 
 
+def plot_criterion_grid(summary_rows: list[dict[str, Any]], key: str, out_png: str | Path) -> Path:
+    """The paper's Fig. 4 layout for one criterion: map size (rows) x density (columns), the
+    agents-per-width ratio on the x axis, one line per policy; the paper's POAQL figure as a
+    star where it reports the case. Rows that are not one of the 27 paper cases are ignored.
+    """
+    import matplotlib.pyplot as plt
+
+    from poaql_dist.evaluation.cases import PAPER_AGENT_RATIOS, PAPER_DENSITIES, PAPER_SIZES
+    from poaql_dist.evaluation.runner import paper_figures_for
+
+    label = dict(CRITERIA)[key]
+    rows = [
+        r
+        for r in summary_rows
+        if not (r.get("map_file") or r.get("scen_file")) and r["height"] == r["width"]
+    ]
+    if not rows:
+        raise ValueError("plot_criterion_grid: no summary rows of square random-map cases")
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    fig, axes = plt.subplots(len(PAPER_SIZES), len(PAPER_DENSITIES), figsize=(11, 9), squeeze=False)
+    paper_i = {"soc": 0, "complete_rate": 1, "success_rate": 2}[key]
+    for i, size in enumerate(PAPER_SIZES):
+        for j, density in enumerate(PAPER_DENSITIES):
+            ax = axes[i][j]
+            cell = [r for r in rows if r["height"] == size and math.isclose(r["density"], density)]
+            for policy in policies:
+                pts = sorted((r["agents"] / size, r[key]) for r in cell if r["policy"] == policy)
+                if pts:
+                    ax.plot(*zip(*pts, strict=True), "o-", label=policy)
+            for r in {r["case"]: r for r in cell}.values():  # each case once
+                fig_vals = paper_figures_for(r).get(_PAPER_METHOD)
+                if fig_vals is not None:
+                    ax.plot(
+                        [r["agents"] / size], [fig_vals[paper_i]], "k*", ms=11,
+                        label=f"paper {_PAPER_METHOD}",
+                    )  # fmt: skip
+            ax.set_xticks(PAPER_AGENT_RATIOS)
+            ax.set_title(f"{size}x{size}, density {density:g}", fontsize=9)
+            if key == "soc":
+                ax.set_yscale("log")
+            else:
+                ax.set_ylim(-0.02, 1.05)
+            if i == len(PAPER_SIZES) - 1:
+                ax.set_xlabel("agents / map width")
+            if j == 0:
+                ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+    handles: dict[str, Any] = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    fig.legend(handles.values(), handles.keys(), loc="upper center", ncol=len(handles))
+    fig.suptitle(f"{label} on the 27 cases", y=0.955)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
 def plot_learning_curves(metrics_parquet: str | Path, out_png: str | Path) -> Path:
     """One panel per metric of a run's metrics.parquet against env steps.
 

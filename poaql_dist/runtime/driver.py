@@ -266,7 +266,8 @@ class Trainer:
         printed_memory = False
         try:
             while c.env_steps < t.total_env_steps and not self._stop:
-                if t.max_minutes and time.perf_counter() - start > 60 * t.max_minutes:
+                # wall0 counts the wall time of earlier pieces: the budget is the run's.
+                if t.max_minutes and time.perf_counter() - wall0 > 60 * t.max_minutes:
                     break
                 prog = self.parts.step(epsilon_at(cfg, c.env_steps))
                 self._absorb(prog)

@@ -1,5 +1,0 @@
-# iql-penalty on the paper's training case, with the Table I hyper-parameters of local.yaml.
-base: local.yaml
-name: iql-penalty
-env: {conflict_mode: penalty}
-train: {method: iql-penalty}

@@ -1,0 +1,5 @@
+# poaql-penalty on the paper's training case, with the Table I hyper-parameters of ../local.yaml.
+base: ../local.yaml
+name: poaql-penalty
+env: {conflict_mode: penalty}
+train: {method: poaql-penalty}

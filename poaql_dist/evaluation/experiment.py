@@ -1,0 +1,280 @@
+"""`poaql experiment paper`: train every compared method, evaluate, and write RESULTS.md.
+
+The experiment is a set of idempotent stages over one folder (`runs/paper` by default), so
+that it can be stopped at any point and run again to continue where it stopped:
+
+- train: one `poaql train` subprocess per method (configs/paper/<method>.yaml) with a
+  wall-clock budget of `budget x 120` minutes (the issue's 2-hour goal is budget 1). A run
+  whose metrics show the budget spent is skipped, a partial one is resumed with --resume (the
+  budget counts the wall time of all its pieces), a missing one is started.
+- eval: one job per (policy, case), each written atomically to eval/<policy>/<case>.parquet;
+  jobs whose file exists are skipped. Jobs run in `parallel` spawned processes.
+- report: RESULTS.md and its figures from whatever eval files exist (results.py).
+
+Subprocesses rather than in-process training keep one method's crash from taking the others
+down and give each its own log (logs/train-<method>.log).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+from poaql_dist.evaluation.cases import (
+    PAPER_SIZES,
+    EvalCase,
+    map_case,
+    paper_cases,
+    random_case,
+    train_case,
+)
+
+METHODS = ("poaql", "iql-team", "vdn", "iql-penalty", "poaql-penalty")
+# Names in the paper's tables.
+PAPER_NAME = {
+    "poaql": "POAQL",
+    "iql-team": "IQL-team",
+    "vdn": "VDN",
+    "iql-penalty": "IQL-penalty",
+    "poaql-penalty": "POAQL-penalty",
+}
+REFERENCES = ("greedy", "pibt")
+FULL_MINUTES = 120.0  # budget 1.0: the issue's "within 2 hours of training"
+# The real maps of the issue, with 16, 32 and 64 agents each.
+REAL_MAPS = ("random-32-32-20.map", "room-32-32-4.map", "maze-32-32-2.map")
+REAL_MAP_AGENTS = (16, 32, 64)
+# A run counts as trained once its metrics reach this share of the budget: the trainer checks
+# the clock between chunks, so it stops a little after the budget, never much before.
+_DONE_SHARE = 0.99
+
+
+def table3_cases() -> list[EvalCase]:
+    """The paper's Table III: density 0.2 and one agent per map width, sizes 10, 40, 100."""
+    return [random_case(s, s, 0.2, s) for s in PAPER_SIZES]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one `poaql experiment paper` invocation trains and evaluates."""
+
+    root: Path = Path("runs/paper")
+    """Folder of the experiment: train/, eval/, logs/, figures/."""
+    results: Path = Path("RESULTS.md")
+    """The report written by the report stage."""
+    budget: float = 1.0
+    """Training wall-clock per method, as a share of 120 minutes."""
+    methods: tuple[str, ...] = METHODS
+    """Methods to train (configs/paper/<method>.yaml)."""
+    configs: Path = Path("configs/paper")
+    """Folder of the training recipes."""
+    workers: int = 0
+    """Rollout workers per training (0 = serial; >0 runs Ray inside each training)."""
+    parallel: int = 1
+    """Trainings, and evaluation processes, run at once."""
+    episodes: int = 100
+    """Fixed instances per case."""
+    episodes_100: int = 100
+    """Fixed instances per 100 x 100 case (the costliest: up to 200 agents for 1000 steps)."""
+    episodes_maps: int = 100
+    """Fixed instances per real-map case."""
+    generalize: tuple[str, ...] = ("poaql", "greedy", "pibt")
+    """Policies evaluated on all 27 cases (and the real maps); every policy gets the training
+    case and the Table III cases."""
+    extra: tuple[tuple[str, str], ...] = ()
+    """Further (name, checkpoint) policies, e.g. a longer-trained committed checkpoint."""
+    maps_dir: Path | None = None
+    """Folder of the MovingAI maps; None skips the real-map cases."""
+    stages: tuple[str, ...] = ("train", "eval", "report")
+    env: dict[str, str] = field(default_factory=dict)
+    """Extra environment variables of the subprocesses."""
+
+    @property
+    def minutes(self) -> float:
+        return self.budget * FULL_MINUTES
+
+    def run_dir(self, method: str) -> Path:
+        return self.root / "train" / method
+
+
+# --------------------------------------------------------------------------------- training
+def trained_minutes(run_dir: Path) -> float:
+    """Wall-clock minutes a run has trained, from the last row of its metrics (0 if none)."""
+    path = run_dir / "metrics.parquet"
+    if not path.is_file():
+        return 0.0
+    import pyarrow.parquet as pq
+
+    walls = pq.read_table(path, columns=["wall_s"]).column("wall_s").to_pylist()
+    walls = [w for w in walls if w is not None]
+    return max(walls) / 60.0 if walls else 0.0
+
+
+def training_state(plan: Plan, method: str) -> str:
+    """'done', 'partial' (a checkpoint to resume from) or 'missing'."""
+    run_dir = plan.run_dir(method)
+    if not any((run_dir / "checkpoints").glob("ckpt-*.pt")):
+        return "missing"
+    return "done" if trained_minutes(run_dir) >= _DONE_SHARE * plan.minutes else "partial"
+
+
+def train_command(plan: Plan, method: str) -> list[str]:
+    """The `poaql train` command line of a method; `--resume` when the run is partial."""
+    budget = [f"train.max_minutes={plan.minutes:g}", "train.total_env_steps=1000000000"]
+    cmd = [sys.executable, "-m", "poaql_dist.cli", "train"]
+    if training_state(plan, method) == "partial":
+        cmd += ["--resume", str(plan.run_dir(method))]
+    else:
+        cmd += ["--config", str(plan.configs / f"{method}.yaml")]
+        cmd += ["--runs", str(plan.root / "train"), "--set", f"name={method}"]
+    for override in budget:
+        cmd += ["--set", override]
+    return cmd + (["--workers", str(plan.workers)] if plan.workers else ["--serial"])
+
+
+def train_all(plan: Plan) -> dict[str, int]:
+    """Train (or resume) every method not yet done, `plan.parallel` at a time."""
+    todo = [m for m in plan.methods if training_state(plan, m) != "done"]
+    for m in plan.methods:
+        if m not in todo:
+            print(f"train {m}: done ({trained_minutes(plan.run_dir(m)):.1f} min)", file=sys.stderr)
+    logs = plan.root / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    running: dict[str, tuple[subprocess.Popen[bytes], float]] = {}
+    codes: dict[str, int] = {}
+    env = {**os.environ, **plan.env}
+    while todo or running:
+        while todo and len(running) < plan.parallel:
+            method = todo.pop(0)
+            cmd = train_command(plan, method)
+            print(f"train {method}: {' '.join(cmd[1:])}", file=sys.stderr)
+            with open(logs / f"train-{method}.log", "ab") as log:
+                proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            running[method] = (proc, time.perf_counter())
+        time.sleep(2.0)
+        for method, (proc, t0) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            del running[method]
+            codes[method] = proc.returncode
+            took = (time.perf_counter() - t0) / 60
+            state = "ok" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
+            print(f"train {method}: {state} after {took:.1f} min; log {logs}", file=sys.stderr)
+    return codes
+
+
+# ------------------------------------------------------------------------------- evaluation
+@dataclass(frozen=True)
+class EvalJob:
+    """One policy on one case; `checkpoint` is None for the reference planners."""
+
+    policy: str
+    case: EvalCase
+    episodes: int
+    checkpoint: str | None
+    out: Path
+
+    @property
+    def cost(self) -> float:
+        # Agent-steps of the horizon, a rough cost for scheduling the longest jobs first.
+        return self.episodes * self.case.agents * 10 * self.case.width
+
+
+def _checkpoints(plan: Plan) -> dict[str, str]:
+    # Only finished runs: a run still training (or stopped early) would be evaluated on a
+    # checkpoint that the next `train` stage replaces, and its results would not be redone.
+    done = {m: str(plan.run_dir(m)) for m in plan.methods if training_state(plan, m) == "done"}
+    return {**done, **dict(plan.extra)}
+
+
+def eval_jobs(plan: Plan) -> list[EvalJob]:
+    """Every (policy, case) of the plan, costliest first, skipping those already written."""
+    checkpoints = _checkpoints(plan)
+    policies = [*checkpoints, *REFERENCES]
+    grid = paper_cases()
+    maps: list[EvalCase] = []
+    if plan.maps_dir is not None:
+        for name in REAL_MAPS:
+            path = plan.maps_dir / name
+            if path.is_file():
+                maps += [map_case(path, n) for n in REAL_MAP_AGENTS]
+            else:
+                print(f"eval: {path} not found; its cases are skipped", file=sys.stderr)
+    jobs: list[EvalJob] = []
+    for policy in policies:
+        cases = [train_case(), *table3_cases()]
+        if policy in plan.generalize:
+            cases += grid + maps
+        for case in dict.fromkeys(cases):  # one job per case, first-seen order
+            if case.map_file:
+                episodes = plan.episodes_maps
+            elif case.height == 100:
+                episodes = plan.episodes_100
+            else:
+                episodes = plan.episodes
+            out = plan.root / "eval" / policy / f"{case.name}.parquet"
+            jobs.append(EvalJob(policy, case, episodes, checkpoints.get(policy), out))
+    return sorted((j for j in jobs if not j.out.is_file()), key=lambda j: -j.cost)
+
+
+def run_eval_job(job: EvalJob) -> tuple[str, float]:
+    """Evaluate one job and write its parquet atomically; returns (summary line, seconds)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
+    from poaql_dist.policies.reference import Policy, make_policy
+
+    start = time.perf_counter()
+    mode = "bans"
+    policy: Policy
+    if job.checkpoint is not None:
+        from poaql_dist.policies.learned import load_model
+        from poaql_dist.policies.qmodel import LearnedPolicy
+
+        model, cfg = load_model(job.checkpoint)
+        policy, mode = LearnedPolicy(model), cfg.env.conflict_mode  # its own resolution
+    else:
+        policy = make_policy(job.policy)
+    rows = evaluate_case(policy, job.case, job.episodes, policy_name=job.policy, conflict_mode=mode)
+    table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
+    job.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = job.out.with_suffix(".tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(job.out)  # a crash never leaves a half-written case behind
+    complete = sum(r["complete_rate"] for r in rows) / len(rows)
+    success = sum(r["success"] for r in rows) / len(rows)
+    took = time.perf_counter() - start
+    return f"{job.policy} {job.case.name}: complete {complete:.3f} success {success:.2f}", took
+
+
+def eval_all(plan: Plan, jobs: Sequence[EvalJob] | None = None) -> int:
+    """Run the missing evaluation jobs; returns how many failed."""
+    todo = list(eval_jobs(plan) if jobs is None else jobs)
+    print(f"eval: {len(todo)} (policy, case) jobs to run", file=sys.stderr)
+    failed = 0
+    if not todo:
+        return 0
+    start = time.perf_counter()
+    # spawn, not fork: torch and numba state must not be copied into the children.
+    with ProcessPoolExecutor(plan.parallel, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(run_eval_job, j): j for j in todo}
+        for done, fut in enumerate(as_completed(futures), 1):
+            job = futures[fut]
+            try:
+                line, took = fut.result()
+                print(
+                    f"[{done}/{len(todo)} {time.perf_counter() - start:6.0f}s] {line} "
+                    f"({took:.0f} s)",
+                    file=sys.stderr,
+                )
+            except Exception as exc:  # one bad job must not lose the others' results
+                failed += 1
+                print(f"eval {job.policy} {job.case.name}: FAILED: {exc}", file=sys.stderr)
+    return failed

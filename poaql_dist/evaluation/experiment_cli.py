@@ -1,0 +1,167 @@
+"""`poaql experiment paper`: the shell side of evaluation/experiment.py and results.py."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[2]
+# The shared benchmark data sits beside the repository on the development machines.
+DEFAULT_MAPS = REPO.parent / "shared" / "data" / "movingai"
+STAGES = ("train", "eval", "report")
+
+
+def _user_error(message: str) -> Exception:
+    from poaql_dist.cli import UserError  # lazy: poaql_dist.cli imports this module
+
+    return UserError(message)
+
+
+def _names(value: str, allowed: tuple[str, ...] | None, what: str) -> tuple[str, ...]:
+    names = tuple(v.strip() for v in value.split(",") if v.strip())
+    if allowed is not None:
+        bad = [n for n in names if n not in allowed]
+        if bad:
+            raise _user_error(f"{what}: unknown {', '.join(bad)} (valid: {', '.join(allowed)})")
+    return names
+
+
+def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --help fast)
+    from poaql_dist.evaluation.experiment import METHODS, Plan
+
+    if not 0 < args.budget <= 10:
+        raise _user_error(f"--budget must be in (0, 10], got {args.budget}")
+    for flag in ("parallel", "episodes", "episodes_100", "episodes_maps"):
+        if getattr(args, flag) < 1:
+            raise _user_error(f"--{flag.replace('_', '-')} must be >= 1")
+    if args.workers < 0:
+        raise _user_error("--workers must be >= 0")
+    extra = []
+    for item in args.extra:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise _user_error(f"--extra expects NAME=CHECKPOINT, got {item!r}")
+        if not Path(path).exists():
+            raise _user_error(f"--extra {name}: {path}: no such checkpoint")
+        if name in METHODS or name in ("greedy", "pibt", "random"):
+            raise _user_error(f"--extra: name {name!r} is taken by a method or planner")
+        extra.append((name, path))
+    maps = None if args.no_maps else Path(args.maps)
+    if maps is not None and not maps.is_dir():
+        print(f"experiment: {maps} not found; the real-map cases are skipped", file=sys.stderr)
+        maps = None
+    stages = tuple(args.stage) if args.stage else STAGES
+    return Plan(
+        root=Path(args.root),
+        results=Path(args.results),
+        budget=args.budget,
+        methods=METHODS if args.methods == "all" else _names(args.methods, METHODS, "--methods"),
+        configs=Path(args.configs),
+        workers=args.workers,
+        parallel=args.parallel,
+        episodes=args.episodes,
+        episodes_100=args.episodes_100,
+        episodes_maps=args.episodes_maps,
+        generalize=_names(args.generalize, None, "--generalize"),
+        extra=tuple(extra),
+        maps_dir=maps,
+        stages=stages,
+    )
+
+
+def _record(plan: Any, argv: list[str]) -> list[str]:
+    """Append this invocation to root/commands.txt and return every recorded command."""
+    plan.root.mkdir(parents=True, exist_ok=True)
+    log = plan.root / "commands.txt"
+    stamp = f"{datetime.now(UTC):%Y-%m-%d %H:%M}"
+    with log.open("a") as f:
+        f.write(f"# {stamp} UTC\npoaql {shlex.join(argv)}\n")
+    return log.read_text().splitlines()
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from poaql_dist.evaluation.experiment import eval_all, train_all
+    from poaql_dist.evaluation.results import write_results
+
+    if args.which != "paper":
+        raise _user_error(f"unknown experiment {args.which!r} (valid: paper)")
+    plan = plan_from_args(args)
+    for method in plan.methods:
+        if not (plan.configs / f"{method}.yaml").is_file():
+            raise _user_error(f"{plan.configs}/{method}.yaml: no such recipe")
+    commands = _record(plan, args.argv)
+    status = 0
+    if "train" in plan.stages:
+        codes = train_all(plan)
+        if any(codes.values()):
+            status = 1
+    if "eval" in plan.stages and eval_all(plan):
+        status = 1
+    if "report" in plan.stages:
+        notes = Path(args.notes).read_text() if args.notes else ""
+        out = write_results(plan, commands, notes)
+        print(f"wrote {out} and {plan.root / 'figures'}/fig4-*.png")
+    return status
+
+
+def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `poaql experiment` on the top-level subparsers."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "experiment",
+        help="reproduce the paper: train every method, evaluate, write RESULTS.md",
+        description="poaql experiment paper trains POAQL, POAQL-penalty, IQL-team, "
+        "IQL-penalty and VDN on the training case (configs/paper/), evaluates them with greedy "
+        "and PIBT on the training case, the paper's Table III cases and (for --generalize "
+        "policies) all 27 cases and the real MovingAI maps, and writes RESULTS.md with the "
+        "paper's figures beside ours and Fig. 4-style plots. Every stage is idempotent: run "
+        "the same command again to continue an interrupted experiment.",
+    )
+    p.add_argument("which", choices=["paper"], help="the experiment (paper)")
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=1.0,
+        help="training wall-clock per method as a share of 120 min (1.0; 0.25 = 30 min)",
+    )
+    p.add_argument(
+        "--methods",
+        default="all",
+        help="methods to train, e.g. poaql,vdn (all: poaql, iql-team, vdn, iql-penalty, "
+        "poaql-penalty)",
+    )
+    p.add_argument(
+        "--generalize",
+        default="poaql,greedy,pibt",
+        help="policies evaluated on all 27 cases and the real maps (poaql,greedy,pibt); the "
+        "rest get the training case and the Table III cases",
+    )
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="NAME=CHECKPOINT",
+        help="also evaluate a checkpoint under NAME (repeatable)",
+    )
+    p.add_argument("--workers", type=int, default=0, help="Ray rollout workers per training (0)")
+    p.add_argument("--parallel", type=int, default=1, help="trainings / eval processes at once")
+    p.add_argument("--episodes", type=int, default=100, help="instances per case (100)")
+    p.add_argument("--episodes-100", type=int, default=100, help="per 100x100 case (100)")
+    p.add_argument("--episodes-maps", type=int, default=100, help="per real-map case (100)")
+    p.add_argument("--maps", default=str(DEFAULT_MAPS), help=f"MovingAI maps ({DEFAULT_MAPS})")
+    p.add_argument("--no-maps", action="store_true", help="skip the real-map cases")
+    p.add_argument("--root", default="runs/paper", help="experiment folder (runs/paper)")
+    p.add_argument("--results", default="RESULTS.md", help="report path (RESULTS.md)")
+    p.add_argument("--configs", default="configs/paper", help="recipes folder (configs/paper)")
+    p.add_argument("--notes", metavar="FILE.md", help="markdown to put under Notes in the report")
+    p.add_argument(
+        "--stage",
+        action="append",
+        choices=STAGES,
+        help="run only this stage (repeatable; default: train, eval, report)",
+    )
+    p.set_defaults(func=cmd_experiment)
+    return p

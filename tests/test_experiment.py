@@ -1,0 +1,181 @@
+"""`poaql experiment paper`: stage bookkeeping (what is done, what to resume, what to
+evaluate), evaluation jobs against the runner, RESULTS.md against the numbers it reports, and
+one real subprocess training on a tiny recipe."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from poaql_dist.cli import main
+from poaql_dist.evaluation.cases import paper_cases, train_case
+from poaql_dist.evaluation.experiment import (
+    EvalJob,
+    Plan,
+    eval_all,
+    eval_jobs,
+    run_eval_job,
+    table3_cases,
+    train_all,
+    train_command,
+    training_state,
+)
+from poaql_dist.evaluation.results import load_summary, write_results
+from poaql_dist.evaluation.runner import evaluate_case
+from poaql_dist.policies.reference import make_policy
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fake_run(run_dir: Path, wall_s: float) -> None:
+    """A run folder as the trainer leaves it: a checkpoint and a metrics row with wall_s."""
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "ckpt-000000001000.pt").write_bytes(b"")
+    pq.write_table(
+        pa.table({"env_steps": [500, 1000], "wall_s": [wall_s / 2, wall_s]}),
+        run_dir / "metrics.parquet",
+    )
+
+
+def test_train_command_follows_the_run_state(tmp_path: Path) -> None:
+    plan = Plan(root=tmp_path, budget=0.25)  # 30 minutes
+    assert training_state(plan, "vdn") == "missing"
+    cmd = train_command(plan, "vdn")
+    assert cmd[:4] == [sys.executable, "-m", "poaql_dist.cli", "train"]
+    assert cmd[4:6] == ["--config", "configs/paper/vdn.yaml"]
+    assert ["--runs", str(tmp_path / "train")] == cmd[6:8]
+    assert "name=vdn" in cmd and "train.max_minutes=30" in cmd and cmd[-1] == "--serial"
+
+    _fake_run(plan.run_dir("vdn"), wall_s=600.0)  # 10 of 30 minutes
+    assert training_state(plan, "vdn") == "partial"
+    cmd = train_command(plan, "vdn")
+    assert cmd[4:6] == ["--resume", str(plan.run_dir("vdn"))]
+    assert "train.max_minutes=30" in cmd and "--config" not in cmd
+
+    pq.write_table(pa.table({"wall_s": [1790.0]}), plan.run_dir("vdn") / "metrics.parquet")
+    assert training_state(plan, "vdn") == "done"  # 29.8 min >= 99 % of the budget
+    assert Plan(root=tmp_path, budget=0.25, workers=2).run_dir("vdn") == plan.run_dir("vdn")
+    assert train_command(Plan(root=tmp_path, workers=2), "iql-team")[-2:] == ["--workers", "2"]
+
+
+def test_eval_jobs_cover_the_protocol_once_and_skip_written_ones(tmp_path: Path) -> None:
+    plan = Plan(
+        root=tmp_path,
+        methods=("poaql", "vdn"),
+        generalize=("greedy",),
+        episodes=7,
+        episodes_100=3,
+    )
+    _fake_run(plan.run_dir("poaql"), 7200.0)
+    _fake_run(plan.run_dir("vdn"), 600.0)  # vdn has not finished: nothing of it is evaluated
+    jobs = eval_jobs(plan)
+    by_policy: dict[str, list[EvalJob]] = {}
+    for j in jobs:
+        by_policy.setdefault(j.policy, []).append(j)
+    assert set(by_policy) == {"poaql", "greedy", "pibt"}
+    # The training case is Table III's first case: 3 distinct cases, not 4.
+    assert [j.case for j in by_policy["poaql"]][::-1] == table3_cases()
+    assert table3_cases()[0] == train_case()
+    assert sorted(j.case.name for j in by_policy["greedy"]) == sorted(c.name for c in paper_cases())
+    assert len(by_policy["pibt"]) == 3
+    assert all(j.checkpoint == str(plan.run_dir("poaql")) for j in by_policy["poaql"])
+    assert all(j.checkpoint is None for j in by_policy["greedy"] + by_policy["pibt"])
+    assert {j.episodes for j in jobs if j.case.height == 100} == {3}
+    assert {j.episodes for j in jobs if j.case.height < 100} == {7}
+    costs = [j.cost for j in jobs]
+    assert costs == sorted(costs, reverse=True)
+
+    done = by_policy["pibt"][0]
+    done.out.parent.mkdir(parents=True)
+    done.out.write_bytes(b"")
+    assert done not in eval_jobs(plan) and len(eval_jobs(plan)) == len(jobs) - 1
+
+
+def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
+    plan = Plan(root=tmp_path, methods=(), generalize=("greedy", "pibt"), episodes=4)
+    case = train_case()
+    jobs = [
+        EvalJob(p, case, 4, None, tmp_path / "eval" / p / f"{case.name}.parquet")
+        for p in ("greedy", "pibt")
+    ]
+    assert eval_all(plan, jobs) == 0
+    for job in jobs:
+        rows = pq.read_table(job.out).to_pylist()
+        direct = evaluate_case(make_policy(job.policy), case, 4, policy_name=job.policy)
+        assert rows == [{**r, "wall_s_per_step": rows[i]["wall_s_per_step"]}
+                        for i, r in enumerate(direct)]  # fmt: skip
+    line, _ = run_eval_job(jobs[0])
+    assert line.startswith("greedy 10x10-d0.2-n10: complete ")
+
+    results = write_results(plan, ["poaql experiment paper --test"], notes="A note.")
+    text = results.read_text()
+    summary = load_summary(plan)
+    pibt = summary[("pibt", case.name)]
+    assert set(summary) == {("greedy", case.name), ("pibt", case.name)}
+    assert pibt["episodes"] == 4
+    row = (
+        f"| pibt | {pibt['soc']:.1f} | {pibt['complete_rate']:.3f} | "
+        f"{pibt['success_rate']:.2f} | {pibt['soc_over_lb']:.3f} |"
+    )
+    assert row in text
+    assert "poaql experiment paper --test" in text and "A note." in text
+    assert "POAQL at or beyond Table II: **not measured**" in text
+    assert "**Incomplete:**" in text  # the other 26 cases of greedy and pibt have not run
+    for key in ("soc", "complete_rate", "success_rate"):
+        assert (tmp_path / "figures" / f"fig4-{key}.png").stat().st_size > 10_000
+    greedy = summary[("greedy", case.name)]
+    gap = greedy["soc"] / pibt["soc"]
+    assert f"x{gap:.2f}PIBT" in text and not math.isnan(gap)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--budget", "0"], "--budget must be in (0, 10]"),
+        (["--methods", "poaql,dqn"], "--methods: unknown dqn"),
+        (["--extra", "nonsense"], "--extra expects NAME=CHECKPOINT"),
+        (["--extra", "x=/nope"], "/nope: no such checkpoint"),
+        (["--extra", "pibt=checkpoints/poaql-10x10"], "is taken by a method or planner"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+    ],
+)
+def test_bad_arguments_are_one_line_errors(
+    argv: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["experiment", "paper", "--root", str(tmp_path), *argv])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and message in err and len(err.splitlines()) == 1
+
+
+TINY_RECIPE = """\
+name: poaql
+env: {height: 6, width: 6, density: 0.2, num_agents: 4}
+model: {feature_dim: 32, conv_channels: 8, gru_hidden: 32, head_hidden: 64}
+train:
+  method: poaql
+  num_envs: 4
+  replay_capacity: 5000
+  learning_starts: 200
+  eval_every: 0
+  log_every: 500
+  checkpoint_every: 100000
+"""
+
+
+@pytest.mark.slow
+def test_train_stage_trains_to_the_budget_then_skips(tmp_path: Path) -> None:
+    """A real `poaql train` subprocess on a tiny recipe, stopped by the wall-clock budget."""
+    configs = tmp_path / "recipes"
+    configs.mkdir()
+    (configs / "poaql.yaml").write_text(TINY_RECIPE)
+    plan = Plan(root=tmp_path / "exp", budget=0.1 / 120, methods=("poaql",), configs=configs)
+    assert train_all(plan) == {"poaql": 0}
+    assert training_state(plan, "poaql") == "done"
+    log = (plan.root / "logs" / "train-poaql.log").read_text()
+    assert "final checkpoint" in log
+    assert train_all(plan) == {}  # done: nothing is started again
