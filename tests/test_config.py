@@ -42,10 +42,16 @@ def test_every_shipped_config_loads(path: Path) -> None:
 def test_local_config_is_the_training_case() -> None:
     cfg = load_config(CONFIGS / "local.yaml")
     assert (cfg.env.height, cfg.env.width, cfg.env.density, cfg.env.num_agents) == (10, 10, 0.2, 10)
-    for method in METHODS:
-        derived = load_config(CONFIGS / f"{method}.yaml")
-        assert derived.train.method == method
-        assert derived.env.num_agents == 10 and derived.train.lr == 1e-4  # inherited
+    for method in METHODS:  # the paper's recipes: Table I, inherited from local.yaml
+        derived = load_config(CONFIGS / "paper" / f"{method}.yaml")
+        t = derived.train
+        assert t.method == method and derived.env.num_agents == 10
+        assert (t.n_step, t.gamma, t.lr, t.batch_size) == (3, 1.0, 1e-4, 64)
+        assert (t.epsilon_start, t.epsilon_end, t.epsilon_decay) == (0.8, 0.0, 1e-5)
+        e = derived.env
+        assert (e.fov, e.history, e.loading_steps, e.horizon) == (9, 10, 3, 100)
+        penalty = "penalty" if method.endswith("penalty") else "bans"
+        assert derived.env.conflict_mode == penalty
 
 
 def test_base_inheritance(tmp_path: Path) -> None:
