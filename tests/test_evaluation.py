@@ -18,6 +18,7 @@ from PIL import Image
 from poaql_dist.cli import UserError
 from poaql_dist.env.batched import WarehouseEnv, fixed_source
 from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.movingai import benchmark_maps_dir
 from poaql_dist.evaluation.cases import (
     PAPER_FIGURES,
     case_instances,
@@ -34,7 +35,7 @@ from poaql_dist.evaluation.plots import plot_criteria, plot_learning_curves
 from poaql_dist.evaluation.runner import combine, evaluate, evaluate_case, summarize
 from poaql_dist.policies.reference import make_policy
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
+DATA = benchmark_maps_dir()
 TINY = random_case(6, 6, 0.1, 4)
 
 

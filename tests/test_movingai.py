@@ -10,9 +10,9 @@ import pytest
 from poaql_dist.env.distances import largest_component
 from poaql_dist.env.instance import InstanceError
 from poaql_dist.env.instances import check_instance
-from poaql_dist.env.movingai import instance_from_map, load_map, load_scen
+from poaql_dist.env.movingai import benchmark_maps_dir, instance_from_map, load_map, load_scen
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "movingai"
+DATA = benchmark_maps_dir()
 SCEN = "random-32-32-10-random-1.scen"
 
 # name -> shape (rows, cols), from each file's header.

@@ -8,6 +8,7 @@ project moves 4-connected. Format notes: ``shared/data/movingai/README.md``.
 
 from __future__ import annotations
 
+import os
 from os import PathLike
 from pathlib import Path
 
@@ -27,6 +28,19 @@ StrPath = str | PathLike[str]
 
 PASSABLE = frozenset(".GS")
 IMPASSABLE = frozenset("@OTW")
+
+
+def benchmark_maps_dir() -> Path:
+    """Where the MovingAI benchmark files are: $POAQL_MOVINGAI_DIR, else the project's shared
+    data beside the repository (``<repo>/../shared/data/movingai``), else ``/work/shared/...``
+    (a clone made elsewhere on the development machines). The first that exists wins; the
+    beside-the-repo path is returned when none does, so messages name the usual place."""
+    beside = Path(__file__).resolve().parents[3] / "shared" / "data" / "movingai"
+    candidates = [os.environ.get("POAQL_MOVINGAI_DIR"), beside, "/work/shared/data/movingai"]
+    for c in candidates:
+        if c and Path(c).is_dir():
+            return Path(c)
+    return beside
 
 
 def _read_lines(path: Path) -> list[str]:

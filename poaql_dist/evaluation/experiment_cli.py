@@ -9,9 +9,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[2]
-# The shared benchmark data sits beside the repository on the development machines.
-DEFAULT_MAPS = REPO.parent / "shared" / "data" / "movingai"
 STAGES = ("train", "eval", "report")
 
 
@@ -50,7 +47,9 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
         if name in METHODS or name in ("greedy", "pibt", "random"):
             raise _user_error(f"--extra: name {name!r} is taken by a method or planner")
         extra.append((name, path))
-    maps = None if args.no_maps else Path(args.maps)
+    from poaql_dist.env.movingai import benchmark_maps_dir
+
+    maps = None if args.no_maps else Path(args.maps) if args.maps else benchmark_maps_dir()
     if maps is not None and not maps.is_dir():
         print(f"experiment: {maps} not found; the real-map cases are skipped", file=sys.stderr)
         maps = None
@@ -151,7 +150,12 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100, help="instances per case (100)")
     p.add_argument("--episodes-100", type=int, default=100, help="per 100x100 case (100)")
     p.add_argument("--episodes-maps", type=int, default=100, help="per real-map case (100)")
-    p.add_argument("--maps", default=str(DEFAULT_MAPS), help=f"MovingAI maps ({DEFAULT_MAPS})")
+    p.add_argument(
+        "--maps",
+        default=None,
+        help="folder of the MovingAI maps ($POAQL_MOVINGAI_DIR, else ../shared/data/movingai "
+        "beside the repository)",
+    )
     p.add_argument("--no-maps", action="store_true", help="skip the real-map cases")
     p.add_argument("--root", default="runs/paper", help="experiment folder (runs/paper)")
     p.add_argument("--results", default="RESULTS.md", help="report path (RESULTS.md)")
