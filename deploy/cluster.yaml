@@ -52,7 +52,7 @@ rsync_exclude:
   - "**/__pycache__"
 
 # Every node: a Python 3.11 venv with this package at <REV>. The rollout workers and the learner
-# run on CPU (torch's CPU wheel; the learner does not move its model to a GPU yet).
+# run on CPU (torch's CPU wheel); for a GPU learner see deploy/cluster-aws.yaml (ray.head.gpu).
 setup_commands:
   - test -x ~/poaql-venv/bin/python || python3.11 -m venv ~/poaql-venv
   - ~/poaql-venv/bin/pip install --quiet --upgrade pip

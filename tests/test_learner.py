@@ -13,7 +13,7 @@ import torch
 from poaql_dist.config import Config, load_config
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
 from poaql_dist.env.rules import IDLE, LOADING, MOVING
-from poaql_dist.learning.learner import Learner, load_weights
+from poaql_dist.learning.learner import Learner, learner_device, load_weights
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.learning.samples import AltSamples, EgoSamples, take
@@ -236,3 +236,16 @@ def test_baseline_values_cover_every_status() -> None:
     base = _obs(cfg)
     obs = _with(base, [IDLE, LOADING, MOVING], [[], [], []])
     assert torch.count_nonzero(model.agent_values(obs)[0]) == 18
+
+
+def test_learner_device_falls_back_to_the_cpu_without_a_gpu(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A GPU config (runtime.learner_num_gpus = 1) still trains where torch sees no GPU."""
+    gpu = load_config(None, ["runtime.learner_num_gpus=1"])
+    cpu = load_config(None, [])
+    assert learner_device(cpu) == torch.device("cpu")
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert learner_device(gpu).type == expected
+    if expected == "cpu":
+        assert "torch sees no GPU; using the CPU" in capsys.readouterr().err

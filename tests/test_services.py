@@ -350,3 +350,18 @@ def test_status_has_everything_the_page_shows(cfg: Config) -> None:
     assert status["learner"] == {"updates": 5}
     assert status["evaluation"] == [{"case": "6x6", "soc": 12.0}]
     assert 0 <= status["uptime_s"] < 60
+
+
+def test_resource_requests_the_cluster_cannot_meet_are_refused_at_start() -> None:
+    """Ray would leave such an actor pending forever; the run must stop with one line."""
+    from poaql_dist.config import ConfigError, load_config
+    from poaql_dist.runtime.distributed import check_resources
+
+    gpu = load_config(None, ["runtime.learner_num_gpus=1"])
+    with pytest.raises(ConfigError, match=r"learner_num_gpus=1 but the Ray cluster has 0 GPUs"):
+        check_resources(gpu, {"CPU": 16.0})
+    check_resources(gpu, {"CPU": 16.0, "GPU": 1.0})
+    big = load_config(None, ["runtime.worker_cpus=4"])
+    with pytest.raises(ConfigError, match="asks for 4 CPUs"):
+        check_resources(big, {"CPU": 2.0})
+    check_resources(load_config(None, []), {"CPU": 2.0})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import sys
 from typing import Any
 
 import numpy as np
@@ -14,11 +15,23 @@ from poaql_dist.learning.samples import AltSamples, EgoSamples
 from poaql_dist.policies.qmodel import QModel
 
 
+def learner_device(cfg: Config) -> torch.device:
+    """CUDA when the learner was given a GPU (`runtime.learner_num_gpus > 0`) and torch sees
+    one; else the CPU, with a note, so a GPU config still trains on a CPU-only machine."""
+    if cfg.runtime.learner_num_gpus > 0:
+        if torch.cuda.is_available():
+            return torch.device("cuda")
+        print("learner: runtime.learner_num_gpus > 0 but torch sees no GPU; using the CPU",
+              file=sys.stderr)  # fmt: skip
+    return torch.device("cpu")
+
+
 class Learner:
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, device: torch.device | None = None) -> None:
         self.cfg = cfg
         torch.manual_seed(cfg.train.seed)
-        self.online = QModel(cfg)
+        self.device = device or learner_device(cfg)
+        self.online = QModel(cfg).to(self.device)
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.train.lr)
@@ -44,7 +57,7 @@ class Learner:
     def weights(self) -> tuple[int, dict[str, np.ndarray]]:
         """(policy version = updates so far, online parameters as numpy arrays)."""
         return self.updates, {
-            k: v.detach().numpy().copy() for k, v in self.online.state_dict().items()
+            k: v.detach().cpu().numpy().copy() for k, v in self.online.state_dict().items()
         }
 
     def state_dict(self) -> dict[str, Any]:

@@ -25,12 +25,13 @@ Metrics = dict[str, float]
 LossFn = Callable[[QModel, QModel, EgoSamples, AltSamples | None], tuple[torch.Tensor, Metrics]]
 
 
-def _t(a) -> torch.Tensor:
-    return torch.from_numpy(a)
+def _t(a, device: torch.device) -> torch.Tensor:
+    # Sampled batches are numpy on the CPU; the networks may live on a GPU.
+    return torch.from_numpy(a).to(device, non_blocking=True)
 
 
 def _at(q: torch.Tensor, action) -> torch.Tensor:
-    return q.gather(-1, _t(action).long().unsqueeze(-1)).squeeze(-1)
+    return q.gather(-1, _t(action, q.device).long().unsqueeze(-1)).squeeze(-1)
 
 
 def poaql_loss(
@@ -38,31 +39,32 @@ def poaql_loss(
 ) -> tuple[torch.Tensor, Metrics]:
     """MSE of Q_e against the egoistic target plus MSE of Q_a against eq. 4 / eq. 5."""
     assert online.alt is not None and target.alt is not None
+    dev = online.device
     x = online.inputs(ego.obs)
     q = _at(online.ego(x), ego.action)
     with torch.no_grad():
         xn = target.inputs(ego.next_obs)
         qn = _at(target.ego(xn), ego.next_action)
-        y = egoistic_target(_t(ego.ret), _t(ego.discount), qn, xn.moving)
+        y = egoistic_target(_t(ego.ret, dev), _t(ego.discount, dev), qn, xn.moving)
     loss_ego = F.mse_loss(q, y)
     metrics = {"loss_ego": loss_ego.item(), "q_ego": q.mean().item()}
     loss = loss_ego
     if alt is not None and alt.ret.shape[0]:
         radius = online.radius
         xa = online.inputs(alt.obs)
-        rel = _t(alt.relative).float() / radius
+        rel = _t(alt.relative, dev).float() / radius
         qa = _at(online.alt(xa, rel), alt.action)
         with torch.no_grad():
             xan = target.inputs(alt.next_obs)
-            rel_n = _t(alt.next_relative).float() / radius
+            rel_n = _t(alt.next_relative, dev).float() / radius
             q_alt_next = _at(target.alt(xan, rel_n), alt.next_action)
             q_ego_next = _at(target.ego(xan), alt.next_action)
             ya = altruistic_target(
-                _t(alt.ret),
-                _t(alt.discount),
+                _t(alt.ret, dev),
+                _t(alt.discount, dev),
                 q_alt_next,
                 q_ego_next,
-                _t(alt.observed),
+                _t(alt.observed, dev),
                 xan.moving,
             )
         loss_alt = F.mse_loss(qa, ya)
@@ -75,10 +77,11 @@ def iql_loss(
     online: QModel, target: QModel, ego: EgoSamples, alt: AltSamples | None
 ) -> tuple[torch.Tensor, Metrics]:
     """Independent Q-learning on the team (iql-team) or individual (iql-penalty) return."""
+    dev = online.device
     q = _at(online.ego(online.inputs(ego.obs)), ego.action)
     with torch.no_grad():
         qn = _at(target.ego(target.inputs(ego.next_obs)), ego.next_action)
-        y = independent_target(_t(ego.ret), _t(ego.discount), qn)
+        y = independent_target(_t(ego.ret, dev), _t(ego.discount, dev), qn)
     loss = F.mse_loss(q, y)
     return loss, {"loss_ego": loss.item(), "q_ego": q.mean().item()}
 
@@ -92,12 +95,13 @@ def vdn_loss(
 ) -> tuple[torch.Tensor, Metrics]:
     """VDN: Q_tot = sum_i Q_i(O_i, A_i) against the team return (joint samples [S, N])."""
     s, n = ego.action.shape
-    mask = torch.ones(s, n)  # every agent is real here; padding would be False
+    dev = online.device
+    mask = torch.ones(s, n, device=dev)  # every agent is real here; padding would be False
     q = _at(online.ego(online.inputs(_flat(ego.obs))), ego.action.reshape(-1)).reshape(s, n)
     q_tot = (q * mask).sum(-1)
     with torch.no_grad():
         qn = _at(target.ego(target.inputs(_flat(ego.next_obs))), ego.next_action.reshape(-1))
-        y = vdn_target(_t(ego.ret), _t(ego.discount), qn.reshape(s, n), mask)
+        y = vdn_target(_t(ego.ret, dev), _t(ego.discount, dev), qn.reshape(s, n), mask)
     loss = F.mse_loss(q_tot, y)
     return loss, {"loss_ego": loss.item(), "q_tot": q_tot.mean().item()}
 

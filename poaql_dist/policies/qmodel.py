@@ -32,8 +32,14 @@ class QModel(nn.Module):
         self.ego = EgoisticNet(cfg.env, cfg.model, with_status=not self.altruistic)
         self.alt = AltruisticNet(cfg.env, cfg.model) if self.altruistic else None
 
-    def inputs(self, rec: AgentRecord, device: torch.device | str = "cpu") -> Inputs:
-        return decode(rec, self.fov, ACTION_HISTORY_DISCOUNT, device)
+    @property
+    def device(self) -> torch.device:
+        """Where the parameters are (the learner may move them to a GPU)."""
+        return next(self.parameters()).device
+
+    def inputs(self, rec: AgentRecord, device: torch.device | str | None = None) -> Inputs:
+        """Decoded network inputs, on the model's device unless told otherwise."""
+        return decode(rec, self.fov, ACTION_HISTORY_DISCOUNT, device or self.device)
 
     def parameter_counts(self) -> dict[str, int]:
         counts = {"egoistic": parameter_count(self.ego)}
@@ -55,12 +61,13 @@ class QModel(nn.Module):
         if i_idx.size:
             j_idx = (i_idx // n) * n + nb[i_idx, k_idx]
             pos = rec.position.astype(np.float32)
-            rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius)
+            dev = q.device
+            rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius).to(dev)
             features = self.alt.agent_features(x)
-            j_t = torch.from_numpy(j_idx)
+            j_t = torch.from_numpy(j_idx).to(dev)
             qa = self.alt.pair_values(features[j_t], rel, x.goal_offset[j_t])
             qa = qa * x.moving[j_t].unsqueeze(-1)
-            q = q.index_add(0, torch.from_numpy(i_idx), qa)
+            q = q.index_add(0, torch.from_numpy(i_idx).to(dev), qa)
         return q.reshape(b, n, -1)
 
 
@@ -79,7 +86,7 @@ class LearnedPolicy:
 
     @torch.no_grad()
     def values(self, obs: AgentObs) -> np.ndarray:
-        return self.model.agent_values(obs).numpy()
+        return self.model.agent_values(obs).cpu().numpy()
 
     def greedy(self, obs: AgentObs) -> np.ndarray:
         return rank_actions(self.values(obs), obs.valid)[0]

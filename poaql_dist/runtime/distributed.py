@@ -15,8 +15,27 @@ from typing import Any
 
 import numpy as np
 
-from poaql_dist.config import Config
+from poaql_dist.config import Config, ConfigError
 from poaql_dist.runtime.driver import Counters, Progress, Trainer
+
+
+def check_resources(cfg: Config, available: dict[str, float]) -> None:
+    """Refuse at start what Ray would otherwise leave pending forever: an actor that asks for
+    more GPUs or CPUs than the whole cluster has is never scheduled, and the run would hang."""
+    rt = cfg.runtime
+    gpus = available.get("GPU", 0.0)
+    if rt.learner_num_gpus > gpus:
+        raise ConfigError(
+            f"runtime.learner_num_gpus={rt.learner_num_gpus:g} but the Ray cluster has "
+            f"{gpus:g} GPUs: use a GPU node (deploy/cluster-aws.yaml ray.head.gpu) or set it to 0"
+        )
+    cpus = available.get("CPU", 0.0)
+    biggest = max(rt.worker_cpus, rt.learner_cpus)
+    if biggest > cpus:
+        raise ConfigError(
+            f"an actor asks for {biggest:g} CPUs (runtime.worker_cpus / learner_cpus) but the "
+            f"Ray cluster has {cpus:g}"
+        )
 
 
 class RayParts:
@@ -49,6 +68,7 @@ class RayParts:
             self.started_ray = True
             if context.dashboard_url:
                 print(f"Ray dashboard: http://{context.dashboard_url}", file=sys.stderr)
+        check_resources(cfg, ray.cluster_resources())
         self.actors = ray_actors.start_actors(cfg, run_dir, resume=counters.env_steps > 0)
         self.coordinator = self.actors["coordinator"]
         self.learner = self.actors["learner"]
