@@ -250,3 +250,32 @@ def test_movingai_cases(tmp_path: Path) -> None:
     yaml_file = tmp_path / "files.yaml"
     yaml_file.write_text(f"- {{map_file: {DATA / 'empty-8-8.map'}, agents: 4}}\n")
     assert load_cases(yaml_file) == [case]
+
+
+def test_eval_runs_a_checkpoint_under_its_own_conflict_mode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A penalty-trained checkpoint is evaluated under `penalty` unless told otherwise."""
+    from poaql_dist.config import load_config
+    from poaql_dist.learning.learner import Learner
+    from poaql_dist.runtime.checkpoint import save_checkpoint
+
+    cfg = load_config(None, ["train.method=iql-penalty", "env.conflict_mode=penalty"])
+    learner = Learner(cfg)
+    save_checkpoint(tmp_path / "ck", 1, {"config": cfg.to_dict(), "learner": learner.state_dict()})
+    seen: list[str] = []
+
+    def fake_evaluate(policy, name, cases, episodes, out, **kw):
+        seen.append(kw["conflict_mode"])
+        return evaluate(policy, name, cases[:1], 1, out, **kw)
+
+    import poaql_dist.evaluation.runner as runner
+
+    monkeypatch.setattr(runner, "evaluate", fake_evaluate)
+    common = ["--cases", "train", "--episodes", "1", "--out", str(tmp_path / "e")]
+    assert _run("eval", "--checkpoint", str(tmp_path / "ck"), *common) == 0
+    assert (
+        _run("eval", "--checkpoint", str(tmp_path / "ck"), "--conflict-mode", "bans", *common) == 0
+    )
+    assert _run("eval", "--policy", "greedy", *common) == 0
+    assert seen == ["penalty", "bans", "bans"]

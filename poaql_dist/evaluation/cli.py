@@ -58,21 +58,25 @@ def _cases(args: argparse.Namespace) -> list[EvalCase]:
         raise _user_error(str(exc)) from None
 
 
-def _policy(args: argparse.Namespace) -> tuple[Policy, str]:
+def _policy(args: argparse.Namespace) -> tuple[Policy, str, str]:
+    """(policy, its name in the tables, the conflict mode to evaluate it under)."""
     if args.checkpoint:
         try:
-            from poaql_dist.policies.learned import load_policy
+            from poaql_dist.policies.learned import load_model
+            from poaql_dist.policies.qmodel import LearnedPolicy
         except ImportError as exc:
             raise _user_error(f"--checkpoint: cannot import the learned policies: {exc}") from None
         name = args.name or Path(args.checkpoint).stem or "learned"
-        policy: Policy = load_policy(args.checkpoint)
-        return policy, name
+        model, cfg = load_model(args.checkpoint)
+        # A penalty-trained policy is evaluated under the resolution it was trained with.
+        return LearnedPolicy(model), name, args.conflict_mode or cfg.env.conflict_mode
     from poaql_dist.policies.reference import make_policy
 
     try:
-        return make_policy(args.policy, seed=args.seed), args.name or args.policy
+        policy = make_policy(args.policy, seed=args.seed)
     except ValueError as exc:
         raise _user_error(str(exc)) from None
+    return policy, args.name or args.policy, args.conflict_mode or "bans"
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -82,7 +86,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.batch is not None and args.batch < 1:
         raise _user_error(f"--batch must be >= 1, got {args.batch}")
     cases = _cases(args)
-    policy, name = _policy(args)
+    policy, name, conflict_mode = _policy(args)
     from poaql_dist.evaluation.runner import evaluate, summarize, summary_markdown
 
     out = Path(args.out or f"runs/eval-{name}")
@@ -94,7 +98,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         out,
         batch=args.batch,
         base_seed=args.seed,
-        conflict_mode=args.conflict_mode,
+        conflict_mode=conflict_mode,
     )
     print(summary_markdown(summarize(table)))
     print(f"wrote {out}/episodes.parquet, summary.md, summary.json, criteria.png")
@@ -170,8 +174,9 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--conflict-mode",
         choices=["bans", "penalty"],
-        default="bans",
-        help="conflict resolution of the env: bans (paper) or penalty (bans)",
+        default=None,
+        help="conflict resolution of the env: bans (paper) or penalty (default: the "
+        "checkpoint's own, bans for the reference policies)",
     )
     p.set_defaults(func=cmd_eval)
     return p
