@@ -4,6 +4,7 @@ one real subprocess training on a tiny recipe."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -89,6 +90,9 @@ def test_eval_jobs_cover_the_protocol_once_and_skip_written_ones(tmp_path: Path)
     assert {j.episodes for j in jobs if j.case.height < 100} == {7}
     costs = [j.cost for j in jobs]
     assert costs == sorted(costs, reverse=True)
+
+    only = eval_jobs(dataclasses.replace(plan, only=("pibt", "poaql")))
+    assert only == [j for j in jobs if j.policy in ("pibt", "poaql")]
 
     done = by_policy["pibt"][0]
     done.out.parent.mkdir(parents=True)

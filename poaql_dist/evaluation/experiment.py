@@ -92,6 +92,9 @@ class Plan:
     maps_dir: Path | None = None
     """Folder of the MovingAI maps; None skips the real-map cases."""
     stages: tuple[str, ...] = ("train", "eval", "report")
+    only: tuple[str, ...] = ()
+    """Evaluate only these policies (all when empty), e.g. to split the eval stage over
+    several processes or machines that share the experiment folder."""
     env: dict[str, str] = field(default_factory=dict)
     """Extra environment variables of the subprocesses."""
 
@@ -220,7 +223,8 @@ def eval_jobs(plan: Plan) -> list[EvalJob]:
                 episodes = plan.episodes
             out = plan.root / "eval" / policy / f"{case.name}.parquet"
             jobs.append(EvalJob(policy, case, episodes, checkpoints.get(policy), out))
-    return sorted((j for j in jobs if not j.out.is_file()), key=lambda j: -j.cost)
+    todo = [j for j in jobs if not j.out.is_file() and (not plan.only or j.policy in plan.only)]
+    return sorted(todo, key=lambda j: -j.cost)
 
 
 def run_eval_job(job: EvalJob) -> tuple[str, float]:

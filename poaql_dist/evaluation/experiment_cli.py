@@ -69,6 +69,7 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
         extra=tuple(extra),
         maps_dir=maps,
         stages=stages,
+        only=_names(args.only, None, "--only") if args.only else (),
     )
 
 
@@ -161,6 +162,11 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--results", default="RESULTS.md", help="report path (RESULTS.md)")
     p.add_argument("--configs", default="configs/paper", help="recipes folder (configs/paper)")
     p.add_argument("--notes", metavar="FILE.md", help="markdown to put under Notes in the report")
+    p.add_argument(
+        "--only",
+        metavar="POLICIES",
+        help="eval stage: only these policies, e.g. poaql,vdn (to split the work over processes)",
+    )
     p.add_argument(
         "--stage",
         action="append",
