@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from poaql_dist.env.batched import AgentObs, StepResult
-from poaql_dist.env.rules import LOADING, MOVING
+from poaql_dist.env.rules import LOADING, MOVING, STOP
 from poaql_dist.learning.emitter import EmitterSpec, SampleEmitter
 
 STATUS = {
@@ -199,3 +199,34 @@ def test_joint_samples_for_vdn():
     ego, _ = em.add(step(2), np.zeros((1, 2), np.int8), None)
     assert ego.action.shape == (1, 2) and ego.ret.tolist() == [-3.0]
     assert ego.next_action.tolist() == [[0, 5]]
+
+
+@pytest.mark.parametrize("learn_proposed", [False, True])
+def test_penalty_mode_learns_the_proposed_action(learn_proposed):
+    """Under `penalty` the sample's action is the move that was penalised, not the forced stop;
+    under `bans` it is the executed (resolved) action."""
+    spec = EmitterSpec(
+        n_step=1, gamma=1.0, radius=4, all_statuses=True, altruistic=False,
+        learn_proposed=learn_proposed,
+    )  # fmt: skip
+    em = SampleEmitter(spec, obs_at(0))
+    forced = step(0)._replace(
+        actions=np.array([[STOP, STOP]], np.int8), proposed=np.array([[3, 1]], np.int8)
+    )
+    em.add(forced, np.zeros((1, 2), np.int8), None)
+    ego, _ = em.add(step(1), np.zeros((1, 2), np.int8), None)
+    by_agent = {int(p[0]): int(a) for p, a in zip(ego.obs.position, ego.action, strict=True)}
+    assert by_agent == ({0: 3, 1: 1} if learn_proposed else {0: STOP, 1: STOP})
+
+
+def test_emitter_spec_learns_proposals_only_in_penalty_mode():
+    from poaql_dist.config import load_config
+    from poaql_dist.learning.methods import emitter_spec
+
+    for method, mode in [
+        ("poaql", "bans"),
+        ("iql-penalty", "penalty"),
+        ("poaql-penalty", "penalty"),
+    ]:
+        cfg = load_config(None, [f"train.method={method}", f"env.conflict_mode={mode}"])
+        assert emitter_spec(cfg).learn_proposed is (mode == "penalty")

@@ -41,6 +41,10 @@ class EmitterSpec:
     """Emit one joint sample per env step (VDN) instead of per-agent samples."""
     bootstrap_greedy: bool = False
     """Bootstrap from the greedy action at t+T instead of the executed one."""
+    learn_proposed: bool = False
+    """Learn the proposed action instead of the executed one (conflict mode `penalty`, see
+    docs/learning.md): the -5 belongs to the move that caused the conflict. Recording the
+    forced stop instead would charge the penalty to `stop` and teach agents to push on."""
 
 
 class SampleEmitter:
@@ -75,7 +79,7 @@ class SampleEmitter:
         """
         spec, b_all = self.spec, np.arange(self.batch)
         slot = self.step % self.slots
-        self.action[slot, b_all] = res.actions
+        self.action[slot, b_all] = res.proposed if spec.learn_proposed else res.actions
         self.greedy[slot, b_all] = greedy
         self.reward[slot, b_all] = res.rewards
         parts: list[tuple[EgoSamples | None, AltSamples | None]] = []

@@ -16,6 +16,7 @@ def emitter_spec(cfg: Config) -> EmitterSpec:
         gamma=t.gamma,
         radius=cfg.env.radius,
         bootstrap_greedy=t.bootstrap == "greedy",
+        learn_proposed=cfg.env.conflict_mode == "penalty",
     )
     if m in ("poaql", "poaql-penalty"):
         return spec(altruistic=True)
