@@ -80,7 +80,7 @@ def test_eval_jobs_cover_the_protocol_once_and_skip_written_ones(tmp_path: Path)
         by_policy.setdefault(j.policy, []).append(j)
     assert set(by_policy) == {"poaql", "greedy", "pibt"}
     # The training case is Table III's first case: 3 distinct cases, not 4.
-    assert [j.case for j in by_policy["poaql"]][::-1] == table3_cases()
+    assert [j.case for j in by_policy["poaql"]] == [table3_cases()[i] for i in (0, 2, 1)]
     assert table3_cases()[0] == train_case()
     assert sorted(j.case.name for j in by_policy["greedy"]) == sorted(c.name for c in paper_cases())
     assert len(by_policy["pibt"]) == 3
@@ -88,8 +88,10 @@ def test_eval_jobs_cover_the_protocol_once_and_skip_written_ones(tmp_path: Path)
     assert all(j.checkpoint is None for j in by_policy["greedy"] + by_policy["pibt"])
     assert {j.episodes for j in jobs if j.case.height == 100} == {3}
     assert {j.episodes for j in jobs if j.case.height < 100} == {7}
-    costs = [j.cost for j in jobs]
-    assert costs == sorted(costs, reverse=True)
+    order = [(j.tier, -j.cost) for j in jobs]
+    assert order == sorted(order)
+    assert [j.tier for j in jobs if j.case == train_case()] == [0, 0, 0]
+    assert {j.tier for j in by_policy["greedy"] if j.case not in table3_cases()} == {2}
 
     only = eval_jobs(dataclasses.replace(plan, only=("pibt", "poaql")))
     assert only == [j for j in jobs if j.policy in ("pibt", "poaql")]
@@ -113,8 +115,8 @@ def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
         direct = evaluate_case(make_policy(job.policy), case, 4, policy_name=job.policy)
         assert rows == [{**r, "wall_s_per_step": rows[i]["wall_s_per_step"]}
                         for i, r in enumerate(direct)]  # fmt: skip
-    line, _ = run_eval_job(jobs[0])
-    assert line.startswith("greedy 10x10-d0.2-n10: complete ")
+    # A job whose file appeared meanwhile (a split eval stage) is not redone.
+    assert run_eval_job(jobs[0]) == ("greedy 10x10-d0.2-n10: already written", 0.0)
 
     results = write_results(plan, ["poaql experiment paper --test"], notes="A note.")
     text = results.read_text()

@@ -188,6 +188,16 @@ class EvalJob:
         # Agent-steps of the horizon, a rough cost for scheduling the longest jobs first.
         return self.episodes * self.case.agents * 10 * self.case.width
 
+    @property
+    def tier(self) -> int:
+        """Order of the report's sections: training case, Table III, the 27 cases, real maps.
+        Jobs run tier by tier, so a stopped or time-boxed eval stage has the headline tables."""
+        if self.case == train_case():
+            return 0
+        if self.case in table3_cases():
+            return 1
+        return 3 if self.case.map_file else 2
+
 
 def _checkpoints(plan: Plan) -> dict[str, str]:
     # Only finished runs: a run still training (or stopped early) would be evaluated on a
@@ -197,7 +207,8 @@ def _checkpoints(plan: Plan) -> dict[str, str]:
 
 
 def eval_jobs(plan: Plan) -> list[EvalJob]:
-    """Every (policy, case) of the plan, costliest first, skipping those already written."""
+    """Every (policy, case) of the plan by tier, costliest first within a tier, skipping those
+    already written."""
     checkpoints = _checkpoints(plan)
     policies = [*checkpoints, *REFERENCES]
     grid = paper_cases()
@@ -224,7 +235,7 @@ def eval_jobs(plan: Plan) -> list[EvalJob]:
             out = plan.root / "eval" / policy / f"{case.name}.parquet"
             jobs.append(EvalJob(policy, case, episodes, checkpoints.get(policy), out))
     todo = [j for j in jobs if not j.out.is_file() and (not plan.only or j.policy in plan.only)]
-    return sorted(todo, key=lambda j: -j.cost)
+    return sorted(todo, key=lambda j: (j.tier, -j.cost))
 
 
 def run_eval_job(job: EvalJob) -> tuple[str, float]:
@@ -236,6 +247,8 @@ def run_eval_job(job: EvalJob) -> tuple[str, float]:
     from poaql_dist.policies.reference import Policy, make_policy
 
     start = time.perf_counter()
+    if job.out.is_file():  # another process of a split eval stage got there first
+        return f"{job.policy} {job.case.name}: already written", 0.0
     mode = "bans"
     policy: Policy
     if job.checkpoint is not None:
