@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -115,8 +118,19 @@ def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
         direct = evaluate_case(make_policy(job.policy), case, 4, policy_name=job.policy)
         assert rows == [{**r, "wall_s_per_step": rows[i]["wall_s_per_step"]}
                         for i, r in enumerate(direct)]  # fmt: skip
-    # A job whose file appeared meanwhile (a split eval stage) is not redone.
+    # A job whose file appeared meanwhile (a split eval stage) is not redone; one claimed by a
+    # live process is left to it; a claim left by a dead process is taken over.
     assert run_eval_job(jobs[0]) == ("greedy 10x10-d0.2-n10: already written", 0.0)
+    fresh = EvalJob("random", case, 1, None, tmp_path / "elsewhere" / f"{case.name}.parquet")
+    fresh.out.parent.mkdir(parents=True)
+    lock = fresh.out.with_suffix(".lock")
+    lock.write_text(f"{socket.gethostname()} {os.getppid()}")
+    assert run_eval_job(fresh) == ("random 10x10-d0.2-n10: taken by another process", 0.0)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock.write_text(f"{socket.gethostname()} {dead.pid}")
+    assert run_eval_job(fresh)[0].startswith("random 10x10-d0.2-n10: complete ")
+    assert fresh.out.is_file() and not lock.exists()
 
     results = write_results(plan, ["poaql experiment paper --test"], notes="A note.")
     text = results.read_text()

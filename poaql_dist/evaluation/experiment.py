@@ -18,6 +18,7 @@ down and give each its own log (logs/train-<method>.log).
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -238,17 +239,60 @@ def eval_jobs(plan: Plan) -> list[EvalJob]:
     return sorted(todo, key=lambda j: (j.tier, -j.cost))
 
 
+def _take(lock: Path) -> bool:
+    """Claim a job for this process with an exclusive lock file ("host pid"); a lock left by a
+    dead process on this host is taken over, so a killed eval stage loses nothing."""
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            host, _, pid = lock.read_text().partition(" ")
+            if host != socket.gethostname() or not pid.isdigit() or _alive(int(pid)):
+                return False
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(me)
+        return True
+    return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def run_eval_job(job: EvalJob) -> tuple[str, float]:
-    """Evaluate one job and write its parquet atomically; returns (summary line, seconds)."""
+    """Evaluate one job and write its parquet atomically; returns (summary line, seconds).
+
+    Several processes (or machines sharing the folder) may run the same eval stage: a job that
+    is written, or claimed by a live process, is skipped."""
+    start = time.perf_counter()
+    job.out.parent.mkdir(parents=True, exist_ok=True)
+    lock = job.out.with_suffix(".lock")
+    if job.out.is_file():
+        return f"{job.policy} {job.case.name}: already written", 0.0
+    if not _take(lock):
+        return f"{job.policy} {job.case.name}: taken by another process", 0.0
+    try:
+        return _evaluate_job(job, start)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
     from poaql_dist.policies.reference import Policy, make_policy
 
-    start = time.perf_counter()
-    if job.out.is_file():  # another process of a split eval stage got there first
-        return f"{job.policy} {job.case.name}: already written", 0.0
     mode = "bans"
     policy: Policy
     if job.checkpoint is not None:
@@ -261,7 +305,6 @@ def run_eval_job(job: EvalJob) -> tuple[str, float]:
         policy = make_policy(job.policy)
     rows = evaluate_case(policy, job.case, job.episodes, policy_name=job.policy, conflict_mode=mode)
     table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
-    job.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = job.out.with_suffix(".tmp")
     pq.write_table(table, tmp)
     tmp.replace(job.out)  # a crash never leaves a half-written case behind
