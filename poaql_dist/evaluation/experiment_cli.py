@@ -102,7 +102,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if "eval" in plan.stages and eval_all(plan):
         status = 1
     if "report" in plan.stages:
-        notes = Path(args.notes).read_text() if args.notes else ""
+        missing = [n for n in args.notes if not Path(n).is_file()]
+        if missing:
+            raise _user_error(f"--notes: {missing[0]}: no such file")
+        notes = "\n\n".join(Path(n).read_text().strip() for n in args.notes)
         out = write_results(plan, commands, notes)
         print(f"wrote {out} and {plan.root / 'figures'}/fig4-*.png")
     return status
@@ -161,7 +164,13 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--root", default="runs/paper", help="experiment folder (runs/paper)")
     p.add_argument("--results", default="RESULTS.md", help="report path (RESULTS.md)")
     p.add_argument("--configs", default="configs/paper", help="recipes folder (configs/paper)")
-    p.add_argument("--notes", metavar="FILE.md", help="markdown to put under Notes in the report")
+    p.add_argument(
+        "--notes",
+        action="append",
+        default=[],
+        metavar="FILE.md",
+        help="markdown to put under Notes in the report (repeatable, in order)",
+    )
     p.add_argument(
         "--only",
         metavar="POLICIES",

@@ -217,8 +217,9 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         f"`{plan.root}` at revision {_revision()}.",
         f"Hardware: {_hardware()}.",
         f"Training budget: {plan.budget:g} x 120 min = **{plan.minutes:g} min of wall-clock per "
-        f"method** ({'serial' if not plan.workers else f'{plan.workers} Ray rollout workers'}, "
-        f"{plan.parallel} trainings at once). Episodes per case: {plan.episodes} "
+        f"method** ({'serial' if not plan.workers else f'{plan.workers} Ray rollout workers'}"
+        "; the commands below say how many trainings shared the machine). "
+        f"Episodes per case: {plan.episodes} "
         f"(100 x 100 cases: {plan.episodes_100}; real maps: {plan.episodes_maps}).",
         "",
         "## Commands",
