@@ -106,7 +106,14 @@ def test_eval_jobs_cover_the_protocol_once_and_skip_written_ones(tmp_path: Path)
 
 
 def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
-    plan = Plan(root=tmp_path, methods=(), generalize=("greedy", "pibt"), episodes=4)
+    plan = Plan(
+        root=tmp_path,
+        results=tmp_path / "RESULTS.md",
+        artifacts=tmp_path / "art",
+        methods=(),
+        generalize=("greedy", "pibt"),
+        episodes=4,
+    )
     case = train_case()
     jobs = [
         EvalJob(p, case, 4, None, tmp_path / "eval" / p / f"{case.name}.parquet")
@@ -147,7 +154,13 @@ def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
     assert "POAQL at or beyond Table II: **not measured**" in text
     assert "**Incomplete:**" in text  # the other 26 cases of greedy and pibt have not run
     for key in ("soc", "complete_rate", "success_rate"):
-        assert (tmp_path / "figures" / f"fig4-{key}.png").stat().st_size > 10_000
+        assert (tmp_path / "art" / f"fig4-{key}.png").stat().st_size > 10_000
+    assert "](art/fig4-soc.png)" in text
+    episodes = pq.read_table(tmp_path / "art" / "episodes.parquet")
+    assert episodes.num_rows == 8 and set(episodes.column("policy").to_pylist()) == {
+        "greedy",
+        "pibt",
+    }
     greedy = summary[("greedy", case.name)]
     gap = greedy["soc"] / pibt["soc"]
     assert f"x{gap:.2f}PIBT" in text and not math.isnan(gap)

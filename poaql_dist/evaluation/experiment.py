@@ -66,9 +66,12 @@ class Plan:
     """What one `poaql experiment paper` invocation trains and evaluates."""
 
     root: Path = Path("runs/paper")
-    """Folder of the experiment: train/, eval/, logs/, figures/."""
+    """Folder of the experiment: train/, eval/, logs/ (git-ignored working state)."""
     results: Path = Path("RESULTS.md")
     """The report written by the report stage."""
+    artifacts: Path = Path("docs/results")
+    """What the report links to, meant to be committed with it: the Fig. 4 PNGs and
+    episodes.parquet (every evaluated episode, so each number in the report can be checked)."""
     budget: float = 1.0
     """Training wall-clock per method, as a share of 120 minutes."""
     methods: tuple[str, ...] = METHODS

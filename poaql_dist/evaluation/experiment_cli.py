@@ -57,6 +57,7 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
     return Plan(
         root=Path(args.root),
         results=Path(args.results),
+        artifacts=Path(args.artifacts),
         budget=args.budget,
         methods=METHODS if args.methods == "all" else _names(args.methods, METHODS, "--methods"),
         configs=Path(args.configs),
@@ -107,7 +108,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             raise _user_error(f"--notes: {missing[0]}: no such file")
         notes = "\n\n".join(Path(n).read_text().strip() for n in args.notes)
         out = write_results(plan, commands, notes)
-        print(f"wrote {out} and {plan.root / 'figures'}/fig4-*.png")
+        print(f"wrote {out}, {plan.artifacts}/fig4-*.png and {plan.artifacts}/episodes.parquet")
     return status
 
 
@@ -163,6 +164,11 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-maps", action="store_true", help="skip the real-map cases")
     p.add_argument("--root", default="runs/paper", help="experiment folder (runs/paper)")
     p.add_argument("--results", default="RESULTS.md", help="report path (RESULTS.md)")
+    p.add_argument(
+        "--artifacts",
+        default="docs/results",
+        help="folder of the report's figures and episodes.parquet (docs/results)",
+    )
     p.add_argument("--configs", default="configs/paper", help="recipes folder (configs/paper)")
     p.add_argument(
         "--notes",

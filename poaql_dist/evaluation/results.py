@@ -202,12 +202,12 @@ def goal_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> li
 
 
 def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
-    """Write plan.results and its figures (under plan.root/figures) from what exists."""
+    """Write plan.results, its figures and episodes.parquet (plan.artifacts) from what exists."""
     from poaql_dist.evaluation.plots import plot_criterion_grid
 
     summary = load_summary(plan)
     policies = _policies(plan)
-    figures = plan.root / "figures"
+    figures = plan.artifacts
     out = plan.results
     rel = os.path.relpath(figures, out.parent)
     lines = [
@@ -323,6 +323,16 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
             + (" ..." if len(missing) > 12 else ""),
             "",
         ]
+    files = sorted((plan.root / "eval").glob("*/*.parquet"))
+    if files:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from poaql_dist.evaluation.runner import EPISODE_SCHEMA
+
+        figures.mkdir(parents=True, exist_ok=True)
+        episodes = pa.concat_tables(pq.read_table(f).cast(EPISODE_SCHEMA) for f in files)
+        pq.write_table(episodes, figures / "episodes.parquet", compression="zstd")
     grid_rows = [r for (p, c), r in summary.items() if p in grid_policies]
     if grid_rows:
         for key in ("soc", "complete_rate", "success_rate"):
