@@ -26,3 +26,15 @@ def test_committed_checkpoint_beats_greedy():
     assert mean(learned, "complete_rate") > mean(greedy, "complete_rate") + 0.2
     assert mean(learned, "soc") < mean(greedy, "soc") / 2
     assert mean(learned, "success") > mean(greedy, "success")
+
+
+def test_committed_checkpoint_renders(tmp_path: Path) -> None:
+    """`poaql render --checkpoint checkpoints/poaql-10x10` works on a fresh clone."""
+    from PIL import Image
+
+    from poaql_dist.cli import main
+
+    out = tmp_path / "frame.png"
+    argv = ["render", "--checkpoint", str(CHECKPOINT), "--size", "10", "--density", "0.2"]
+    assert main([*argv, "--agents", "10", "--seed", "0", "--out", str(out)]) == 0
+    assert Image.open(out).size[0] > 100

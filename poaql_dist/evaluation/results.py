@@ -229,8 +229,6 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         "```",
         "",
     ]
-    if notes:
-        lines += ["## Notes", "", notes.strip(), ""]
     lines += [
         "## Training (the paper's Table II fps column, on this machine)",
         "",
@@ -333,6 +331,8 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         figures.mkdir(parents=True, exist_ok=True)
         episodes = pa.concat_tables(pq.read_table(f).cast(EPISODE_SCHEMA) for f in files)
         pq.write_table(episodes, figures / "episodes.parquet", compression="zstd")
+    if notes:  # after the numbers: readers look at the tables first
+        lines += ["## Notes", "", notes.strip(), ""]
     grid_rows = [r for (p, c), r in summary.items() if p in grid_policies]
     if grid_rows:
         for key in ("soc", "complete_rate", "success_rate"):
