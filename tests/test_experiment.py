@@ -212,3 +212,16 @@ def test_train_stage_trains_to_the_budget_then_skips(tmp_path: Path) -> None:
     log = (plan.root / "logs" / "train-poaql.log").read_text()
     assert "final checkpoint" in log
     assert train_all(plan) == {}  # done: nothing is started again
+
+
+def test_report_only_invocations_are_listed_but_not_logged(tmp_path: Path) -> None:
+    common = ["experiment", "paper", "--root", str(tmp_path / "exp"), "--no-maps"]
+    out = ["--results", str(tmp_path / "R.md"), "--artifacts", str(tmp_path / "art")]
+    assert main([*common, "--stage", "eval", "--only", "nobody", "--methods", ""]) == 0
+    log = (tmp_path / "exp" / "commands.txt").read_text()
+    assert log.count("poaql experiment paper") == 1 and "--only nobody" in log
+    for _ in range(2):
+        assert main([*common, "--stage", "report", *out]) == 0
+    assert (tmp_path / "exp" / "commands.txt").read_text() == log
+    text = (tmp_path / "R.md").read_text()
+    assert text.count("(this report)") == 1 and "--only nobody" in text

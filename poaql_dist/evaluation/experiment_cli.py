@@ -75,12 +75,17 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
 
 
 def _record(plan: Any, argv: list[str]) -> list[str]:
-    """Append this invocation to root/commands.txt and return every recorded command."""
+    """Append this invocation to root/commands.txt and return every recorded command.
+
+    A report-only invocation produces no results, so it is not logged; it is listed last."""
     plan.root.mkdir(parents=True, exist_ok=True)
     log = plan.root / "commands.txt"
-    stamp = f"{datetime.now(UTC):%Y-%m-%d %H:%M}"
+    line = [f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC", f"poaql {shlex.join(argv)}"]
+    if plan.stages == ("report",):
+        before = log.read_text().splitlines() if log.is_file() else []
+        return [*before, line[0] + " (this report)", line[1]]
     with log.open("a") as f:
-        f.write(f"# {stamp} UTC\npoaql {shlex.join(argv)}\n")
+        f.write("\n".join(line) + "\n")
     return log.read_text().splitlines()
 
 
