@@ -74,7 +74,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _instance_env(args: argparse.Namespace):
+def _instance_env(args: argparse.Namespace, conflict_mode: str = "bans"):
     """A batch-1 env for --size/--density/--agents, --map with --agents, or --scen."""
     import numpy as np
 
@@ -90,29 +90,39 @@ def _instance_env(args: argparse.Namespace):
         )
     else:
         cfg = EnvConfig(
-            height=args.size, width=args.size, density=args.density, num_agents=args.agents
+            height=args.size,
+            width=args.size,
+            density=args.density,
+            num_agents=args.agents,
+            conflict_mode=conflict_mode,
         )
         return WarehouseEnv(cfg, batch=1, autoreset=False)
-    cfg = EnvConfig(height=inst.height, width=inst.width, density=0.0, num_agents=inst.num_agents)
+    cfg = EnvConfig(
+        height=inst.height,
+        width=inst.width,
+        density=0.0,
+        num_agents=inst.num_agents,
+        conflict_mode=conflict_mode,
+    )
     return WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     from poaql_dist.render import render_rollout
 
-    try:
-        env = _instance_env(args)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
     policy: Policy
+    mode = "bans"
     if args.checkpoint:
-        from poaql_dist.policies.learned import load_policy
+        from poaql_dist.policies.learned import load_model
+        from poaql_dist.policies.qmodel import LearnedPolicy
         from poaql_dist.runtime.checkpoint import CheckpointError
 
         try:
-            policy = load_policy(args.checkpoint)
+            model, ckpt_cfg = load_model(args.checkpoint)
         except CheckpointError as exc:
             raise UserError(str(exc)) from None
+        # A penalty-trained policy plays under the resolution it was trained with.
+        policy, mode = LearnedPolicy(model), ckpt_cfg.env.conflict_mode
         label = f"checkpoint {Path(args.checkpoint).name}"
     else:
         from poaql_dist.policies.reference import make_policy
@@ -122,6 +132,10 @@ def cmd_render(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UserError(str(exc)) from None
         label = args.policy
+    try:
+        env = _instance_env(args, mode)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     try:
         out = render_rollout(env, policy.act, args.out, label, args.seed, args.max_frames)
     except ValueError as exc:

@@ -279,3 +279,29 @@ def test_eval_runs_a_checkpoint_under_its_own_conflict_mode(
     )
     assert _run("eval", "--policy", "greedy", *common) == 0
     assert seen == ["penalty", "bans", "bans"]
+
+
+def test_render_plays_a_checkpoint_under_its_own_conflict_mode(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from poaql_dist import render
+    from poaql_dist.cli import main
+    from poaql_dist.config import load_config
+    from poaql_dist.learning.learner import Learner
+    from poaql_dist.runtime.checkpoint import save_checkpoint
+
+    cfg = load_config(None, ["train.method=poaql-penalty", "env.conflict_mode=penalty"])
+    save_checkpoint(
+        tmp_path / "ck", 1, {"config": cfg.to_dict(), "learner": Learner(cfg).state_dict()}
+    )
+    modes: list[str] = []
+
+    def fake_render(env, act, out, label, seed, max_frames):
+        modes.append(env.config.conflict_mode)
+        return out
+
+    monkeypatch.setattr(render, "render_rollout", fake_render)
+    common = ["--size", "6", "--density", "0.1", "--agents", "3", "--out", str(tmp_path / "x.png")]
+    assert main(["render", "--checkpoint", str(tmp_path / "ck"), *common]) == 0
+    assert main(["render", "--policy", "greedy", *common]) == 0
+    assert modes == ["penalty", "bans"]
