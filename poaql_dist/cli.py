@@ -113,16 +113,13 @@ def cmd_render(args: argparse.Namespace) -> int:
     policy: Policy
     mode = "bans"
     if args.checkpoint:
-        from poaql_dist.policies.learned import load_model
-        from poaql_dist.policies.qmodel import LearnedPolicy
+        from poaql_dist.policies.learned import load_policy_and_mode
         from poaql_dist.runtime.checkpoint import CheckpointError
 
         try:
-            model, ckpt_cfg = load_model(args.checkpoint)
+            policy, mode = load_policy_and_mode(args.checkpoint)
         except CheckpointError as exc:
             raise UserError(str(exc)) from None
-        # A penalty-trained policy plays under the resolution it was trained with.
-        policy, mode = LearnedPolicy(model), ckpt_cfg.env.conflict_mode
         label = f"checkpoint {Path(args.checkpoint).name}"
     else:
         from poaql_dist.policies.reference import make_policy

@@ -62,14 +62,12 @@ def _policy(args: argparse.Namespace) -> tuple[Policy, str, str]:
     """(policy, its name in the tables, the conflict mode to evaluate it under)."""
     if args.checkpoint:
         try:
-            from poaql_dist.policies.learned import load_model
-            from poaql_dist.policies.qmodel import LearnedPolicy
+            from poaql_dist.policies.learned import load_policy_and_mode
         except ImportError as exc:
             raise _user_error(f"--checkpoint: cannot import the learned policies: {exc}") from None
         name = args.name or Path(args.checkpoint).stem or "learned"
-        model, cfg = load_model(args.checkpoint)
-        # A penalty-trained policy is evaluated under the resolution it was trained with.
-        return LearnedPolicy(model), name, args.conflict_mode or cfg.env.conflict_mode
+        learned, mode = load_policy_and_mode(args.checkpoint)
+        return learned, name, args.conflict_mode or mode
     from poaql_dist.policies.reference import make_policy
 
     try:

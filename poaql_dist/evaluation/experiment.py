@@ -299,11 +299,9 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     mode = "bans"
     policy: Policy
     if job.checkpoint is not None:
-        from poaql_dist.policies.learned import load_model
-        from poaql_dist.policies.qmodel import LearnedPolicy
+        from poaql_dist.policies.learned import load_policy_and_mode
 
-        model, cfg = load_model(job.checkpoint)
-        policy, mode = LearnedPolicy(model), cfg.env.conflict_mode  # its own resolution
+        policy, mode = load_policy_and_mode(job.checkpoint)
     else:
         policy = make_policy(job.policy)
     rows = evaluate_case(policy, job.case, job.episodes, policy_name=job.policy, conflict_mode=mode)

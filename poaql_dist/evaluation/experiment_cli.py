@@ -9,13 +9,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.evaluation.cli import _user_error
+
 STAGES = ("train", "eval", "report")
-
-
-def _user_error(message: str) -> Exception:
-    from poaql_dist.cli import UserError  # lazy: poaql_dist.cli imports this module
-
-    return UserError(message)
 
 
 def _names(value: str, allowed: tuple[str, ...] | None, what: str) -> tuple[str, ...]:

@@ -16,6 +16,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
+import pyarrow.parquet as pq
+
 from poaql_dist.evaluation.cases import PAPER_FIGURES, paper_cases, train_case
 from poaql_dist.evaluation.experiment import (
     PAPER_NAME,
@@ -25,7 +28,7 @@ from poaql_dist.evaluation.experiment import (
     table3_cases,
     trained_minutes,
 )
-from poaql_dist.evaluation.runner import summarize
+from poaql_dist.evaluation.runner import read_episodes, summarize
 
 
 def _fmt(value: Any, spec: str) -> str:
@@ -34,24 +37,22 @@ def _fmt(value: Any, spec: str) -> str:
     return format(value, spec)
 
 
-def load_summary(plan: Plan) -> dict[tuple[str, str], dict[str, Any]]:
-    """(policy, case name) -> summary row, over every eval file written so far."""
+def load_episodes(plan: Plan) -> pa.Table | None:
+    """Every episode of every eval file written so far (None when there is none)."""
     files = sorted((plan.root / "eval").glob("*/*.parquet"))
-    if not files:
-        return {}
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    return read_episodes(files) if files else None
 
-    from poaql_dist.evaluation.runner import EPISODE_SCHEMA
 
-    table = pa.concat_tables(pq.read_table(f).cast(EPISODE_SCHEMA) for f in files)
-    return {(r["policy"], r["case"]): r for r in summarize(table)}
+def load_summary(
+    plan: Plan, episodes: pa.Table | None = None
+) -> dict[tuple[str, str], dict[str, Any]]:
+    """(policy, case name) -> summary row, over every eval file written so far."""
+    table = load_episodes(plan) if episodes is None else episodes
+    return {} if table is None else {(r["policy"], r["case"]): r for r in summarize(table)}
 
 
 def training_rows(plan: Plan) -> list[dict[str, Any]]:
     """One row per trained method: budget spent, steps, updates, rates, last periodic eval."""
-    import pyarrow.parquet as pq
-
     rows = []
     for method in plan.methods:
         path = plan.run_dir(method) / "metrics.parquet"
@@ -205,7 +206,8 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
     """Write plan.results, its figures and episodes.parquet (plan.artifacts) from what exists."""
     from poaql_dist.evaluation.plots import plot_criterion_grid
 
-    summary = load_summary(plan)
+    episodes = load_episodes(plan)
+    summary = load_summary(plan, episodes)
     policies = _policies(plan)
     figures = plan.artifacts
     out = plan.results
@@ -321,15 +323,8 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
             + (" ..." if len(missing) > 12 else ""),
             "",
         ]
-    files = sorted((plan.root / "eval").glob("*/*.parquet"))
-    if files:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        from poaql_dist.evaluation.runner import EPISODE_SCHEMA
-
+    if episodes is not None:
         figures.mkdir(parents=True, exist_ok=True)
-        episodes = pa.concat_tables(pq.read_table(f).cast(EPISODE_SCHEMA) for f in files)
         pq.write_table(episodes, figures / "episodes.parquet", compression="zstd")
     if notes:  # after the numbers: readers look at the tables first
         lines += ["## Notes", "", notes.strip(), ""]

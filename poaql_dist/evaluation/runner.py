@@ -286,14 +286,21 @@ def evaluate(
     return table
 
 
+def read_episodes(files: Sequence[str | Path]) -> pa.Table:
+    """Episode rows of several parquet files in one table, in EPISODE_SCHEMA."""
+    if not files:
+        raise ValueError("read_episodes: no episode files given")
+    return pa.concat_tables(
+        pq.read_table(f).select(EPISODE_SCHEMA.names).cast(EPISODE_SCHEMA) for f in files
+    )
+
+
 def combine(out_dirs: Sequence[str | Path]) -> pa.Table:
     """The episodes of several evaluation outputs in one table (e.g. one per policy)."""
-    tables = []
-    for d in out_dirs:
-        path = Path(d) / "episodes.parquet"
+    paths = [Path(d) / "episodes.parquet" for d in out_dirs]
+    for path in paths:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no episodes.parquet (not an evaluation output?)")
-        tables.append(pq.read_table(path).select(EPISODE_SCHEMA.names).cast(EPISODE_SCHEMA))
-    if not tables:
+    if not paths:
         raise ValueError("combine: no evaluation outputs given")
-    return pa.concat_tables(tables)
+    return read_episodes(paths)

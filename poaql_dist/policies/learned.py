@@ -21,5 +21,11 @@ def load_model(path: str | Path) -> tuple[QModel, Config]:
 
 
 def load_policy(path: str | Path, epsilon: float = 0.0) -> LearnedPolicy:
-    model, _ = load_model(path)
-    return LearnedPolicy(model, epsilon=epsilon)
+    return load_policy_and_mode(path, epsilon)[0]
+
+
+def load_policy_and_mode(path: str | Path, epsilon: float = 0.0) -> tuple[LearnedPolicy, str]:
+    """The policy and the conflict mode it was trained under: a penalty-trained checkpoint is
+    evaluated and rendered under `penalty`, the resolution its values were learned for."""
+    model, cfg = load_model(path)
+    return LearnedPolicy(model, epsilon=epsilon), cfg.env.conflict_mode
