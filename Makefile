@@ -6,6 +6,8 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 WORKERS ?= 2
 CONFIG  ?= configs/local.yaml
+# Extra `poaql train` options, e.g. ARGS="--set train.max_minutes=120".
+ARGS    ?=
 
 .PHONY: venv test test-cluster test-fast lint format bench train-local reproduce clean
 
@@ -43,9 +45,9 @@ bench: $(STAMP)
 # RESUME=runs/<name> continues a run instead of starting one.
 train-local: $(STAMP)
 ifdef RESUME
-	$(BIN)/poaql train --resume $(RESUME) --workers $(WORKERS)
+	$(BIN)/poaql train --resume $(RESUME) --workers $(WORKERS) $(ARGS)
 else
-	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS)
+	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS) $(ARGS)
 endif
 
 # The paper's experiment (poaql experiment paper --help): BUDGET=1 gives every method 120 min of

@@ -26,7 +26,8 @@ def instance(picture: str, goals: dict[str, tuple[int, int]] | None = None) -> I
     letters = sorted(ch for ch in marks if ch.isupper())
     goals = dict(goals or {})
     for ch in letters:
-        goals.setdefault(ch, marks[ch.lower()])
+        if ch not in goals:  # (setdefault would look the lower-case mark up regardless)
+            goals[ch] = marks[ch.lower()]
     starts = np.array([marks[ch] for ch in letters], dtype=np.int64)
     goal_arr = np.array([goals[ch] for ch in letters], dtype=np.int64)
     return Instance(obstacles, starts, goal_arr, name="drawn")

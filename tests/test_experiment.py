@@ -89,7 +89,9 @@ def test_eval_jobs_cover_the_protocol_once_and_skip_written_ones(tmp_path: Path)
     assert len(by_policy["pibt"]) == 3
     assert all(j.checkpoint == str(plan.run_dir("poaql")) for j in by_policy["poaql"])
     assert all(j.checkpoint is None for j in by_policy["greedy"] + by_policy["pibt"])
-    assert {j.episodes for j in jobs if j.case.height == 100} == {3}
+    big = [j for j in jobs if j.case.height == 100]
+    assert {j.episodes for j in big if j.case not in table3_cases()} == {3}
+    assert {j.episodes for j in big if j.case in table3_cases()} == {7}  # a goal: full count
     assert {j.episodes for j in jobs if j.case.height < 100} == {7}
     order = [(j.tier, -j.cost) for j in jobs]
     assert order == sorted(order)
@@ -146,7 +148,7 @@ def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
     assert set(summary) == {("greedy", case.name), ("pibt", case.name)}
     assert pibt["episodes"] == 4
     row = (
-        f"| pibt | {pibt['soc']:.1f} | {pibt['complete_rate']:.3f} | "
+        f"| pibt | 4 | {pibt['soc']:.1f} | {pibt['complete_rate']:.3f} | "
         f"{pibt['success_rate']:.2f} | {pibt['soc_over_lb']:.3f} |"
     )
     assert row in text

@@ -16,7 +16,7 @@ from poaql_dist.env.rules import IDLE, LOADING, MOVING
 from poaql_dist.learning.learner import Learner, learner_device, load_weights
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
-from poaql_dist.learning.samples import AltSamples, EgoSamples, take
+from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, take, unflatten
 from poaql_dist.policies.features import AgentRecord, decode
 from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel
 
@@ -77,6 +77,32 @@ def test_the_loss_falls_on_a_fixed_batch(method: str) -> None:
         last = learner.update(ego, alt)
     assert learner.updates == 150
     assert last["loss"] < 0.5 * first["loss"], (first["loss"], last["loss"])
+
+
+def _read_only(samples):
+    """The samples as Ray's object store hands them to the learner actor: read-only views."""
+    arrays = []
+    for _, a in flatten(samples):
+        a = a.copy()
+        a.flags.writeable = False
+        arrays.append(a)
+    return unflatten(type(samples), arrays)
+
+
+@pytest.mark.parametrize("method", ["poaql", "vdn"])
+def test_read_only_batches_are_copied_and_update_identically(method: str) -> None:
+    from poaql_dist.learning.losses import _t
+
+    ego, alt = _batches(method, 1)[0]
+    ro = _read_only(ego)
+    # A tensor over a read-only buffer is what torch warns about (once per process, so the
+    # warning itself is no reliable signal): the loss must work on its own copy.
+    assert _t(ro.ret, torch.device("cpu")).data_ptr() != ro.ret.ctypes.data
+    a, b = Learner(_cfg(method)), Learner(_cfg(method))
+    b.load_state_dict(a.state_dict())
+    got = b.update(ro, _read_only(alt) if alt is not None else None)
+    want = a.update(ego, alt)
+    assert got["loss"] == want["loss"]
 
 
 def test_targets_change_only_every_target_update() -> None:

@@ -97,9 +97,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         batch=args.batch,
         base_seed=args.seed,
         conflict_mode=conflict_mode,
+        diagnose=args.diagnose,
     )
     print(summary_markdown(summarize(table)))
-    print(f"wrote {out}/episodes.parquet, summary.md, summary.json, criteria.png")
+    extra = ", unfinished.parquet" if args.diagnose else ""
+    print(f"wrote {out}/episodes.parquet, summary.md, summary.json, criteria.png{extra}")
     return 0
 
 
@@ -175,6 +177,14 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         help="conflict resolution of the env: bans (paper) or penalty (default: the "
         "checkpoint's own, bans for the reference policies)",
+    )
+    p.add_argument(
+        "--diagnose",
+        action="store_true",
+        help="also write unfinished.parquet: every agent still moving at truncation, its "
+        "Manhattan and BFS distance to the goal, the cells of its last 100 steps, the agents "
+        "in its view, and a kind (detour near goal / near goal / far from goal); counts per "
+        "case go to stderr",
     )
     p.set_defaults(func=cmd_eval)
     return p

@@ -85,7 +85,8 @@ class Plan:
     episodes: int = 100
     """Fixed instances per case."""
     episodes_100: int = 100
-    """Fixed instances per 100 x 100 case (the costliest: up to 200 agents for 1000 steps)."""
+    """Fixed instances per 100 x 100 case (the costliest: up to 200 agents for 1000 steps),
+    except Table III's 100 x 100 / 100-agent case, whose goal is measured on `episodes`."""
     episodes_maps: int = 100
     """Fixed instances per real-map case."""
     generalize: tuple[str, ...] = ("poaql", "greedy", "pibt")
@@ -216,6 +217,7 @@ def eval_jobs(plan: Plan) -> list[EvalJob]:
     checkpoints = _checkpoints(plan)
     policies = [*checkpoints, *REFERENCES]
     grid = paper_cases()
+    table3 = table3_cases()
     maps: list[EvalCase] = []
     if plan.maps_dir is not None:
         for name in REAL_MAPS:
@@ -226,14 +228,14 @@ def eval_jobs(plan: Plan) -> list[EvalJob]:
                 print(f"eval: {path} not found; its cases are skipped", file=sys.stderr)
     jobs: list[EvalJob] = []
     for policy in policies:
-        cases = [train_case(), *table3_cases()]
+        cases = [train_case(), *table3]
         if policy in plan.generalize:
             cases += grid + maps
         for case in dict.fromkeys(cases):  # one job per case, first-seen order
             if case.map_file:
                 episodes = plan.episodes_maps
-            elif case.height == 100:
-                episodes = plan.episodes_100
+            elif case.height == 100 and case not in table3:
+                episodes = plan.episodes_100  # Table III's 100 x 100 case is a goal: full count
             else:
                 episodes = plan.episodes
             out = plan.root / "eval" / policy / f"{case.name}.parquet"

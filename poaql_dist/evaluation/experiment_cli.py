@@ -154,7 +154,12 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="Ray rollout workers per training (0)")
     p.add_argument("--parallel", type=int, default=1, help="trainings / eval processes at once")
     p.add_argument("--episodes", type=int, default=100, help="instances per case (100)")
-    p.add_argument("--episodes-100", type=int, default=100, help="per 100x100 case (100)")
+    p.add_argument(
+        "--episodes-100",
+        type=int,
+        default=100,
+        help="per 100x100 case (100) but Table III's 100x100/100, which gets --episodes",
+    )
     p.add_argument("--episodes-maps", type=int, default=100, help="per real-map case (100)")
     p.add_argument(
         "--maps",

@@ -128,13 +128,14 @@ def _case_table(
     summary: dict[tuple[str, str], dict[str, Any]], case_name: str, key: tuple, policies: list[str]
 ) -> list[str]:
     head = (
-        "| method | SoC | complete | success | SoC/LB (succ.) | makespan | ms/step "
+        "| method | episodes | SoC | complete | success | SoC/LB (succ.) | makespan | ms/step "
         "| paper SoC | paper complete | paper success |"
     )
-    lines = [head, "|---" * 10 + "|"]
+    lines = [head, "|---" * 11 + "|"]
     for p in policies:
         paper = PAPER_FIGURES.get((*key, _label(p)))
-        ours = _criteria_row(summary.get((p, case_name)))
+        row = summary.get((p, case_name))
+        ours = [str(row["episodes"]) if row else "-", *_criteria_row(row)]
         theirs = [f"{v:g}" for v in paper] if paper else ["", "", ""]
         lines.append(f"| {_label(p)} | " + " | ".join(ours + theirs) + " |")
     return lines
@@ -222,7 +223,9 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         f"method** ({'serial' if not plan.workers else f'{plan.workers} Ray rollout workers'}"
         "; the commands below say how many trainings shared the machine). "
         f"Episodes per case: {plan.episodes} "
-        f"(100 x 100 cases: {plan.episodes_100}; real maps: {plan.episodes_maps}).",
+        f"(other 100 x 100 cases than Table III's: {plan.episodes_100}; real maps: "
+        f"{plan.episodes_maps}); the Table II / III tables and the goal checks give the count "
+        "behind each row, files kept from runs with other counts included.",
         "",
         "## Commands",
         "",

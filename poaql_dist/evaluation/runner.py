@@ -30,6 +30,12 @@ from poaql_dist.evaluation.cases import (
     episode_seeds,
     paper_key,
 )
+from poaql_dist.evaluation.unfinished import (
+    UNFINISHED_SCHEMA,
+    PositionTrail,
+    summarize_unfinished,
+    unfinished_rows,
+)
 from poaql_dist.policies.reference import Policy
 
 # Cells of PIBT's per-agent BFS maps (B x N x H x W int32) allowed in one chunk, ~128 MiB:
@@ -67,21 +73,30 @@ def default_batch(case: EvalCase, episodes: int) -> int:
 
 
 def _run_chunk(
-    policy: Policy, config: EnvConfig, instances: list[Any], seeds: list[int]
-) -> tuple[list[EpisodeStats], float]:
-    """Play one batch of episodes to the end; returns their stats and wall s per env-step."""
+    policy: Policy,
+    config: EnvConfig,
+    instances: list[Any],
+    seeds: list[int],
+    trail_window: int = 0,
+) -> tuple[list[EpisodeStats], float, WarehouseEnv, PositionTrail | None]:
+    """Play one batch of episodes to the end; returns their stats, wall s per env-step, the
+    ended env and, with `trail_window`, the agents' last positions (unfinished.py)."""
     env = WarehouseEnv(config, len(instances), fixed_source(instances), autoreset=False)
+    trail = PositionTrail(env.batch, config.num_agents, trail_window) if trail_window else None
     obs = env.reset(seed=seeds)
     stats: list[EpisodeStats] = []
     env_steps = 0
     start = time.perf_counter()
     while not env.done.all():
-        env_steps += int(env.active.sum())
+        was_active = env.active.copy()
+        env_steps += int(was_active.sum())
         res = env.step(*policy.act(env, obs))
+        if trail is not None:
+            trail.record(env, was_active)
         obs = res.obs
         stats.extend(res.episodes)
     wall = time.perf_counter() - start
-    return sorted(stats, key=lambda s: s.env_index), wall / max(env_steps, 1)
+    return sorted(stats, key=lambda s: s.env_index), wall / max(env_steps, 1), env, trail
 
 
 def evaluate_case(
@@ -94,6 +109,8 @@ def evaluate_case(
     policy_name: str | None = None,
     base_seed: int = 0,
     conflict_mode: str = "bans",
+    unfinished: list[dict[str, Any]] | None = None,
+    trail_window: int = 100,
 ) -> list[dict[str, Any]]:
     """One row per episode of `policy` on the case's fixed instances.
 
@@ -101,7 +118,9 @@ def evaluate_case(
     is called after each chunk. Row `seed` is the episode's env seed (`episode_seeds`), and
     `episode` k names instance k of `case_instances(case, episodes, base_seed)`.
     `wall_s_per_step` is the chunk's wall time over its live env-steps: the policy's and
-    env's cost of one step of one episode, roughly.
+    env's cost of one step of one episode, roughly. Given a list, `unfinished` receives one
+    row per agent left moving at truncation (`unfinished.unfinished_rows`, over the last
+    `trail_window` steps of its trail).
     """
     instances = case_instances(case, episodes, base_seed)
     seeds = episode_seeds(case, episodes, base_seed)
@@ -116,9 +135,15 @@ def evaluate_case(
     chunk = batch or default_batch(case, len(instances))
     rows: list[dict[str, Any]] = []
     for lo in range(0, len(instances), chunk):
-        stats, wall_per_step = _run_chunk(
-            policy, config, instances[lo : lo + chunk], seeds[lo : lo + chunk]
+        stats, wall_per_step, env, trail = _run_chunk(
+            policy,
+            config,
+            instances[lo : lo + chunk],
+            seeds[lo : lo + chunk],
+            trail_window if unfinished is not None else 0,
         )
+        if unfinished is not None and trail is not None:
+            unfinished += unfinished_rows(env, trail, policy=name, case=case.name, first_episode=lo)
         for s in stats:
             k = lo + s.env_index
             rows.append(
@@ -258,13 +283,17 @@ def evaluate(
     batch: int | None = None,
     base_seed: int = 0,
     conflict_mode: str = "bans",
+    diagnose: bool = False,
 ) -> pa.Table:
-    """Evaluate on every case; write episodes.parquet and the report into out_dir."""
+    """Evaluate on every case; write episodes.parquet and the report into out_dir, and with
+    `diagnose` unfinished.parquet: the agents each episode left undone (unfinished.py)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    left: list[dict[str, Any]] | None = [] if diagnose else None
     start = time.perf_counter()
     for case in cases:
+        case_left: list[dict[str, Any]] | None = [] if diagnose else None
         case_rows = evaluate_case(
             policy,
             case,
@@ -273,6 +302,7 @@ def evaluate(
             policy_name=policy_name,
             base_seed=base_seed,
             conflict_mode=conflict_mode,
+            unfinished=case_left,
         )
         rows += case_rows
         complete = _mean([r["complete_rate"] for r in case_rows])
@@ -280,8 +310,16 @@ def evaluate(
         print(
             f"{policy_name} {case.name}: complete {complete:.3f} ({elapsed:.1f} s)", file=sys.stderr
         )
+        if left is not None and case_left is not None:
+            left += case_left
+            why = summarize_unfinished(case_left, len(case_rows), case.agents)
+            print(f"  unfinished agents: {json.dumps(why)}", file=sys.stderr)
     table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
     pq.write_table(table, out / "episodes.parquet")
+    if left is not None:
+        pq.write_table(
+            pa.Table.from_pylist(left, schema=UNFINISHED_SCHEMA), out / "unfinished.parquet"
+        )
     write_report(table, out)
     return table
 

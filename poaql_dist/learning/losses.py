@@ -26,7 +26,10 @@ LossFn = Callable[[QModel, QModel, EgoSamples, AltSamples | None], tuple[torch.T
 
 
 def _t(a, device: torch.device) -> torch.Tensor:
-    # Sampled batches are numpy on the CPU; the networks may live on a GPU.
+    # Sampled batches are numpy on the CPU; the networks may live on a GPU. Batches that crossed
+    # Ray's object store are read-only views, which torch warns about: copy those (a few KiB).
+    if not a.flags.writeable:
+        a = a.copy()
     return torch.from_numpy(a).to(device, non_blocking=True)
 
 
