@@ -167,6 +167,15 @@ def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
     gap = greedy["soc"] / pibt["soc"]
     assert f"x{gap:.2f}PIBT" in text and not math.isnan(gap)
 
+    # Each job also wrote its unfinished agents, one row per task left undone, and the report
+    # counts them: greedy leaves tasks undone on these 4 instances.
+    left = pq.read_table(jobs[0].unfinished_out).to_pylist()
+    assert jobs[0].unfinished_out == tmp_path / "unfinished" / "greedy" / f"{case.name}.parquet"
+    undone = round(4 * 10 * (1 - greedy["complete_rate"]))
+    assert undone > 0 and len(left) == undone
+    assert "### Why tasks stay undone" in text
+    assert f"| greedy | {case.name} | 4 | {undone} of 40 |" in text
+
 
 @pytest.mark.parametrize(
     ("argv", "message"),

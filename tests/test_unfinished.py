@@ -62,12 +62,17 @@ def test_greedy_in_a_pocket_is_a_detour_near_goal() -> None:
             "cells_in_window": 1,
             "window": 100,
             "others_in_view": 1,  # B, idle on (4, 2)
-            "kind": "detour near goal",
+            "kind": "detour, goal in view",
         }
     ]
     summary = summarize_unfinished(rows, episodes=1, agents=2)
     assert summary["unfinished"] == 1 and summary["unfinished_share"] == 0.5
-    assert summary["kinds"] == {"detour near goal": 1, "near goal": 0, "far from goal": 0}
+    assert summary["kinds"] == {
+        "detour, goal in view": 1,
+        "detour, goal beyond view": 0,
+        "straight, goal in view": 0,
+        "straight, goal beyond view": 0,
+    }
     assert summary["alone in view"] == 0 and summary["circling (<= 6 cells)"] == 1
 
 
@@ -87,18 +92,21 @@ def test_agents_that_cannot_pass_in_a_corridor_are_near_goal() -> None:
     rows = unfinished_rows(env, trail, policy="greedy", case="corridor")
     assert [r["agent"] for r in rows] == [0, 1]
     for r in rows:
-        assert r["kind"] == "near goal"  # the way is straight: other agents are the obstacle
+        assert r["kind"] == "straight, goal in view"  # only the other agent is in the way
         assert r["distance"] == r["manhattan"] <= 3
         assert r["others_in_view"] == 1 and 1 <= r["cells_in_window"] <= 4
 
 
 @pytest.mark.parametrize(
-    ("manhattan", "distance", "kind"),
-    [(2, 2, "near goal"), (2, 6, "detour near goal"), (4, 8, "detour near goal"),
-     (5, 5, "far from goal"), (5, 9, "far from goal"), (1, 1, "near goal")],
+    ("offset", "distance", "kind"),
+    [((0, 2), 2, "straight, goal in view"), ((0, 2), 6, "detour, goal in view"),
+     ((-4, 4), 10, "detour, goal in view"), ((4, -4), 8, "straight, goal in view"),
+     ((5, 0), 5, "straight, goal beyond view"), ((0, -5), 9, "detour, goal beyond view"),
+     ((1, 5), 6, "straight, goal beyond view")],
 )  # fmt: skip
-def test_kinds(manhattan: int, distance: int, kind: str) -> None:
-    assert kind_of(manhattan, distance, radius=4) == kind
+def test_kinds(offset: tuple[int, int], distance: int, kind: str) -> None:
+    # radius 4: the 9 x 9 view reaches 4 cells in each direction, diagonals included
+    assert kind_of(offset, distance, radius=4) == kind
 
 
 def test_the_trail_keeps_each_envs_own_last_window_steps() -> None:
@@ -137,4 +145,6 @@ def test_eval_diagnose_writes_unfinished_rows(tmp_path) -> None:
     for r in left:
         assert not by_episode[r["episode"]]["terminated"]
         assert r["distance"] >= r["manhattan"] >= 1
-        assert r["kind"] == kind_of(r["manhattan"], r["distance"], 4)
+        offset = (r["goal_row"] - r["row"], r["goal_col"] - r["col"])
+        assert r["manhattan"] == abs(offset[0]) + abs(offset[1])
+        assert r["kind"] == kind_of(offset, r["distance"], 4)

@@ -183,8 +183,8 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="also write unfinished.parquet: every agent still moving at truncation, its "
         "Manhattan and BFS distance to the goal, the cells of its last 100 steps, the agents "
-        "in its view, and a kind (detour near goal / near goal / far from goal); counts per "
-        "case go to stderr",
+        "in its view, and a kind (detour or straight way, goal in or beyond its view); counts "
+        "per case go to stderr",
     )
     p.set_defaults(func=cmd_eval)
     return p

@@ -189,6 +189,12 @@ class EvalJob:
     out: Path
 
     @property
+    def unfinished_out(self) -> Path:
+        """Where the job's unfinished agents go (evaluation/unfinished.py): a sibling folder
+        of eval/, so that eval/*/*.parquet stays episode rows only."""
+        return self.out.parent.parent.parent / "unfinished" / self.out.parent.name / self.out.name
+
+    @property
     def cost(self) -> float:
         # Agent-steps of the horizon, a rough cost for scheduling the longest jobs first.
         return self.episodes * self.case.agents * 10 * self.case.width
@@ -296,6 +302,7 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     import pyarrow.parquet as pq
 
     from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
+    from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
     from poaql_dist.policies.reference import Policy, make_policy
 
     mode = "bans"
@@ -306,11 +313,24 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
         policy, mode = load_policy_and_mode(job.checkpoint)
     else:
         policy = make_policy(job.policy)
-    rows = evaluate_case(policy, job.case, job.episodes, policy_name=job.policy, conflict_mode=mode)
-    table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
-    tmp = job.out.with_suffix(".tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(job.out)  # a crash never leaves a half-written case behind
+    left: list[dict] = []
+    rows = evaluate_case(
+        policy,
+        job.case,
+        job.episodes,
+        policy_name=job.policy,
+        conflict_mode=mode,
+        unfinished=left,
+    )
+    # The unfinished agents first: the episode file's existence means the job is done.
+    for out, table in (
+        (job.unfinished_out, pa.Table.from_pylist(left, schema=UNFINISHED_SCHEMA)),
+        (job.out, pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)),
+    ):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(".tmp")
+        pq.write_table(table, tmp)
+        tmp.replace(out)  # a crash never leaves a half-written case behind
     complete = sum(r["complete_rate"] for r in rows) / len(rows)
     success = sum(r["success"] for r in rows) / len(rows)
     took = time.perf_counter() - start

@@ -43,6 +43,47 @@ def load_episodes(plan: Plan) -> pa.Table | None:
     return read_episodes(files) if files else None
 
 
+def unfinished_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
+    """Table of why tasks stay undone on the training and Table III cases, from the eval jobs'
+    unfinished files (jobs written before those existed have none and are left out)."""
+    from poaql_dist.evaluation.unfinished import CIRCLING_CELLS, KINDS, summarize_unfinished
+
+    cases = {c.name: c for c in table3_cases()}
+    rows = []
+    for path in sorted((plan.root / "unfinished").glob("*/*.parquet")):
+        policy, case = path.parent.name, path.stem
+        if case not in cases or (policy, case) not in summary:
+            continue
+        s = summarize_unfinished(
+            pq.read_table(path).to_pylist(), summary[(policy, case)]["episodes"], cases[case].agents
+        )
+        share = [f"{s['kinds'][k] / max(s['unfinished'], 1):.0%}" for k in KINDS]
+        rows.append(
+            f"| {_label(policy)} | {case} | {summary[(policy, case)]['episodes']} | "
+            f"{s['unfinished']} of {s['tasks']} | " + " | ".join(share) + f" | "
+            f"{s[f'circling (<= {CIRCLING_CELLS} cells)'] / max(s['unfinished'], 1):.0%} | "
+            f"{s['alone in view'] / max(s['unfinished'], 1):.0%} |"
+        )
+    if not rows:
+        return []
+    return [
+        "### Why tasks stay undone",
+        "",
+        "Agents still moving at truncation (`poaql eval --diagnose`, evaluation/unfinished.py): "
+        "the share whose way to the goal is a detour (BFS distance > Manhattan distance, so "
+        "the Manhattan heuristic H_e points into obstacles) or straight, with the goal inside "
+        "or beyond the 9 x 9 view; circling = at most "
+        f"{CIRCLING_CELLS} distinct cells in its last 100 steps; alone = no other agent in view.",
+        "",
+        "| method | case | episodes | unfinished tasks | "
+        + " | ".join(KINDS)
+        + " | circling | alone |",
+        "|---" * (6 + len(KINDS)) + "|",
+        *rows,
+        "",
+    ]
+
+
 def load_summary(
     plan: Plan, episodes: pa.Table | None = None
 ) -> dict[tuple[str, str], dict[str, Any]]:
@@ -269,6 +310,7 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
             *_case_table(summary, case.name, (case.height, case.density, case.agents), policies),
             "",
         ]
+    lines += unfinished_lines(plan, summary)
     grid_policies = [p for p in policies if p in plan.generalize or p in dict(plan.extra)]
     grid_policies = [p for p in grid_policies if any((p, c.name) in summary for c in paper_cases())]
     lines += [

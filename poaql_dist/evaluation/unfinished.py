@@ -4,13 +4,13 @@ The complete rate says how many tasks a policy leaves undone, not why. For each 
 records where it ended, how far it is from its goal by Manhattan distance (what the egoistic
 heuristic H_e sees) and by BFS distance around obstacles (what it would have to walk), how many
 distinct cells it visited in the last `window` steps of its episode, and how many other agents
-stood inside its field of view at the end. `kind` sorts the agents into three exclusive groups:
+stood inside its field of view at the end. `kind` crosses two questions:
 
-- `detour near goal`: the goal is within the view radius by Manhattan distance but the way there
-  is longer (BFS > Manhattan): the agent sits in the heuristic's local minimum behind an
-  obstacle, where every step towards the detour first raises H_e's distance;
-- `near goal`: within the radius with a straight way (BFS == Manhattan): blocked by agents;
-- `far from goal`: farther than the view radius.
+- `detour` or `straight`: is the way to the goal longer than the Manhattan distance (BFS >
+  Manhattan)? On a detour the agent has to walk where H_e's distance first grows, out of the
+  heuristic's local minimum behind obstacles; on a straight way nothing but other agents stands
+  in the way;
+- `goal in view` or `goal beyond view`: is the goal inside the agent's fov x fov square?
 
 `poaql eval --diagnose` writes these rows to `unfinished.parquet` beside `episodes.parquet`.
 """
@@ -73,10 +73,17 @@ class PositionTrail:
         return len({(int(r), int(c)) for r, c in seen})
 
 
-def kind_of(manhattan: int, distance: int, radius: int) -> str:
-    if manhattan > radius:
-        return "far from goal"
-    return "detour near goal" if distance > manhattan else "near goal"
+KINDS = tuple(
+    f"{way}, goal {where} view" for way in ("detour", "straight") for where in ("in", "beyond")
+)
+
+
+def kind_of(offset: tuple[int, int], distance: int, radius: int) -> str:
+    """The kind (module doc) of an agent at `offset` = goal - position, `distance` BFS steps."""
+    manhattan = abs(offset[0]) + abs(offset[1])
+    way = "detour" if distance > manhattan else "straight"
+    where = "in" if max(abs(offset[0]), abs(offset[1])) <= radius else "beyond"
+    return f"{way}, goal {where} view"
 
 
 def unfinished_rows(
@@ -114,7 +121,9 @@ def unfinished_rows(
                     "cells_in_window": trail.distinct(b, int(i), int(env.t[b])),
                     "window": trail.window,
                     "others_in_view": int((cheb <= radius).sum() - 1),
-                    "kind": kind_of(manhattan, distance, radius),
+                    "kind": kind_of(
+                        (int(goal[0] - pos[0]), int(goal[1] - pos[1])), distance, radius
+                    ),
                 }
             )
     return rows
@@ -132,7 +141,7 @@ def summarize_unfinished(
         "tasks": episodes * agents,
         "unfinished": len(rows),
         "unfinished_share": len(rows) / tasks,
-        "kinds": {k: kinds.get(k, 0) for k in ("detour near goal", "near goal", "far from goal")},
+        "kinds": {k: kinds.get(k, 0) for k in KINDS},
         f"circling (<= {CIRCLING_CELLS} cells)": circling,
         "alone in view": alone,
     }
