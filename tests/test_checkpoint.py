@@ -246,3 +246,28 @@ def test_eval_command_on_the_run(
     assert (out / "summary.md").is_file()
     summary = json.loads((out / "summary.json").read_text())
     assert summary
+
+
+def test_export_keeps_only_what_evaluation_needs(run: dict[str, Any], tmp_path: Path) -> None:
+    out = tmp_path / "exported"
+    assert main(["export", str(run["dir"]), "--out", str(out)]) == 0
+    files = sorted(p.name for p in out.iterdir())
+    steps = run["counters"]["env_steps"]
+    assert files == sorted([f"ckpt-{steps:012d}.pt", "config.yaml", "metrics.parquet"])
+    full, slim = load_latest(run["dir"]), load_checkpoint(out)
+    assert set(slim["learner"]) == {"online", "updates"}
+    assert slim["counters"] == full["counters"] and slim["config"] == full["config"]
+    for name, value in full["learner"]["online"].items():
+        assert torch.equal(slim["learner"]["online"][name], value), name
+    size = lambda p: p.stat().st_size  # noqa: E731
+    assert size(out / files[0]) < 0.5 * size(Path(full["path"]))
+    # What it is for: evaluation from the copy gives the run's own numbers.
+    a, b = tmp_path / "a", tmp_path / "b"
+    for src, dst in ((run["dir"], a), (out, b)):
+        argv = ["eval", "--checkpoint", str(src), "--cases", "train", "--episodes", "2"]
+        assert main([*argv, "--out", str(dst), "--name", "x"]) == 0
+    cols = ["soc", "complete_rate", "success"]
+    assert pq.read_table(a / "episodes.parquet").select(cols) == pq.read_table(
+        b / "episodes.parquet"
+    ).select(cols)
+    assert main(["export", str(tmp_path / "nothing"), "--out", str(out)]) == 2

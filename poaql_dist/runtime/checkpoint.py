@@ -7,6 +7,7 @@ the previous one (with a warning) when the newest is corrupt or truncated.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -73,3 +74,29 @@ def load_latest(directory: str | Path) -> dict[str, Any]:
         data["path"] = str(path)
         return data
     raise CheckpointError(f"no readable checkpoint in {directory}: {errors[0]}")
+
+
+# Files of a run that travel with an exported policy (whichever exist).
+EXPORTED_RUN_FILES = ("config.yaml", "metrics.parquet", "learning_curves.png")
+
+
+def export_policy(source: str | Path, out_dir: str | Path) -> Path:
+    """A small, evaluate-and-render-only copy of a checkpoint (file, checkpoints/ or run dir):
+    the online networks, the resolved config and the counters; no target net, optimiser or
+    replay, so it cannot `--resume`. The run's metrics and curves are copied beside it."""
+    data = load_checkpoint(source)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    slim = {
+        "config": data["config"],
+        "learner": {"online": data["learner"]["online"], "updates": data["learner"]["updates"]},
+        "counters": data["counters"],
+    }
+    path = save_checkpoint(out, int(data["counters"]["env_steps"]), slim, keep=1)
+    run_dir = Path(source) if Path(source).is_dir() else None
+    if run_dir is not None and run_dir.name == "checkpoints":
+        run_dir = run_dir.parent
+    for name in EXPORTED_RUN_FILES if run_dir is not None else ():
+        if (run_dir / name).is_file() and run_dir.resolve() != out.resolve():
+            shutil.copyfile(run_dir / name, out / name)
+    return path
