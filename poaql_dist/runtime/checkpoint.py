@@ -93,10 +93,11 @@ def export_policy(source: str | Path, out_dir: str | Path) -> Path:
         "counters": data["counters"],
     }
     path = save_checkpoint(out, int(data["counters"]["env_steps"]), slim, keep=1)
-    run_dir = Path(source) if Path(source).is_dir() else None
-    if run_dir is not None and run_dir.name == "checkpoints":
+    run_dir = Path(source) if Path(source).is_dir() else Path(source).parent
+    if run_dir.name == "checkpoints":
         run_dir = run_dir.parent
-    for name in EXPORTED_RUN_FILES if run_dir is not None else ():
-        if (run_dir / name).is_file() and run_dir.resolve() != out.resolve():
-            shutil.copyfile(run_dir / name, out / name)
+    if run_dir.resolve() != out.resolve():
+        for name in EXPORTED_RUN_FILES:
+            if (run_dir / name).is_file():
+                shutil.copyfile(run_dir / name, out / name)
     return path
