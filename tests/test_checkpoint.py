@@ -270,4 +270,12 @@ def test_export_keeps_only_what_evaluation_needs(run: dict[str, Any], tmp_path: 
     assert pq.read_table(a / "episodes.parquet").select(cols) == pq.read_table(
         b / "episodes.parquet"
     ).select(cols)
-    assert main(["export", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "new")]) == 2
+    # Refused: over an earlier export, and into the run itself (the slim copy would replace
+    # the run's newest checkpoint and prune the rest).
+    assert main(["export", str(run["dir"]), "--out", str(out)]) == 2
+    before = sorted((run["dir"] / "checkpoints").iterdir())
+    for into in (run["dir"], run["dir"] / "checkpoints"):
+        assert main(["export", str(run["dir"]), "--out", str(into)]) == 2
+    assert sorted((run["dir"] / "checkpoints").iterdir()) == before
+    assert load_latest(run["dir"])["learner"].keys() == full["learner"].keys()

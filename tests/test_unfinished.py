@@ -72,6 +72,7 @@ def test_greedy_in_a_pocket_is_a_detour_near_goal() -> None:
         "detour, goal beyond view": 0,
         "straight, goal in view": 0,
         "straight, goal beyond view": 0,
+        "loading": 0,
     }
     assert summary["alone in view"] == 0 and summary["circling (<= 6 cells)"] == 1
 
@@ -112,20 +113,32 @@ def test_kinds(offset: tuple[int, int], distance: int, kind: str) -> None:
 def test_the_trail_keeps_each_envs_own_last_window_steps() -> None:
     trail = PositionTrail(batch=2, agents=1, window=3)
     env = SimpleNamespace(t=np.zeros(2, dtype=np.int64), pos=np.zeros((2, 1, 2), dtype=np.int64))
-    # env 0 walks (0,1) (0,2) (0,3) (0,4) (0,4): five steps; env 1 ends after two and then
-    # stands still while env 0 goes on: its later positions must not enter its trail.
+    # env 0 walks (0,1) (0,2) (0,3) (0,4) (0,4) in five steps; env 1 stands on (5,0) for two
+    # steps and ends: what it shows later, while env 0 goes on, must stay out of its trail.
     walk = [(0, 1), (0, 2), (0, 3), (0, 4), (0, 4)]
     for step, cell in enumerate(walk):
         active = np.array([True, step < 2])
         env.t[active] += 1
         env.pos[0, 0] = cell
-        if active[1]:
-            env.pos[1, 0] = (5, step)
-        else:
-            env.pos[1, 0] = (9, 9)  # where an ended env would not be recorded
+        env.pos[1, 0] = (5, 0) if active[1] else (9, 9)
         trail.record(env, active)  # type: ignore[arg-type]
-    assert trail.distinct(0, 0, length=5) == 2  # last 3 steps: (0,3) (0,4) (0,4)
-    assert trail.distinct(1, 0, length=2) == 2  # (5,0) (5,1), nothing of (9,9)
+    # Step t lands in slot (t - 1) mod 3: steps 4, 5, 3 of env 0; steps 1, 2 of env 1.
+    assert trail.cells[0, :, 0].tolist() == [[0, 4], [0, 4], [0, 3]]
+    assert trail.cells[1, :, 0].tolist() == [[5, 0], [5, 0], [0, 0]]
+    assert trail.distinct(0, 0, length=5) == 2
+    assert trail.distinct(1, 0, length=2) == 1
+
+
+def test_an_agent_still_loading_at_the_horizon_is_listed_as_loading() -> None:
+    # A reaches a after 3 moves and loads on steps 4 and 5 of 5: its task is not done.
+    inst = instance(". A . . a")
+    config = EnvConfig(height=1, width=5, density=0.0, num_agents=1, max_steps=5)
+    stats, _, env, trail = _run_chunk(make_policy("greedy"), config, [inst], [0], 100)
+    assert trail is not None and stats[0].complete_rate == 0.0 and not stats[0].terminated
+    rows = unfinished_rows(env, trail, policy="greedy", case="row")
+    assert [(r["kind"], r["manhattan"], r["distance"], r["cells_in_window"]) for r in rows] == [
+        ("loading", 0, 0, 3)  # (0,2) (0,3) (0,4) (0,4) (0,4)
+    ]
 
 
 def test_eval_diagnose_writes_unfinished_rows(tmp_path) -> None:

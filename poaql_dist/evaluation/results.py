@@ -46,34 +46,30 @@ def load_episodes(plan: Plan) -> pa.Table | None:
 def unfinished_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
     """Table of why tasks stay undone on the training and Table III cases, from the eval jobs'
     unfinished files (jobs written before those existed have none and are left out)."""
-    from poaql_dist.evaluation.unfinished import CIRCLING_CELLS, KINDS, summarize_unfinished
+    from poaql_dist.evaluation.unfinished import CIRCLING_CELLS, KINDS
 
-    cases = {c.name: c for c in table3_cases()}
     rows = []
-    for path in sorted((plan.root / "unfinished").glob("*/*.parquet")):
-        policy, case = path.parent.name, path.stem
-        if case not in cases or (policy, case) not in summary:
-            continue
-        s = summarize_unfinished(
-            pq.read_table(path).to_pylist(), summary[(policy, case)]["episodes"], cases[case].agents
-        )
-        share = [f"{s['kinds'][k] / max(s['unfinished'], 1):.0%}" for k in KINDS]
-        rows.append(
-            f"| {_label(policy)} | {case} | {summary[(policy, case)]['episodes']} | "
-            f"{s['unfinished']} of {s['tasks']} | " + " | ".join(share) + f" | "
-            f"{s[f'circling (<= {CIRCLING_CELLS} cells)'] / max(s['unfinished'], 1):.0%} | "
-            f"{s['alone in view'] / max(s['unfinished'], 1):.0%} |"
-        )
+    windows = set()
+    for c in table3_cases():
+        for policy in _policies(plan):
+            path = plan.root / "unfinished" / policy / f"{c.name}.parquet"
+            if not path.is_file() or (policy, c.name) not in summary:
+                continue
+            left = pq.read_table(path).to_pylist()
+            windows |= {r["window"] for r in left}
+            rows.append(_unfinished_row(policy, c.name, left, summary[(policy, c.name)], c.agents))
     if not rows:
         return []
+    window = "/".join(str(w) for w in sorted(windows)) or "100"
     return [
         "### Why tasks stay undone",
         "",
-        "Agents still moving at truncation (`poaql eval --diagnose`, evaluation/unfinished.py): "
-        "the share whose way to the goal is a detour (BFS distance > Manhattan distance, so "
-        "the Manhattan heuristic H_e points into obstacles) or straight, with the goal inside "
-        "or beyond the 9 x 9 view; circling = at most "
-        f"{CIRCLING_CELLS} distinct cells in its last 100 steps; alone = no other agent in view.",
+        "Agents whose task was not done at truncation (`poaql eval --diagnose`, "
+        "evaluation/unfinished.py): the share whose way to the goal is a detour (BFS distance "
+        "> Manhattan distance, so the Manhattan heuristic H_e points into obstacles) or "
+        "straight, with the goal inside or beyond the 9 x 9 view, or still loading; circling "
+        f"= at most {CIRCLING_CELLS} distinct cells in its last {window} steps; alone = no "
+        "other agent in view.",
         "",
         "| method | case | episodes | unfinished tasks | "
         + " | ".join(KINDS)
@@ -82,6 +78,21 @@ def unfinished_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]])
         *rows,
         "",
     ]
+
+
+def _unfinished_row(
+    policy: str, case: str, left: list[dict[str, Any]], summary: dict[str, Any], agents: int
+) -> str:
+    from poaql_dist.evaluation.unfinished import CIRCLING_CELLS, KINDS, summarize_unfinished
+
+    s = summarize_unfinished(left, summary["episodes"], agents)
+    n = max(s["unfinished"], 1)
+    share = [f"{s['kinds'][k] / n:.0%}" for k in KINDS]
+    return (
+        f"| {_label(policy)} | {case} | {summary['episodes']} | {s['unfinished']} of "
+        f"{s['tasks']} | " + " | ".join(share) + f" | "
+        f"{s[f'circling (<= {CIRCLING_CELLS} cells)'] / n:.0%} | {s['alone in view'] / n:.0%} |"
+    )
 
 
 def load_summary(

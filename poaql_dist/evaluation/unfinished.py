@@ -1,4 +1,5 @@
-"""Why tasks stay incomplete: one row per agent still moving when its episode was truncated.
+"""Why tasks stay incomplete: one row per agent whose task was not done when its episode was
+truncated (still moving, or still loading on its goal).
 
 The complete rate says how many tasks a policy leaves undone, not why. For each such agent this
 records where it ended, how far it is from its goal by Manhattan distance (what the egoistic
@@ -11,6 +12,8 @@ stood inside its field of view at the end. `kind` crosses two questions:
   heuristic's local minimum behind obstacles; on a straight way nothing but other agents stands
   in the way;
 - `goal in view` or `goal beyond view`: is the goal inside the agent's fov x fov square?
+
+An agent caught loading by the horizon is of kind `loading`: on its goal, a few steps short.
 
 `poaql eval --diagnose` writes these rows to `unfinished.parquet` beside `episodes.parquet`.
 """
@@ -26,7 +29,7 @@ import pyarrow as pa
 
 from poaql_dist.env.batched import WarehouseEnv
 from poaql_dist.env.distances import bfs_distances
-from poaql_dist.env.rules import MOVING
+from poaql_dist.env.rules import IDLE, LOADING
 
 # Distinct cells in the last `window` steps at or below which an agent counts as circling.
 CIRCLING_CELLS = 6
@@ -73,8 +76,9 @@ class PositionTrail:
         return len({(int(r), int(c)) for r, c in seen})
 
 
-KINDS = tuple(
-    f"{way}, goal {where} view" for way in ("detour", "straight") for where in ("in", "beyond")
+KINDS = (
+    *(f"{way}, goal {where} view" for way in ("detour", "straight") for where in ("in", "beyond")),
+    "loading",
 )
 
 
@@ -98,8 +102,8 @@ def unfinished_rows(
     radius = env.config.radius
     rows: list[dict[str, Any]] = []
     for b in range(env.batch):
-        stuck = np.flatnonzero(env.status[b] == MOVING)
-        for i in stuck:
+        undone = np.flatnonzero(env.status[b] != IDLE)
+        for i in undone:
             pos, goal = env.pos[b, i], env.goals[b, i]
             manhattan = int(np.abs(pos - goal).sum())
             distance = int(bfs_distances(env.obstacles[b], (int(goal[0]), int(goal[1])))[
@@ -121,9 +125,9 @@ def unfinished_rows(
                     "cells_in_window": trail.distinct(b, int(i), int(env.t[b])),
                     "window": trail.window,
                     "others_in_view": int((cheb <= radius).sum() - 1),
-                    "kind": kind_of(
-                        (int(goal[0] - pos[0]), int(goal[1] - pos[1])), distance, radius
-                    ),
+                    "kind": "loading"
+                    if env.status[b, i] == LOADING
+                    else kind_of((int(goal[0] - pos[0]), int(goal[1] - pos[1])), distance, radius),
                 }
             )
     return rows

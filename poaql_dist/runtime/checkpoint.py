@@ -84,8 +84,17 @@ def export_policy(source: str | Path, out_dir: str | Path) -> Path:
     """A small, evaluate-and-render-only copy of a checkpoint (file, checkpoints/ or run dir):
     the online networks, the resolved config and the counters; no target net, optimiser or
     replay, so it cannot `--resume`. The run's metrics and curves are copied beside it."""
-    data = load_checkpoint(source)
+    run_dir = Path(source) if Path(source).is_dir() else Path(source).parent
+    if run_dir.name == "checkpoints":
+        run_dir = run_dir.parent
     out = Path(out_dir)
+    # Never write into the run itself (the slim copy would replace its newest checkpoint and
+    # prune the others) nor over another export (whose files would mix with these).
+    if out.resolve() in {run_dir.resolve(), (run_dir / "checkpoints").resolve()}:
+        raise CheckpointError(f"export: --out {out} is the run's own folder; give another one")
+    if any(out.glob("ckpt-*.pt")):
+        raise CheckpointError(f"export: {out} already holds a checkpoint; give a new folder")
+    data = load_checkpoint(source)
     out.mkdir(parents=True, exist_ok=True)
     slim = {
         "config": data["config"],
@@ -93,11 +102,7 @@ def export_policy(source: str | Path, out_dir: str | Path) -> Path:
         "counters": data["counters"],
     }
     path = save_checkpoint(out, int(data["counters"]["env_steps"]), slim, keep=1)
-    run_dir = Path(source) if Path(source).is_dir() else Path(source).parent
-    if run_dir.name == "checkpoints":
-        run_dir = run_dir.parent
-    if run_dir.resolve() != out.resolve():
-        for name in EXPORTED_RUN_FILES:
-            if (run_dir / name).is_file():
-                shutil.copyfile(run_dir / name, out / name)
+    for name in EXPORTED_RUN_FILES:
+        if (run_dir / name).is_file():
+            shutil.copyfile(run_dir / name, out / name)
     return path
