@@ -29,7 +29,7 @@ from poaql_dist.evaluation.experiment import (
     train_command,
     training_state,
 )
-from poaql_dist.evaluation.results import load_summary, write_results
+from poaql_dist.evaluation.results import load_summary, training_rows, write_results
 from poaql_dist.evaluation.runner import evaluate_case
 from poaql_dist.policies.reference import make_policy
 
@@ -44,6 +44,30 @@ def _fake_run(run_dir: Path, wall_s: float) -> None:
         pa.table({"env_steps": [500, 1000], "wall_s": [wall_s / 2, wall_s]}),
         run_dir / "metrics.parquet",
     )
+
+
+def test_training_rows_cover_methods_and_extra_runs(tmp_path: Path) -> None:
+    def metrics(run_dir: Path, wall: float, steps: int) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        row = {"env_steps": steps, "updates": steps // 10, "wall_s": wall}
+        row |= {"eval_soc": 120.0, "eval_complete_rate": 0.98, "eval_success_rate": 0.8}
+        pq.write_table(pa.Table.from_pylist([row]), run_dir / "metrics.parquet")
+
+    plan = Plan(
+        root=tmp_path,
+        methods=("poaql", "vdn"),
+        extra=(
+            ("mine", str(tmp_path / "mine")),
+            ("file", str(tmp_path / "f" / "checkpoints" / "c.pt")),
+        ),
+    )
+    metrics(plan.run_dir("poaql"), 600.0, 6000)  # vdn has no run: no row
+    metrics(tmp_path / "mine", 1200.0, 24000)  # an extra run folder
+    metrics(tmp_path / "f", 60.0, 100)  # an extra checkpoint file inside a run's checkpoints/
+    rows = {r["method"]: r for r in training_rows(plan)}
+    assert set(rows) == {"poaql", "mine", "file"}
+    assert rows["mine"]["minutes"] == 20.0 and rows["mine"]["env_steps_per_s"] == 20.0
+    assert rows["poaql"]["updates_per_s"] == 1.0 and rows["file"]["env_steps"] == 100
 
 
 def test_train_command_follows_the_run_state(tmp_path: Path) -> None:

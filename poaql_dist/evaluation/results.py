@@ -104,15 +104,20 @@ def load_summary(
 
 
 def training_rows(plan: Plan) -> list[dict[str, Any]]:
-    """One row per trained method: budget spent, steps, updates, rates, last periodic eval."""
+    """One row per trained method, and per --extra checkpoint whose folder holds its run's
+    metrics: budget spent, steps, updates, rates, last periodic eval."""
     rows = []
-    for method in plan.methods:
-        path = plan.run_dir(method) / "metrics.parquet"
+    runs = [(m, plan.run_dir(m)) for m in plan.methods]
+    for name, ckpt in plan.extra:
+        folder = Path(ckpt) if Path(ckpt).is_dir() else Path(ckpt).parent
+        runs.append((name, folder.parent if folder.name == "checkpoints" else folder))
+    for method, run_dir in runs:
+        path = run_dir / "metrics.parquet"
         if not path.is_file():
             continue
         metrics = pq.read_table(path).to_pylist()
         last = metrics[-1]
-        wall = trained_minutes(plan.run_dir(method)) * 60
+        wall = trained_minutes(run_dir) * 60
         evals = [m for m in metrics if m.get("eval_complete_rate") is not None]
         rows.append(
             {
