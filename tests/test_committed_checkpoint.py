@@ -1,40 +1,49 @@
-"""The committed POAQL checkpoint still loads and still beats greedy on fixed instances."""
+"""The committed POAQL checkpoints still load, still beat greedy on fixed instances, and
+render."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from poaql_dist.evaluation.cases import train_case
 from poaql_dist.evaluation.runner import evaluate_case
 from poaql_dist.policies.learned import load_policy
 from poaql_dist.policies.reference import make_policy
 
-CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "poaql-10x10"
+ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
+CHECKPOINTS = sorted(d for d in ROOT.iterdir() if any(d.glob("ckpt-*.pt")))
 
 
-def test_committed_checkpoint_beats_greedy():
-    policy = load_policy(CHECKPOINT)
+def test_the_checkpoint_of_the_readme_is_committed() -> None:
+    assert ROOT / "poaql-10x10" in CHECKPOINTS
+
+
+@pytest.mark.parametrize("checkpoint", CHECKPOINTS, ids=lambda p: p.name)
+def test_committed_checkpoint_beats_greedy(checkpoint: Path) -> None:
+    policy = load_policy(checkpoint)
     learned = evaluate_case(policy, train_case(), 20)
     greedy = evaluate_case(make_policy("greedy"), train_case(), 20)
 
     def mean(rows, key):
         return float(np.mean([r[key] for r in rows]))
 
-    # Measured at commit time on these 20 instances: 104.8 / 0.99 / 0.95 vs greedy ~420 / 0.63.
+    # poaql-10x10 at commit time on these 20 instances: 104.8 / 0.99 / 0.95 vs greedy ~420 / 0.63.
     assert mean(learned, "complete_rate") > mean(greedy, "complete_rate") + 0.2
     assert mean(learned, "soc") < mean(greedy, "soc") / 2
     assert mean(learned, "success") > mean(greedy, "success")
 
 
-def test_committed_checkpoint_renders(tmp_path: Path) -> None:
-    """`poaql render --checkpoint checkpoints/poaql-10x10` works on a fresh clone."""
+@pytest.mark.parametrize("checkpoint", CHECKPOINTS, ids=lambda p: p.name)
+def test_committed_checkpoint_renders(checkpoint: Path, tmp_path: Path) -> None:
+    """`poaql render --checkpoint checkpoints/<name>` works on a fresh clone."""
     from PIL import Image
 
     from poaql_dist.cli import main
 
     out = tmp_path / "frame.png"
-    argv = ["render", "--checkpoint", str(CHECKPOINT), "--size", "10", "--density", "0.2"]
+    argv = ["render", "--checkpoint", str(checkpoint), "--size", "10", "--density", "0.2"]
     assert main([*argv, "--agents", "10", "--seed", "0", "--out", str(out)]) == 0
     assert Image.open(out).size[0] > 100
