@@ -260,3 +260,22 @@ def test_report_only_invocations_are_listed_but_not_logged(tmp_path: Path) -> No
     assert (tmp_path / "exp" / "commands.txt").read_text() == log
     text = (tmp_path / "R.md").read_text()
     assert text.count("(this report)") == 1 and "--only nobody" in text
+
+
+def test_goal_checks_count_a_rate_of_exactly_the_threshold_as_met(tmp_path: Path) -> None:
+    from poaql_dist.evaluation.results import goal_lines
+
+    # 3,960 of 4,000 tasks complete is the goal's 0.99; the mean of the per-episode rates
+    # (here 60 episodes of 40/40 and 40 of 39/40, as one 40x40 evaluation had) is 0.98999...
+    rates = [1.0] * 60 + [39 / 40] * 40
+    mean = sum(rates) / len(rates)
+    assert mean < 0.99
+    big = {"soc": 1514.1, "complete_rate": mean, "success_rate": 0.69, "episodes": 100}
+    train = {"soc": 137.2, "complete_rate": 0.98, "success_rate": 0.84, "episodes": 100}
+    summary = {("poaql", "10x10-d0.2-n10"): train, ("poaql", "40x40-d0.2-n40"): big}
+    lines = goal_lines(Plan(root=tmp_path, methods=("poaql",)), summary)
+    assert any("Table II" in line and "**met**" in line for line in lines)
+    assert any("complete rate >= 0.99 on 40x40-d0.2-n40: **met** (0.990" in line for line in lines)
+    summary[("poaql", "40x40-d0.2-n40")] = {**big, "complete_rate": 3959 / 4000}
+    lines = goal_lines(Plan(root=tmp_path, methods=("poaql",)), summary)
+    assert any("40x40-d0.2-n40: **NOT met**" in line for line in lines)

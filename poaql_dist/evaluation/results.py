@@ -205,6 +205,19 @@ def _gap(summary: dict, policy: str, case: str) -> str:
     return f"{ours['soc'] / ref['soc']:.2f}"
 
 
+# Means of per-episode rates carry float rounding: 3,960 of 4,000 tasks averages to
+# 0.98999999999999988, which is the 0.99 of the goal. Thresholds are compared with this slack.
+_SLACK = 1e-9
+
+
+def _at_least(value: float, threshold: float) -> bool:
+    return value >= threshold - _SLACK
+
+
+def _at_most(value: float, threshold: float) -> bool:
+    return value <= threshold + _SLACK
+
+
 def goal_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> list[str]:
     """The issue's goals, each checked against the measured numbers."""
     train = train_case().name
@@ -219,7 +232,11 @@ def goal_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> li
         if r is None:
             check(f"{_label(p)} at or beyond Table II", None, "no evaluation")
             continue
-        ok = r["soc"] <= 137.2 and r["complete_rate"] >= 0.98 and r["success_rate"] >= 0.84
+        ok = (
+            _at_most(r["soc"], 137.2)
+            and _at_least(r["complete_rate"], 0.98)
+            and _at_least(r["success_rate"], 0.84)
+        )
         check(
             f"{_label(p)} at or beyond the paper's Table II row (SoC <= 137.2, complete >= 0.98, "
             "success >= 0.84)",
@@ -253,8 +270,8 @@ def goal_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> li
             paper = PAPER_FIGURES[(case.height, case.density, case.agents, "POAQL")]
             check(
                 f"{_label(p)} complete rate >= 0.99 on {case.name}",
-                r["complete_rate"] >= 0.99,
-                f"{r['complete_rate']:.3f} over {r['episodes']} episodes; success "
+                _at_least(r["complete_rate"], 0.99),
+                f"{r['complete_rate']:.4f} over {r['episodes']} episodes; success "
                 f"{r['success_rate']:.2f} (paper {paper[2]:g})",
             )
     return lines

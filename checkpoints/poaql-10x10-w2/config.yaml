@@ -1,0 +1,53 @@
+name: train-local-2h
+env:
+  height: 10
+  width: 10
+  density: 0.2
+  num_agents: 10
+  fov: 9
+  history: 10
+  loading_steps: 3
+  max_steps: 0
+  conflict_mode: bans
+  penalty: -5.0
+  max_neighbors: 0
+model:
+  conv_channels: 16
+  feature_dim: 64
+  gru_hidden: 64
+  head_hidden: 128
+train:
+  method: poaql
+  n_step: 3
+  gamma: 1.0
+  lr: 0.0001
+  batch_size: 64
+  epsilon_start: 0.8
+  epsilon_end: 0.0
+  epsilon_decay: 1.0e-05
+  target_update: 1000
+  bootstrap: taken
+  replay_capacity: 200000
+  learning_starts: 2000
+  num_envs: 8
+  chunk_steps: 16
+  replay_ratio: 1.0
+  total_env_steps: 2000000
+  max_minutes: 120.0
+  grad_clip: 10.0
+  eval_every: 20000
+  eval_episodes: 100
+  checkpoint_every: 20000
+  log_every: 4000
+  seed: 0
+runtime:
+  workers: 2
+  replay_shards: 1
+  sync_every: 50
+  learner_num_gpus: 0.0
+  worker_cpus: 1.0
+  learner_cpus: 1.0
+  replay_cpus: 0.5
+  max_replay_lag: 8
+  dashboard_port: 8266
+  dashboard_host: 127.0.0.1
