@@ -50,8 +50,9 @@ def unfinished_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]])
 
     rows = []
     windows = set()
+    policies = _policies(plan)
     for c in table3_cases():
-        for policy in _policies(plan):
+        for policy in policies:
             path = plan.root / "unfinished" / policy / f"{c.name}.parquet"
             if not path.is_file() or (policy, c.name) not in summary:
                 continue
@@ -107,10 +108,10 @@ def training_rows(plan: Plan) -> list[dict[str, Any]]:
     """One row per trained method, and per --extra checkpoint whose folder holds its run's
     metrics: budget spent, steps, updates, rates, last periodic eval."""
     rows = []
+    from poaql_dist.runtime.checkpoint import run_dir_of
+
     runs = [(m, plan.run_dir(m)) for m in plan.methods]
-    for name, ckpt in plan.extra:
-        folder = Path(ckpt) if Path(ckpt).is_dir() else Path(ckpt).parent
-        runs.append((name, folder.parent if folder.name == "checkpoints" else folder))
+    runs += [(name, run_dir_of(ckpt)) for name, ckpt in plan.extra]
     for method, run_dir in runs:
         path = run_dir / "metrics.parquet"
         if not path.is_file():

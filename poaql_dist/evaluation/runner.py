@@ -290,7 +290,7 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
-    left: list[dict[str, Any]] | None = [] if diagnose else None
+    left: list[dict[str, Any]] = []
     start = time.perf_counter()
     for case in cases:
         case_left: list[dict[str, Any]] | None = [] if diagnose else None
@@ -310,13 +310,13 @@ def evaluate(
         print(
             f"{policy_name} {case.name}: complete {complete:.3f} ({elapsed:.1f} s)", file=sys.stderr
         )
-        if left is not None and case_left is not None:
+        if case_left is not None:
             left += case_left
             why = summarize_unfinished(case_left, len(case_rows), case.agents)
             print(f"  unfinished agents: {json.dumps(why)}", file=sys.stderr)
     table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
     pq.write_table(table, out / "episodes.parquet")
-    if left is not None:
+    if diagnose:
         pq.write_table(
             pa.Table.from_pylist(left, schema=UNFINISHED_SCHEMA), out / "unfinished.parquet"
         )

@@ -18,7 +18,7 @@ from poaql_dist.learning.targets import (
     independent_target,
     vdn_target,
 )
-from poaql_dist.policies.features import AgentRecord
+from poaql_dist.policies.features import AgentRecord, to_tensor
 from poaql_dist.policies.qmodel import QModel
 
 Metrics = dict[str, float]
@@ -26,11 +26,8 @@ LossFn = Callable[[QModel, QModel, EgoSamples, AltSamples | None], tuple[torch.T
 
 
 def _t(a, device: torch.device) -> torch.Tensor:
-    # Sampled batches are numpy on the CPU; the networks may live on a GPU. Batches that crossed
-    # Ray's object store are read-only views, which torch warns about: copy those (a few KiB).
-    if not a.flags.writeable:
-        a = a.copy()
-    return torch.from_numpy(a).to(device, non_blocking=True)
+    # Sampled batches are numpy on the CPU; the networks may live on a GPU.
+    return to_tensor(a, device, non_blocking=True)
 
 
 def _at(q: torch.Tensor, action) -> torch.Tensor:

@@ -65,11 +65,14 @@ _CELL_VALUES = torch.from_numpy(CELL_VALUES)
 _SHIFTS = torch.arange(7, -1, -1, dtype=torch.uint8)
 
 
-def _t(a: np.ndarray, device: torch.device | str) -> torch.Tensor:
+def to_tensor(
+    a: np.ndarray, device: torch.device | str, non_blocking: bool = False
+) -> torch.Tensor:
+    """A numpy batch as a tensor on `device`, sharing memory on the CPU where it may."""
     a = np.ascontiguousarray(a)
-    if not a.flags.writeable:  # arrays read zero-copy from Ray's object store
+    if not a.flags.writeable:  # arrays read zero-copy from Ray's object store: torch warns
         a = a.copy()
-    return torch.from_numpy(a).to(device)
+    return torch.from_numpy(a).to(device, non_blocking=non_blocking)
 
 
 def decode(
@@ -80,16 +83,16 @@ def decode(
     need_history: bool = True,
 ) -> Inputs:
     """AgentRecord with one leading axis [S] -> Inputs."""
-    view_codes = _t(rec.view, device).long()
+    view_codes = to_tensor(rec.view, device).long()
     view = _CELL_VALUES.to(device)[view_codes].unsqueeze(1)
     s = view.shape[0]
     if need_history:
-        packed = _t(rec.obstacle_history, device)  # [S, P+1, NB]
+        packed = to_tensor(rec.obstacle_history, device)  # [S, P+1, NB]
         bits = (packed.unsqueeze(-1) >> _SHIFTS.to(device)) & 1  # [S, P+1, NB, 8]
         bits = bits.reshape(s, packed.shape[1], -1)[..., : fov * fov].float()
         diffs = bits[:, :-1] - bits[:, 1:]  # slot d minus slot d+1: newest first
         diffs = diffs.flip(1)  # the GRU reads oldest first
-        hist = _t(rec.action_history, device).long()  # [S, P], -1 = none
+        hist = to_tensor(rec.action_history, device).long()  # [S, P], -1 = none
         p = hist.shape[1]
         onehot = torch.nn.functional.one_hot(hist.clamp(min=0), NUM_ACTIONS).float()
         onehot = onehot * (hist >= 0).unsqueeze(-1)
@@ -98,11 +101,11 @@ def decode(
     else:
         diffs = torch.zeros(s, 0, fov * fov, device=device)
         actions = torch.zeros(s, NUM_ACTIONS, device=device)
-    off = _t(rec.goal_offset, device).float()
+    off = to_tensor(rec.goal_offset, device).float()
     norm = off.norm(dim=-1, keepdim=True)
     unit = torch.where(norm > 0, off / norm.clamp(min=1e-6), torch.zeros_like(off))
     goal = torch.cat([unit, norm.clamp(max=float(fov)) / fov], dim=-1)
-    status_idx = _t(rec.status, device).long()
+    status_idx = to_tensor(rec.status, device).long()
     status = torch.nn.functional.one_hot(status_idx, NUM_STATUSES).float()
     return Inputs(
         view=view,
@@ -112,7 +115,7 @@ def decode(
         status=status,
         moving=status_idx == MOVING,
         goal_offset=off,
-        valid=_t(rec.valid, device).bool(),
+        valid=to_tensor(rec.valid, device).bool(),
     )
 
 

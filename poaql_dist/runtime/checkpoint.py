@@ -76,6 +76,13 @@ def load_latest(directory: str | Path) -> dict[str, Any]:
     raise CheckpointError(f"no readable checkpoint in {directory}: {errors[0]}")
 
 
+def run_dir_of(path: str | Path) -> Path:
+    """The run folder behind a checkpoint path: a run folder, its checkpoints/, or a .pt file
+    in either (an exported checkpoint's folder is its own run folder)."""
+    folder = Path(path) if Path(path).is_dir() else Path(path).parent
+    return folder.parent if folder.name == "checkpoints" else folder
+
+
 # Files of a run that travel with an exported policy (whichever exist).
 EXPORTED_RUN_FILES = ("config.yaml", "metrics.parquet", "learning_curves.png")
 
@@ -84,9 +91,7 @@ def export_policy(source: str | Path, out_dir: str | Path) -> Path:
     """A small, evaluate-and-render-only copy of a checkpoint (file, checkpoints/ or run dir):
     the online networks, the resolved config and the counters; no target net, optimiser or
     replay, so it cannot `--resume`. The run's metrics and curves are copied beside it."""
-    run_dir = Path(source) if Path(source).is_dir() else Path(source).parent
-    if run_dir.name == "checkpoints":
-        run_dir = run_dir.parent
+    run_dir = run_dir_of(source)
     out = Path(out_dir)
     # Never write into the run itself (the slim copy would replace its newest checkpoint and
     # prune the others) nor over another export (whose files would mix with these).
