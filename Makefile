@@ -5,6 +5,8 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 WORKERS ?= 2
+# Data-parallel learner ranks (runtime.learners); README "Scaling the learner" says why 1.
+LEARNERS ?= 1
 CONFIG  ?= configs/local.yaml
 # Extra `poaql train` options, e.g. ARGS="--set train.max_minutes=120".
 ARGS    ?=
@@ -45,9 +47,9 @@ bench: $(STAMP)
 # RESUME=runs/<name> continues a run instead of starting one.
 train-local: $(STAMP)
 ifdef RESUME
-	$(BIN)/poaql train --resume $(RESUME) --workers $(WORKERS) $(ARGS)
+	$(BIN)/poaql train --resume $(RESUME) --workers $(WORKERS) --learners $(LEARNERS) $(ARGS)
 else
-	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS) $(ARGS)
+	$(BIN)/poaql train --config $(CONFIG) --workers $(WORKERS) --learners $(LEARNERS) $(ARGS)
 endif
 
 # The paper's experiment (poaql experiment paper --help): BUDGET=1 gives every method 120 min of

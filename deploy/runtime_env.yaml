@@ -17,7 +17,8 @@
 excludes:
   - .git/
   - .venv/
-  - runs/
+  # Anchored, no trailing slash: "runs/" keeps an empty runs/ folder's own entry in the upload.
+  - /runs
   # Without a trailing slash: gitwildmatch's "dir/" form does not match the directory itself
   # when Ray tests the bare path, so bytecode caches could slip into the upload.
   - "__pycache__"

@@ -26,8 +26,10 @@ if TYPE_CHECKING:
 def _resources_needed(cfg: Config) -> dict[str, float]:
     rt = cfg.runtime
     return {
-        "CPU": rt.workers * rt.worker_cpus + rt.learner_cpus + rt.replay_shards * rt.replay_cpus,
-        "GPU": rt.learner_num_gpus,
+        "CPU": rt.workers * rt.worker_cpus
+        + rt.learners * rt.learner_cpus
+        + rt.replay_shards * rt.replay_cpus,
+        "GPU": rt.learners * rt.learner_num_gpus,
     }
 
 
@@ -47,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     import ray
 
     from poaql_dist import cli
+
+    cli.apply_thread_defaults()  # as `poaql` does, before load_config imports numpy
     from poaql_dist.config import ConfigError, load_config
 
     try:
@@ -69,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"train.py: error: the config asks for {need:g} {name} in all, the cluster "
                     f"has {total.get(name, 0.0):g}; Ray would wait for them forever "
-                    "(lower runtime.workers / learner_num_gpus, or add nodes)",
+                    "(lower runtime.workers / learners / learner_num_gpus, or add nodes)",
                     file=sys.stderr,
                 )
                 return 2

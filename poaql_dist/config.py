@@ -18,8 +18,21 @@ from typing import Any
 import yaml
 
 from poaql_dist.env.config import EnvConfig
+from poaql_dist.methods import METHOD_NAMES, POAQL, Method, method_of_name
 
-METHODS = ("poaql", "poaql-penalty", "iql-team", "iql-penalty", "vdn")
+# The `train.method` strings, in the one order of poaql_dist.methods.METHODS.
+METHODS = METHOD_NAMES
+PLACEMENTS = ("PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD")
+
+# The paper's Table II row per method (training case: SoC, complete rate, success rate); the
+# default time-to-quality target. evaluation/cases.py keeps the full table of the paper.
+PAPER_TABLE_II = {
+    "poaql": (137.2, 0.98, 0.84),
+    "iql-team": (174.4, 0.95, 0.58),
+    "vdn": (287.2, 0.95, 0.58),
+    "iql-penalty": (243.8, 0.88, 0.32),
+    "poaql-penalty": (190.5, 0.96, 0.71),
+}
 
 
 class ConfigError(ValueError):
@@ -44,8 +57,8 @@ class ModelConfig:
 class TrainConfig:
     """Learning settings; defaults are the paper's Table I where it gives one."""
 
-    method: str = "poaql"
-    """poaql | poaql-penalty | iql-team | iql-penalty | vdn."""
+    method: str = POAQL.name
+    """poaql | iql-team | vdn | iql-penalty | poaql-penalty (poaql_dist/methods.py)."""
     n_step: int = 3
     """T of the T-step targets."""
     gamma: float = 1.0
@@ -91,10 +104,22 @@ class TrainConfig:
     """Env steps between metric rows and progress lines."""
     seed: int = 0
     """Seed of envs, exploration and network initialisation."""
+    max_skipped_updates: int = 100
+    """Updates in a row whose loss or gradient is not finite (skipped: they never reach the
+    parameters or Adam's moments) before the run stops with an error."""
+    quality_target: str = "paper"
+    """When the periodic evaluation first counts as good enough (time to quality): `paper`
+    (the paper's Table II row for the method), `none`, or `soc=137.2,complete=0.98,success=0.84`
+    (any subset; SoC at most, rates at least)."""
 
     @property
     def conflict_mode(self) -> str:
-        return "penalty" if self.method.endswith("penalty") else "bans"
+        return self.descriptor.conflict_mode
+
+    @property
+    def descriptor(self) -> Method:
+        """The `Method` behind `method` (poaql_dist.methods)."""
+        return method_of_name(self.method)
 
 
 @dataclass(frozen=True)
@@ -107,14 +132,33 @@ class RuntimeConfig:
     """Replay actors (Ape-X style sharding)."""
     sync_every: int = 50
     """Learner updates between weight publications."""
+    learners: int = 1
+    """Learner ranks: data-parallel learner actors in one torch.distributed group (gloo on
+    CPUs, NCCL when every rank has a GPU); gradients are averaged by all_reduce, so N ranks at
+    train.batch_size each take one step on N x batch_size samples per buffer. > 1 needs Ray
+    (runtime.workers >= 1)."""
+    learner_placement: str = "PACK"
+    """Ray placement-group strategy of the learner ranks: PACK (one machine), SPREAD (a
+    cluster), STRICT_PACK or STRICT_SPREAD."""
+    learner_timeout_s: float = 120.0
+    """A collective that waits longer than this fails (a rank died); the driver then rebuilds
+    the group from the latest checkpoint."""
     learner_num_gpus: float = 0.0
-    """GPUs for the learner actor (CPU when 0)."""
+    """GPUs for each learner rank (CPU when 0)."""
     worker_cpus: float = 1.0
     """Logical CPUs each rollout worker actor asks Ray for."""
+    worker_nice: int = 0
+    """Niceness added to each rollout worker process (0-19). Where workers and learner ranks
+    share cores, ranks that wait on each other in every collective lose a whole update each
+    time a worker preempts one of them; a positive value lets the ranks run first and the
+    workers fill the gaps (the replay-ratio gate keeps the balance)."""
     learner_cpus: float = 1.0
-    """Logical CPUs the learner actor asks for."""
+    """Logical CPUs each learner rank asks for."""
     replay_cpus: float = 0.5
     """Logical CPUs each replay shard asks for."""
+    max_rejected_chunks: int = 20
+    """A rollout worker whose last this-many chunks were all rejected by the replay (values
+    the env cannot produce: a bug or corruption on that worker) is restarted and reported."""
     max_replay_lag: int = 8
     """Batches the learner may fall behind the replay ratio before workers pause."""
     dashboard_port: int = 8266
@@ -154,11 +198,83 @@ class Config:
         finite = 0 < t.lr < float("inf") and 0 < t.replay_ratio < float("inf")  # NaN fails too
         if not finite or t.replay_capacity < t.batch_size:
             raise ConfigError("train.lr and train.replay_ratio must be > 0, capacity >= batch")
-        if self.runtime.workers < 0 or self.runtime.replay_shards < 1:
+        rt = self.runtime
+        if rt.workers < 0 or rt.replay_shards < 1:
             raise ConfigError("runtime.workers must be >= 0 and runtime.replay_shards >= 1")
+        if rt.learners < 1:
+            raise ConfigError(f"runtime.learners must be >= 1, got {rt.learners}")
+        if rt.learners > 1 and rt.workers == 0:
+            raise ConfigError(
+                f"runtime.learners={rt.learners} needs Ray: set runtime.workers >= 1 "
+                "(the serial mode runs one learner in this process)"
+            )
+        if rt.learner_placement not in PLACEMENTS:
+            raise ConfigError(
+                f"runtime.learner_placement must be one of {', '.join(PLACEMENTS)}, "
+                f"got {rt.learner_placement!r}"
+            )
+        if rt.max_rejected_chunks < 1:
+            raise ConfigError("runtime.max_rejected_chunks must be >= 1")
+        if not 0 <= rt.worker_nice <= 19:
+            raise ConfigError(f"runtime.worker_nice must be in 0..19, got {rt.worker_nice}")
+        if not rt.learner_timeout_s > 0:
+            raise ConfigError("runtime.learner_timeout_s must be > 0")
+        if t.max_skipped_updates < 1:
+            raise ConfigError("train.max_skipped_updates must be >= 1")
+        parse_quality_target(t.quality_target, t.method)  # raises ConfigError when malformed
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class QualityTarget:
+    """Thresholds one periodic evaluation must meet together (None: not checked)."""
+
+    soc: float | None = None
+    complete: float | None = None
+    success: float | None = None
+
+    def met(self, soc: float, complete: float, success: float) -> bool:
+        # Rates are means over episodes: compare at 4 decimals so 3,960/4,000 meets 0.99.
+        return (
+            (self.soc is None or soc <= self.soc)
+            and (self.complete is None or round(complete, 4) >= self.complete)
+            and (self.success is None or round(success, 4) >= self.success)
+        )
+
+    def describe(self) -> str:
+        parts = []
+        if self.soc is not None:
+            parts.append(f"SoC <= {self.soc:g}")
+        if self.complete is not None:
+            parts.append(f"complete >= {self.complete:g}")
+        if self.success is not None:
+            parts.append(f"success >= {self.success:g}")
+        return ", ".join(parts)
+
+
+def parse_quality_target(text: str, method: str) -> QualityTarget | None:
+    """`train.quality_target` -> thresholds, or None for `none`."""
+    if text == "none":
+        return None
+    if text == "paper":
+        soc, complete, success = PAPER_TABLE_II[method]
+        return QualityTarget(soc, complete, success)
+    values: dict[str, float] = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        key = key.strip()
+        if key not in ("soc", "complete", "success") or key in values:
+            raise ConfigError(
+                f"train.quality_target: expected paper, none or soc=..,complete=..,success=.., "
+                f"got {text!r}"
+            )
+        try:
+            values[key] = float(value)
+        except ValueError:
+            raise ConfigError(f"train.quality_target: {key}={value!r} is not a number") from None
+    return QualityTarget(**values)
 
 
 # --------------------------------------------------------------------------------------------
@@ -270,7 +386,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         data = _merge(data, node)
     # Penalty methods imply the penalty conflict mode unless the file says otherwise.
     method = data.get("train", {}).get("method", TrainConfig.method)
-    if isinstance(method, str) and method.endswith("penalty"):
+    if method in METHODS and method_of_name(method).conflict_mode == "penalty":
         data = _merge({"env": {"conflict_mode": "penalty"}}, data)
     return config_from_dict(data)
 

@@ -16,19 +16,28 @@ def _last_json(capsys: pytest.CaptureFixture[str]) -> dict:
 
 
 def test_bench_learner_json(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "learner", "--json", "--seconds", "0.2", "--repeats", "1"]) == 0
+    argv = ["bench", "learner", "--learners", "1,2", "--json", "--seconds", "0.2"]
+    assert main([*argv, "--repeats", "1"]) == 0
     data = _last_json(capsys)
     assert data["benchmark"] == "learner"
-    cases = {c["method"]: c for c in data["cases"]}
-    assert set(cases) == {"poaql", "vdn"}
-    keys = {"method", "batch", "buffers", "updates_per_s", "samples_per_s", "threads", "repeats"}
-    for method, c in cases.items():
+    cases = {(c["method"], c["learners"]): c for c in data["cases"]}
+    assert set(cases) == {("poaql", 1), ("poaql", 2), ("vdn", 1), ("vdn", 2)}
+    keys = {"method", "learners", "batch_per_rank", "buffers", "updates_per_s", "samples_per_s"}
+    for (method, n), c in cases.items():
         assert keys <= c.keys()
-        assert c["batch"] == 64 and c["threads"] == 1 and c["repeats"] == 1
-        assert c["updates_per_s"] > 0
-        assert c["samples_per_s"] == pytest.approx(c["buffers"] * 64 * c["updates_per_s"])
+        assert c["batch_per_rank"] == 64 and c["threads"] == 1 and c["repeats"] == 1
+        assert c["updates_per_s"] > 0 and c["device"] == "cpu" and c["backend"] == "gloo"
+        assert c["samples_per_s"] == pytest.approx(n * c["buffers"] * 64 * c["updates_per_s"])
         assert c["buffers"] == (2 if method == "poaql" else 1)
-    assert cases["vdn"]["agents_per_sample"] == 10 and cases["poaql"]["agents_per_sample"] == 1
+        one = cases[(method, 1)]["samples_per_s"]
+        assert c["speedup"] == pytest.approx(c["samples_per_s"] / one)
+    assert cases[("vdn", 1)]["agents_per_sample"] == 10
+    assert cases[("poaql", 1)]["agents_per_sample"] == 1
+
+
+def test_bench_rejects_bad_lists(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "learner", "--learners", "one"]) == 2
+    assert "--learners expects a list like 1,2" in capsys.readouterr().err
 
 
 def test_bench_replay_json(capsys: pytest.CaptureFixture[str]) -> None:

@@ -4,11 +4,17 @@ its checkpoint."""
 
 from __future__ import annotations
 
+import itertools
 import json
+import os
 import shutil
+import signal
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
@@ -79,7 +85,7 @@ def test_a_failed_write_leaves_the_previous_checkpoints_intact(
     save_checkpoint(tmp_path, 100, _payload(100))
 
     def crash(obj: Any, f: Any) -> None:
-        Path(f).write_bytes(b"PK\x03\x04 half a file")
+        f.write(b"PK\x03\x04 half a file")
         raise OSError("disk full")
 
     monkeypatch.setattr(torch, "save", crash)
@@ -87,6 +93,105 @@ def test_a_failed_write_leaves_the_previous_checkpoints_intact(
         save_checkpoint(tmp_path, 200, _payload(200))
     assert [p.name for p in tmp_path.glob("ckpt-*.pt")] == ["ckpt-000000000100.pt"]
     assert load_latest(tmp_path)["counters"]["env_steps"] == 100
+    monkeypatch.undo()
+    save_checkpoint(tmp_path, 300, _payload(300))  # the next save clears the half-written file
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+# ---- torn writes: SIGKILL during a save leaves the previous checkpoint loadable ---------------
+FS_CALLS = ("replace", "unlink", "fsync")
+
+
+def _run_killed(fn: Callable[[], None], at_call: int | None = None, after_s: float = 0.0) -> bool:
+    """Run `fn` in a forked child and SIGKILL it at its `at_call`-th file-system call (os.replace,
+    os.unlink, os.fsync), or `after_s` seconds in. True if it died (tests/test_replay.py has the
+    same helper for replay snapshots)."""
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            if at_call is not None:
+                calls = itertools.count()
+
+                def hook(real: Callable[..., Any]) -> Callable[..., Any]:
+                    def hooked(*args: Any, **kw: Any) -> Any:
+                        if next(calls) == at_call:
+                            os.kill(os.getpid(), signal.SIGKILL)
+                        return real(*args, **kw)
+
+                    return hooked
+
+                for name in FS_CALLS:
+                    setattr(os, name, hook(getattr(os, name)))
+            fn()
+        except BaseException:
+            code = 3
+        os._exit(code)
+    if at_call is None:
+        time.sleep(after_s)
+        os.kill(pid, signal.SIGKILL)
+    _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status):
+        assert os.WTERMSIG(status) == signal.SIGKILL
+        return True
+    assert os.WEXITSTATUS(status) == 0, "the save raised in the child"
+    return False
+
+
+def _big(k: int) -> dict[str, Any]:
+    """A few MB, so that a kill at a random time often lands inside the write."""
+    return {"weights": {"w": torch.full((1_000_000,), float(k))}, "counters": {"env_steps": k}}
+
+
+def _all_loadable(directory: Path) -> list[int]:
+    """env_steps of every checkpoint under its final name: none may be torn."""
+    steps = []
+    for path in sorted(directory.glob("ckpt-*.pt")):
+        data = load_checkpoint(path)
+        k = data["counters"]["env_steps"]
+        assert torch.equal(data["weights"]["w"], torch.full_like(data["weights"]["w"], k))
+        steps.append(k)
+    return steps
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_kill_at_any_step_of_a_save_leaves_the_previous_checkpoint(tmp_path: Path) -> None:
+    save_checkpoint(tmp_path, 100, _payload(100))
+    save_checkpoint(tmp_path, 200, _payload(200))
+    save_checkpoint(tmp_path, 300, _payload(300))
+    outcomes = []
+    for step in itertools.count():
+        died = _run_killed(lambda: save_checkpoint(tmp_path, 400, _payload(400)), at_call=step)
+        newest = load_latest(tmp_path)["counters"]["env_steps"]
+        steps = _all_loadable(tmp_path)
+        assert newest in (300, 400) and steps[-1] == newest and len(steps) in (3, 4)
+        if not died:
+            assert newest == 400 and steps == [200, 300, 400]
+            break
+        outcomes.append(newest)
+        for path in tmp_path.glob("ckpt-000000000400.pt"):  # back to the three old ones
+            path.unlink()
+    assert outcomes[0] == 300 and 400 in outcomes and outcomes == sorted(outcomes)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_kill_at_random_times_during_saves_leaves_loadable_checkpoints(tmp_path: Path) -> None:
+    save_checkpoint(tmp_path, 1, _big(1))
+    rng = np.random.default_rng(0)
+    first = itertools.count(2)
+    newest = []
+    for _ in range(8):
+        start = next(first) * 1000
+
+        def save_forever(start: int = start) -> None:
+            for k in itertools.count(start):
+                save_checkpoint(tmp_path, k, _big(k))
+
+        assert _run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.15)))
+        steps = _all_loadable(tmp_path)
+        assert steps and load_latest(tmp_path)["counters"]["env_steps"] == steps[-1]
+        newest.append(steps[-1])
+    assert newest == sorted(newest)
 
 
 UNPICKLED: list[str] = []

@@ -1,41 +1,50 @@
 """deploy/ and configs/cluster*.yaml: Ray's own validation of the cluster-launcher YAMLs and the
-job runtime env, and a real two-node Ray cluster on this machine.
+job runtime env, and a real two-node Ray cluster on this machine, brought up the way
+deploy/README.md walks a user through it.
 
-The cluster tests start a head (`ray start --head`) and a second node (`ray start --address`),
-each in its own network namespace with its own address (10.77.0.1 / 10.77.0.2 over a veth pair)
-when this process may create namespaces (root, `ip netns`), else both on loopback with distinct
-node resources (`head`, `node2`), each with its own `--temp-dir` and free ports so that other Ray
-instances on the machine are never touched. Token authentication stays on (a token made for
-the test). Then:
-- a warm-up job: each node unpacks the working dir and compiles the numba kernels into it;
-- the job API answers 401 without the token, and (namespaces) is not reachable from node2;
-- `ray job submit --working-dir <copy of the repo> --runtime-env deploy/runtime_env.yaml` of a
-  30-second training: the job succeeds, a checkpoint and metrics.parquet are written, and
-  workers.json shows rollout workers on both nodes;
-- `ray job stop` of a running job: STOPPED, with a final checkpoint (SIGINT, runtime_env.yaml);
-- deploy/train.py, the script `ray submit` runs on the head node (`ray submit` itself needs SSH
-  to the nodes, see deploy/README.md), run on the head node the way `ray submit` runs it.
-The fixture tears the cluster down whatever happens: it kills exactly the processes it started
-(those in its namespaces, its process sessions, or carrying its marker variable) and deletes its
-namespaces. `POAQL_CLUSTER_NETNS=0` forces the loopback variant.
+Where this process is root with `ip netns` (tests/cluster_nodes.py: installs openssh-server and
+rsync with apt-get when missing), the nodes are machines reached over SSH: a head (10.77.0.1)
+and node2 (10.77.0.2), each a network namespace with an sshd bound to its address only (key
+authentication only, a throwaway key pair) in a PID and mount namespace of its own, and a
+laptop namespace (10.77.0.3) where the user's commands run, from a frozen copy of the repo:
+- `ray get-auth-token --generate`; deploy/fill_cluster.py writes deploy/my-cluster.yaml from
+  deploy/cluster.yaml and an override file with the addresses, user and key (and setup commands
+  that link this venv: the namespaces have no network to pip install from);
+- `ray up` (SSH, file mounts, setup and start commands; the head's autoscaler sets up node2),
+  `ray dashboard` (the SSH tunnel to the job API on the head's loopback);
+- a warm-up job; the job API answers 401 without the token and 200 with it, only through the
+  tunnel; `ray job submit` of a 30-second training whose rollout workers ran on both nodes;
+  `ray job stop`: STOPPED with a final checkpoint;
+- `ray submit deploy/my-cluster.yaml deploy/train.py -- ...`: refuses a config the cluster
+  cannot hold, then trains on both nodes; `ray rsync-down` brings the run back and the test
+  loads its checkpoint and metrics; sshd takes keys only and the GCS refuses a client without
+  the token; `ray down` leaves no Ray process, then the sshds go and nothing is left.
+Without root (or without the SSH packages) the same jobs run on a cluster made with `ray start`
+(in namespaces, else on loopback with node resources `head` / `node2`, each node with its own
+`--temp-dir` and free ports), deploy/train.py runs on the head the way `ray submit` runs it, and
+the launcher-only tests skip, saying why. Token authentication stays on throughout. The fixture
+tears everything down whatever happens: it kills exactly the processes it started (those in
+its namespaces, its process sessions, or carrying its marker variable) and deletes its
+namespaces and folders. `POAQL_CLUSTER_NETNS=0` forces loopback, `POAQL_CLUSTER_LAUNCHER=0`
+the `ray start` cluster in namespaces, `POAQL_CLUSTER_KEEP=1` keeps the folder (logs, runs).
+The cluster is tests/two_node_cluster.py, its machines tests/cluster_nodes.py. One more
+training job is one more test: `_training_job(c, name, ["key=value", ...])`, `_wait`, then
+`_assert_run_dir` / `_assert_on_both_nodes` on its run folder, placed before the `ray down`
+test (the last one).
 """
 
 from __future__ import annotations
 
 import atexit
-import contextlib
 import json
 import os
 import re
 import secrets
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -46,10 +55,16 @@ import yaml
 ray = pytest.importorskip("ray")
 
 from poaql_dist.config import load_config  # noqa: E402
+from tests import cluster_nodes as nodes  # noqa: E402
+from tests.two_node_cluster import (  # noqa: E402
+    BIN,
+    DEPLOY,
+    REPO,
+    WARM_CODE,
+    Done,
+    TwoNodeCluster,
+)
 
-REPO = Path(__file__).resolve().parents[1]
-DEPLOY = REPO / "deploy"
-BIN = Path(sys.executable).parent  # the venv's python, ray
 PLACEHOLDER = re.compile(r"<([A-Z][A-Z0-9_]*)>")
 
 ONPREM_VALUES = {
@@ -93,11 +108,54 @@ def test_onprem_cluster_yaml_passes_ray_validation() -> None:
     start = " ".join(resolved["head_start_ray_commands"] + resolved["worker_start_ray_commands"])
     assert start.count("RAY_AUTH_MODE=token") == 2
     assert "--dashboard-host=127.0.0.1" in " ".join(resolved["head_start_ray_commands"])
+    assert "RAY_enable_autoscaler_v2=0" in " ".join(resolved["head_start_ray_commands"])
     assert "0.0.0.0" not in start
     mounts = resolved["file_mounts"]
     assert mounts["~/poaql/configs"] == "./configs" and "~/.ray/auth_token" in mounts
     setup = " ".join(resolved["setup_commands"])
     assert "git+https://example.org/poaql-dist.git@0123456789abcdef" in setup
+
+
+def test_shipped_onprem_yaml_with_its_placeholders_passes_ray_schema() -> None:
+    """deploy/cluster.yaml as shipped (placeholders in): valid under Ray's ray-schema.json."""
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    cfg = yaml.safe_load((DEPLOY / "cluster.yaml").read_text())
+    assert cfg["provider"]["head_ip"] == "<HEAD_IP>" and cfg["auth"]["ssh_user"] == "<SSH_USER>"
+    validate_config(prepare_config(cfg))
+
+
+def _fill_cluster() -> Any:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fill_cluster", DEPLOY / "fill_cluster.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_fill_cluster_writes_the_override_over_the_shipped_yaml(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    fill = _fill_cluster()
+    site = tmp_path / "my-site.yaml"
+    site.write_text(
+        "provider: {head_ip: 10.0.0.10, worker_ips: [10.0.0.11]}\n"
+        "auth: {ssh_user: ray, ssh_private_key: ~/.ssh/id_ed25519}\n"
+    )
+    base, out = str(DEPLOY / "cluster.yaml"), tmp_path / "my-cluster.yaml"
+    assert fill.main([base, str(site), "-o", str(out)]) == 2  # <REPO_URL>, <REV> left
+    err = capsys.readouterr().err
+    assert "setup_commands[3]: <REPO_URL>" in err and "<REV>" in err and "HEAD_IP" not in err
+    fills = ["--fill", "REPO_URL=https://example.org/p.git", "--fill", "REV=abc123"]
+    assert fill.main([base, str(site), *fills, "-o", str(out)]) == 0
+    cfg = yaml.safe_load(out.read_text())
+    assert cfg["provider"] == {"type": "local", "head_ip": "10.0.0.10", "worker_ips": ["10.0.0.11"]}
+    assert cfg["auth"] == {"ssh_user": "ray", "ssh_private_key": "~/.ssh/id_ed25519"}
+    assert cfg["file_mounts"]["~/poaql/configs"] == "./configs"  # the rest as shipped
+    assert "git+https://example.org/p.git@abc123" in " ".join(cfg["setup_commands"])
+    assert not PLACEHOLDER.search(out.read_text())
 
 
 def test_aws_cluster_yaml_passes_ray_validation_and_fits_the_actors() -> None:
@@ -156,7 +214,7 @@ def test_runtime_env_ships_the_package_and_not_the_venv(tmp_path: Path) -> None:
     out = tmp_path / "pkg.zip"
     _zip_files(str(REPO), env["excludes"], str(out), include_gitignore=True)
     names = ZipFile(out).namelist()
-    assert "poaql_dist/cli.py" in names and "configs/cluster.yaml" in names
+    assert "poaql_dist/cli/__init__.py" in names and "configs/cluster.yaml" in names
     assert "pyproject.toml" in names
     for bad in (".venv/", "runs/", ".git/"):
         assert not any(n.startswith(bad) for n in names), bad
@@ -176,273 +234,11 @@ def test_cluster_configs() -> None:
         assert (cfg.env.height, cfg.env.num_agents) == (10, 10)  # the paper's training case
 
 
-# ---------------------------------------------------------------------- a two-node cluster
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _pids_with_marker(marker: str) -> set[int]:
-    out = set()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            environ = (entry / "environ").read_bytes()
-        except OSError:
-            continue
-        if f"POAQL_TEST_CLUSTER={marker}".encode() in environ.split(b"\0"):
-            out.add(int(entry.name))
-    return out
-
-
-def _pids_in_sessions(sids: set[int]) -> set[int]:
-    out = set()
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rfind(")") + 2 :].split()  # after "pid (comm) "
-        if int(fields[3]) in sids:  # state ppid pgrp session
-            out.add(int(entry.name))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return state[state.rfind(")") + 2] != "Z"
-
-
-class TwoNodeCluster:
-    """A head and a second node on this machine, started and stopped by this test only."""
-
-    NETNS_PREFIX = "pqc"
-
-    def __init__(self) -> None:
-        self.tag = f"{os.getpid()}x{secrets.token_hex(2)}"
-        self.marker = secrets.token_hex(8)
-        self.base = Path(tempfile.mkdtemp(prefix="pqc-", dir="/tmp"))  # short socket paths
-        token = secrets.token_hex(32)
-        self.env = {
-            k: v for k, v in os.environ.items() if not k.startswith("RAY_") and k != "VIRTUAL_ENV"
-        }
-        self.env.update(
-            RAY_AUTH_MODE="token",
-            RAY_AUTH_TOKEN=token,
-            RAY_USAGE_STATS_ENABLED="0",
-            POAQL_TEST_CLUSTER=self.marker,
-            OMP_NUM_THREADS="1",
-            PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}",
-        )
-        self.namespaces: list[str] = []
-        self.sessions: set[int] = set()
-        self.mode = "loopback"
-        self.note = ""
-        self.head_ip = self.node2_ip = "127.0.0.1"
-        self.gcs_port = _free_port()
-        self.dashboard_port = _free_port()
-        self.node_ids: dict[str, str] = {}
-        self._torn_down = False
-
-    # -- where commands run
-    def _prefix(self, node: str) -> list[str]:
-        if self.mode != "netns":
-            return []
-        return ["ip", "netns", "exec", self.namespaces[0 if node == "head" else 1]]
-
-    def run(
-        self, node: str, args: list[str], timeout: float, cwd: Path | None = None
-    ) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(
-            self._prefix(node) + args,
-            env=self.env,
-            cwd=cwd or self.base,
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-        )
-
-    @property
-    def gcs_address(self) -> str:
-        return f"{self.head_ip}:{self.gcs_port}"
-
-    @property
-    def dashboard_url(self) -> str:
-        # Run from the head node: the dashboard binds the head's loopback only.
-        return f"http://127.0.0.1:{self.dashboard_port}"
-
-    # -- network namespaces
-    @classmethod
-    def sweep_stale(cls) -> None:
-        """Remove namespaces a killed earlier run of this test left (its pid is gone)."""
-        if not shutil.which("ip"):
-            return
-        listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
-        for line in listed.stdout.splitlines():
-            name = line.split()[0] if line.split() else ""
-            m = re.fullmatch(rf"{cls.NETNS_PREFIX}(\d+)x[0-9a-f]{{4}}[hn]", name)
-            if m and not Path(f"/proc/{m.group(1)}").exists():
-                cls._delete_namespace(name)
-
-    @staticmethod
-    def _delete_namespace(name: str) -> None:
-        pids = subprocess.run(["ip", "netns", "pids", name], capture_output=True, text=True)
-        for pid in (int(p) for p in pids.stdout.split()):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-        subprocess.run(["ip", "netns", "del", name], capture_output=True)
-
-    def _try_netns(self) -> bool:
-        if os.environ.get("POAQL_CLUSTER_NETNS", "1") == "0":
-            self.note = "network namespaces disabled by POAQL_CLUSTER_NETNS=0"
-            return False
-        if os.geteuid() != 0 or not shutil.which("ip"):
-            self.note = "network namespaces need root and iproute2's `ip`"
-            return False
-        h, n = f"{self.NETNS_PREFIX}{self.tag}h", f"{self.NETNS_PREFIX}{self.tag}n"
-        vh, vn = f"pqv{secrets.token_hex(3)}", f"pqv{secrets.token_hex(3)}"
-        steps = [
-            ["ip", "netns", "add", h],
-            ["ip", "netns", "add", n],
-            ["ip", "link", "add", vh, "type", "veth", "peer", "name", vn],
-            ["ip", "link", "set", vh, "netns", h],
-            ["ip", "link", "set", vn, "netns", n],
-            ["ip", "-n", h, "addr", "add", "10.77.0.1/24", "dev", vh],
-            ["ip", "-n", n, "addr", "add", "10.77.0.2/24", "dev", vn],
-            ["ip", "-n", h, "link", "set", "lo", "up"],
-            ["ip", "-n", n, "link", "set", "lo", "up"],
-            ["ip", "-n", h, "link", "set", vh, "up"],
-            ["ip", "-n", n, "link", "set", vn, "up"],
-        ]
-        for step in steps:
-            done = subprocess.run(step, capture_output=True, text=True)
-            if step[:3] == ["ip", "netns", "add"] and done.returncode == 0:
-                self.namespaces.append(step[3])
-            if done.returncode != 0:
-                self.note = f"`{' '.join(step)}` failed: {done.stderr.strip()}"
-                for ns in self.namespaces:  # the veth pair goes with its namespace
-                    self._delete_namespace(ns)
-                subprocess.run(["ip", "link", "del", vh], capture_output=True)
-                self.namespaces = []
-                return False
-        self.mode = "netns"
-        self.head_ip, self.node2_ip = "10.77.0.1", "10.77.0.2"
-        return True
-
-    # -- the Ray nodes
-    def _ray_start(self, node: str, args: list[str]) -> None:
-        temp = self.base / ("h" if node == "head" else "n")
-        temp.mkdir()
-        ip = self.head_ip if node == "head" else self.node2_ip
-        ports = [
-            f"--node-manager-port={_free_port()}",
-            f"--object-manager-port={_free_port()}",
-            f"--dashboard-agent-listen-port={_free_port()}",
-            f"--dashboard-agent-grpc-port={_free_port()}",
-            f"--runtime-env-agent-port={_free_port()}",
-            f"--metrics-export-port={_free_port()}",
-        ]
-        cmd = [
-            *self._prefix(node),
-            str(BIN / "ray"),
-            "start",
-            *args,
-            f"--node-ip-address={ip}",
-            "--num-cpus=2",
-            f"--temp-dir={temp}",
-            "--object-store-memory=200000000",
-            "--disable-usage-stats",
-            *ports,
-        ]
-        log = (self.base / f"ray-start-{node}.log").open("w")
-        # A session of its own: every daemon it leaves behind keeps this session id.
-        proc = subprocess.Popen(
-            cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-        )
-        self.sessions.add(proc.pid)
-        try:
-            rc = proc.wait(timeout=90)
-        except subprocess.TimeoutExpired:
-            rc = -1
-        if rc != 0:
-            tail = (self.base / f"ray-start-{node}.log").read_text()[-3000:]
-            raise RuntimeError(f"ray start ({node}) failed with {rc}:\n{tail}")
-
-    def start(self) -> None:
-        self.sweep_stale()
-        if not self._try_netns():
-            message = f"two-node cluster on loopback with distinct node resources ({self.note})"
-            warnings.warn(message, stacklevel=2)
-        self._ray_start(
-            "head",
-            [
-                "--head",
-                f"--port={self.gcs_port}",
-                '--resources={"head": 1}',
-                "--include-dashboard=true",
-                "--dashboard-host=127.0.0.1",
-                f"--dashboard-port={self.dashboard_port}",
-                f"--ray-client-server-port={_free_port()}",
-            ],
-        )
-        self._ray_start("node2", [f"--address={self.gcs_address}", '--resources={"node2": 1}'])
-        # Both nodes registered; map node ids to "head" / "node2" by their custom resource.
-        probe = (
-            "import json, time, ray\n"
-            f"ray.init(address={self.gcs_address!r}, log_to_driver=False)\n"
-            "deadline = time.time() + 60\n"
-            "while True:\n"
-            "    nodes = [n for n in ray.nodes() if n['Alive']]\n"
-            "    if len(nodes) >= 2 or time.time() > deadline: break\n"
-            "    time.sleep(0.5)\n"
-            "print(json.dumps({n['NodeID']: sorted(n['Resources']) for n in nodes}))\n"
-        )
-        done = self.run("head", [sys.executable, "-c", probe], timeout=120)
-        assert done.returncode == 0, done.stderr[-3000:]
-        nodes = json.loads(done.stdout.strip().splitlines()[-1])
-        for node_id, resources in nodes.items():
-            for name in ("head", "node2"):
-                if name in resources:
-                    self.node_ids[name] = node_id
-        assert set(self.node_ids) == {"head", "node2"}, f"cluster did not form: {nodes}"
-
-    def teardown(self) -> None:
-        if self._torn_down:
-            return
-        self._torn_down = True
-        pids: set[int] = set()
-        for ns in self.namespaces:
-            listed = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
-            pids |= {int(p) for p in listed.stdout.split()}
-        pids |= _pids_in_sessions(self.sessions)
-        pids |= _pids_with_marker(self.marker)
-        pids -= {os.getpid(), os.getppid()}
-        for sig, wait in ((signal.SIGTERM, 8.0), (signal.SIGKILL, 5.0)):
-            for pid in pids:
-                with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.kill(pid, sig)
-            deadline = time.time() + wait
-            while time.time() < deadline and any(_alive(p) for p in pids):
-                time.sleep(0.2)
-            pids = {p for p in pids if _alive(p)}
-            if not pids:
-                break
-        for ns in self.namespaces:
-            self._delete_namespace(ns)
-        shutil.rmtree(self.base, ignore_errors=True)
-
-
 @pytest.fixture(scope="module")
 def two_node_cluster() -> Iterator[TwoNodeCluster]:
     if not (BIN / "ray").is_file():
         pytest.skip(f"no `ray` next to {sys.executable}")
+    started = time.time()
     cluster = TwoNodeCluster()
     atexit.register(cluster.teardown)  # also when the session ends abnormally
 
@@ -452,23 +248,23 @@ def two_node_cluster() -> Iterator[TwoNodeCluster]:
     previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         cluster.start()
-        print(f"\ntwo-node cluster: {cluster.mode} {cluster.note}".rstrip(), file=sys.stderr)
-        _copy_of_repo(cluster.base / "wd")
+        print(
+            f"\ntwo-node cluster: {cluster.mode} {cluster.note or cluster.launcher_note}".rstrip()
+            + f" (up in {time.time() - started:.0f} s)",
+            file=sys.stderr,
+        )
         _warm_up(cluster)
+        assert cluster.precompile is not None and cluster.precompile.wait(timeout=120) == 0
         yield cluster
     finally:
+        if cluster.commands:
+            print(
+                "\nthe user's commands, as run:\n  " + "\n  ".join(cluster.commands),
+                file=sys.stderr,
+            )
         cluster.teardown()
         signal.signal(signal.SIGTERM, previous)
         atexit.unregister(cluster.teardown)
-
-
-def _copy_of_repo(dest: Path) -> Path:
-    """The working dir a user submits (`--working-dir .`), frozen for this test."""
-    ignore = shutil.ignore_patterns(
-        ".git", ".venv", "runs", "__pycache__", "*.egg-info", ".*_cache", ".hypothesis", "out"
-    )
-    shutil.copytree(REPO, dest, ignore=ignore)
-    return dest
 
 
 SHORT = [
@@ -478,6 +274,9 @@ SHORT = [
     "runtime.replay_cpus=0.25",
     "runtime.dashboard_port=0",
 ]
+# A run of fixed wall time rather than steps: a worker that starts late (busy machine) still
+# gets to report before the end.
+HALF_A_MINUTE = ["train.total_env_steps=100000000", "train.max_minutes=0.5"]
 
 
 def _sets(items: list[str]) -> list[str]:
@@ -485,15 +284,29 @@ def _sets(items: list[str]) -> list[str]:
 
 
 def _assert_run_dir(run_dir: Path, logs: str) -> list[dict[str, Any]]:
-    """A checkpoint, readable metrics and the worker table; returns the workers that reported."""
+    """A loadable checkpoint, readable metrics and the worker table; returns the workers that
+    reported."""
     import pyarrow.parquet as pq
 
+    from poaql_dist.runtime.checkpoint import load_latest
+
     assert sorted((run_dir / "checkpoints").glob("ckpt-*.pt")), f"no checkpoint\n{logs}"
+    checkpoint = load_latest(run_dir)
+    assert checkpoint["counters"]["env_steps"] > 0 and checkpoint["config"]["name"] == "debug"
     metrics = pq.read_table(run_dir / "metrics.parquet")
     assert metrics.num_rows >= 1 and "env_steps" in metrics.column_names
     workers: list[dict[str, Any]] = json.loads((run_dir / "workers.json").read_text())
     assert workers, f"no rollout worker reported\n{logs}"
     return workers
+
+
+def _assert_on_both_nodes(c: TwoNodeCluster, workers: list[dict[str, Any]], logs: str) -> None:
+    assert len(workers) == 2, f"{workers}\n{logs}"
+    ran_on = {w["node"] for w in workers}
+    assert ran_on == {c.node_ids["head"], c.node_ids["node2"]}, (
+        f"rollout workers ran on {ran_on}, cluster nodes {c.node_ids} ({c.mode})\n{logs}"
+    )
+    assert all(w["env_steps"] > 0 for w in workers)
 
 
 _WAIT = """
@@ -510,22 +323,18 @@ while time.time() < deadline:
 print(json.dumps({"status": str(status.value), "logs": client.get_job_logs(job)[-6000:]}))
 """
 
-
-_WARM = """
+_WARM = f"""
 import ray
 ray.init()
 
 
 @ray.remote(num_cpus=0)
 def warm() -> str:
-    from poaql_dist.config import load_config
-    from poaql_dist.learning.rollout import Rollout
-
-    Rollout(load_config("configs/debug.yaml")).collect(2, 0.5)
+    exec({WARM_CODE!r})
     return ray.get_runtime_context().get_node_id()
 
 
-print(sorted(ray.get([warm.options(resources={r: 0.01}).remote() for r in ("head", "node2")])))
+print(sorted(ray.get([warm.options(resources={{r: 0.01}}).remote() for r in RESOURCES])))
 """
 
 
@@ -533,50 +342,62 @@ def _warm_up(c: TwoNodeCluster) -> None:
     """A first job with the same working dir: each node unpacks it once and compiles the numba
     kernels into it (the cache lives beside the code), as the first job on a fresh cluster does.
     Without it the node2 worker of a short run can still be compiling when the run ends."""
-    job_id = f"poaql-warm-{secrets.token_hex(4)}"
-    args = ["job", "submit", "--address", c.dashboard_url, "--submission-id", job_id]
-    args += ["--working-dir", str(c.base / "wd"), "--runtime-env", str(DEPLOY / "runtime_env.yaml")]
-    entry = [sys.executable, "-c", _WARM]
-    done = c.run("head", [str(BIN / "ray"), *args, "--no-wait", "--", *entry], timeout=120)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    script = _WARM.replace("RESOURCES", repr(list(c.node_resource.values())))
+    job_id = _submit(c, "warm", [sys.executable, "-c", script], log=False)
     status, logs = _wait(c, job_id, timeout=240)
     assert status == "SUCCEEDED", f"warm-up job: {status}\n{logs}"
     assert str(sorted(c.node_ids.values())) in logs, logs
 
 
-def _submit(c: TwoNodeCluster, job_id: str, runs: Path, sets: list[str]) -> None:
-    """`ray job submit` of a debug-config training, the way deploy/README.md submits one."""
-    wd = c.base / "wd"
-    entry = [
-        sys.executable,  # the venv's python (ray start ran from this venv)
-        "-m",
-        "poaql_dist.cli",
-        "train",
-        "--config",
-        "configs/debug.yaml",
-        *_sets([*SHORT, *sets]),
-        "--runs",
-        str(runs),
-    ]
+def _submit(c: TwoNodeCluster, name: str, entry: list[str], log: bool = True) -> str:
+    """`ray job submit --no-wait` of `entry`, the way deploy/README.md submits one; the job id."""
+    job_id = f"poaql-{name}-{secrets.token_hex(4)}"
     args = ["job", "submit", "--address", c.dashboard_url, "--submission-id", job_id]
-    args += ["--working-dir", str(wd), "--runtime-env", str(DEPLOY / "runtime_env.yaml")]
-    done = c.run("head", [str(BIN / "ray"), *args, "--no-wait", "--", *entry], timeout=120)
+    args += ["--working-dir", ".", "--runtime-env", "deploy/runtime_env.yaml", "--no-wait"]
+    done = c.user([str(BIN / "ray"), *args, "--", *entry], timeout=120, log=log)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    return job_id
+
+
+def _training_job(c: TwoNodeCluster, name: str, sets: list[str]) -> tuple[str, Path]:
+    """A debug-config training submitted as a job; (job id, its run folder on the head)."""
+    runs = c.base / f"runs-{name}"  # an absolute path on the head, seen here too
+    entry = ["python", "-m", "poaql_dist.cli", "train", "--config", "configs/debug.yaml"]
+    entry += [*_sets([*SHORT, *sets]), "--runs", str(runs)]
+    return _submit(c, name, entry), runs / "debug"
 
 
 def _wait(c: TwoNodeCluster, job_id: str, until: str = "", timeout: float = 180) -> tuple[str, str]:
-    """(status, log tail) once the job ends or its log shows `until`: one polling process on
-    the head node (a `ray job status` per poll would cost a CPU-second each)."""
+    """(status, log tail) once the job ends or its log shows `until`: one polling process
+    (a `ray job status` per poll would cost a CPU-second each)."""
     args = [sys.executable, "-c", _WAIT, c.dashboard_url, job_id, until, str(timeout)]
-    done = c.run("head", args, timeout=timeout + 60)
+    done = c.user(args, timeout=timeout + 60, log=False)
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     return result["status"], result["logs"]
 
 
 def _ray_job(c: TwoNodeCluster, *args: str) -> str:
-    done = c.run("head", [str(BIN / "ray"), "job", *args, "--address", c.dashboard_url], 90)
+    done = c.user([str(BIN / "ray"), "job", *args, "--address", c.dashboard_url], 90)
     return done.stdout + done.stderr
+
+
+def _train_py(c: TwoNodeCluster, args: list[str], timeout: float) -> Done:
+    """deploy/train.py with `args`: `ray submit` in launcher mode; else run on the head node
+    the way `ray submit` runs it (in a home directory, no RAY_ADDRESS, so `--address`)."""
+    if c.mode == "launcher":
+        return c.ray("submit", c.cluster_yaml, "deploy/train.py", "--", *args, timeout=timeout)
+    home = c.base / "home"
+    home.mkdir(exist_ok=True)
+    script = str(shutil.copy(DEPLOY / "train.py", home / "train.py"))
+    args = [a.replace("~/poaql/", f"{c.wd}/").replace("~/", f"{home}/") for a in args]
+    env_args = ["env", f"PYTHONPATH={c.wd}", sys.executable, script, "--address", c.gcs_address]
+    return c.on("head", [*env_args, *args], timeout=timeout, cwd=home)
+
+
+def _needs_launcher(c: TwoNodeCluster) -> None:
+    if c.mode != "launcher":
+        pytest.skip(f"the `ray up` / `ray submit` path needs SSH nodes: {c.launcher_note}")
 
 
 _HTTP = """
@@ -590,16 +411,8 @@ for headers in ({}, {"x-ray-authorization": f"Bearer {token}"}):
     print(code)
 """
 
-_CONNECT = """
-import socket, sys
-try:
-    socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=5).close()
-    print("open")
-except OSError as exc:
-    print(type(exc).__name__)
-"""
 
-
+# Test order matters: the last test takes the cluster down with `ray down`.
 @pytest.mark.cluster
 @pytest.mark.slow
 def test_the_job_api_needs_the_token_and_stays_on_loopback(
@@ -607,33 +420,52 @@ def test_the_job_api_needs_the_token_and_stays_on_loopback(
 ) -> None:
     c = two_node_cluster
     url = f"{c.dashboard_url}/api/jobs/"
-    done = c.run("head", [sys.executable, "-c", _HTTP, url, c.env["RAY_AUTH_TOKEN"]], 60)
+    done = c.user([sys.executable, "-c", _HTTP, url, c.token], 60, log=False)
     assert done.stdout.split() == ["401", "200"], done.stdout + done.stderr
-    if c.mode == "netns":  # from the other node, the head's dashboard port is not there
-        probe = [sys.executable, "-c", _CONNECT, c.head_ip, str(c.dashboard_port)]
-        done = c.run("node2", probe, 30)
-        assert done.stdout.strip() == "ConnectionRefusedError", done.stdout + done.stderr
+    if c.mode != "loopback":  # from the other node, the head's dashboard port is not there
+        assert c._connect("node2", c.head_ip, c.dashboard_port) == "ConnectionRefusedError"
+    if c.mode == "launcher":  # nor from the laptop, but through the tunnel
+        assert c._connect("laptop", c.head_ip, c.dashboard_port) == "ConnectionRefusedError"
 
 
 @pytest.mark.cluster
 @pytest.mark.slow
 def test_job_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> None:
     c = two_node_cluster
-    runs = c.base / "runs-job"
-    job_id = f"poaql-test-{secrets.token_hex(4)}"
-    # A run of fixed wall time rather than steps: a worker that starts late (busy machine) still
-    # gets to report before the end.
-    _submit(c, job_id, runs, ["train.total_env_steps=100000000", "train.max_minutes=0.5"])
+    job_id, run_dir = _training_job(c, "train", HALF_A_MINUTE)
     status, logs = _wait(c, job_id)
     assert status == "SUCCEEDED", f"job {job_id}: {status}\n{logs}"
     assert f"Job '{job_id}' succeeded" in _ray_job(c, "status", job_id)
-    workers = _assert_run_dir(runs / "debug", logs)
-    assert len(workers) == 2, f"{workers}\n{logs}"
-    nodes = {w["node"] for w in workers}
-    assert nodes == {c.node_ids["head"], c.node_ids["node2"]}, (
-        f"rollout workers ran on {nodes}, cluster nodes {c.node_ids} ({c.mode})"
+    _assert_on_both_nodes(c, _assert_run_dir(run_dir, logs), logs)
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_a_learner_group_with_one_rank_on_each_node(two_node_cluster: TwoNodeCluster) -> None:
+    """runtime.learners=2 placed STRICT_SPREAD: one learner rank per node, one gloo group over
+    the link between them (the veth pair in namespace modes); the job succeeds and both ranks
+    took the same updates."""
+    c = two_node_cluster
+    group = [
+        "runtime.workers=1",
+        "runtime.learners=2",
+        "runtime.learner_placement=STRICT_SPREAD",
+        "runtime.learner_timeout_s=60",
+    ]
+    job_id, run_dir = _training_job(c, "group", [*HALF_A_MINUTE, *group])
+    status, logs = _wait(c, job_id)
+    assert status == "SUCCEEDED", f"job {job_id}: {status}\n{logs}"
+    _assert_run_dir(run_dir, logs)
+    learners = json.loads((run_dir / "learners.json").read_text())
+    ranks = learners["ranks"]
+    assert [r["rank"] for r in ranks] == [0, 1], f"{learners}\n{logs}"
+    assert {r["node"] for r in ranks} == {c.node_ids["head"], c.node_ids["node2"]}, (
+        f"learner ranks ran on {[r['node'] for r in ranks]}, nodes {c.node_ids} ({c.mode})"
     )
-    assert all(w["env_steps"] > 0 for w in workers)
+    # read one after the other, between two of their common updates: at most one apart
+    assert min(r["updates"] for r in ranks) > 0, f"{learners}\n{logs}"
+    assert abs(ranks[0]["updates"] - ranks[1]["updates"]) <= 1, f"{learners}\n{logs}"
+    assert learners["group_rebuilds"] == 0
 
 
 @pytest.mark.cluster
@@ -641,48 +473,111 @@ def test_job_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> No
 def test_job_stop_writes_a_final_checkpoint(two_node_cluster: TwoNodeCluster) -> None:
     """deploy/runtime_env.yaml makes `ray job stop` a Ctrl-C: the run stops cleanly."""
     c = two_node_cluster
-    runs = c.base / "runs-stop"
-    job_id = f"poaql-stop-{secrets.token_hex(4)}"
-    _submit(c, job_id, runs, ["train.total_env_steps=100000000", "train.eval_every=0"])
+    job_id, run_dir = _training_job(
+        c, "stop", ["train.total_env_steps=100000000", "train.eval_every=0"]
+    )
     status, logs = _wait(c, job_id, until="s] steps ")  # the first progress line
     assert status == "RUNNING", f"job {job_id}: {status}\n{logs}"
     _ray_job(c, "stop", job_id)
     status, logs = _wait(c, job_id, timeout=150)
     assert status == "STOPPED", f"job {job_id}: {status}\n{logs}"
     assert "final checkpoint" in logs, logs
-    _assert_run_dir(runs / "debug", logs)
+    _assert_run_dir(run_dir, logs)
 
 
 @pytest.mark.cluster
 @pytest.mark.slow
-def test_ray_submit_script_on_the_head_node(two_node_cluster: TwoNodeCluster) -> None:
-    """deploy/train.py as `ray submit` runs it: `python ~/train.py ...` on the head node, in a
-    home directory, importing the installed package, with no RAY_ADDRESS in its environment."""
+def test_train_py_refuses_a_config_the_cluster_cannot_hold(
+    two_node_cluster: TwoNodeCluster,
+) -> None:
+    """Ray would wait forever for actors the cluster cannot place."""
     c = two_node_cluster
-    home = c.base / "home"
-    home.mkdir()
-    script = str(shutil.copy(DEPLOY / "train.py", home / "train.py"))
-    config = str(REPO / "configs" / "debug.yaml")
-    # The resource check refuses a config the cluster could never schedule (Ray would wait).
-    refused = c.run(
-        "head",
-        [sys.executable, script, "--address", c.gcs_address, "--config", config,
-         "--set", "runtime.workers=64"],
-        timeout=90,
-        cwd=home,
-    )  # fmt: skip
-    assert refused.returncode == 2, refused.stderr[-3000:]
-    assert "would wait for them forever" in refused.stderr
-    runs = c.base / "runs-submit"
-    done = c.run(
-        "head",
-        [sys.executable, script, "--address", c.gcs_address, "--config", config,
-         "--runs", str(runs), *_sets([*SHORT, "train.total_env_steps=800"])],
-        timeout=170,
-        cwd=home,
-    )  # fmt: skip
-    logs = done.stdout[-3000:] + done.stderr[-3000:]
+    done = _train_py(
+        c, ["--config", "~/poaql/configs/debug.yaml", "--set", "runtime.workers=64"], 120
+    )
+    assert done.returncode != 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "would wait for them forever" in done.stdout + done.stderr
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_ray_submit_trains_on_both_nodes(two_node_cluster: TwoNodeCluster) -> None:
+    """`ray submit deploy/my-cluster.yaml deploy/train.py -- ...` (deploy/README.md step 4),
+    then `ray rsync-down` of the run (step 6), which this test loads."""
+    c = two_node_cluster
+    args = ["--config", "~/poaql/configs/debug.yaml", "--runs", "~/poaql-runs"]
+    done = _train_py(c, [*args, *_sets([*SHORT, *HALF_A_MINUTE])], timeout=240)
+    logs = done.stdout[-4000:] + done.stderr[-4000:]
     assert done.returncode == 0, logs
-    assert "cluster: 2 node(s), 4 CPU" in done.stderr
-    workers = _assert_run_dir(runs / "debug", logs)
-    assert {w["node"] for w in workers} <= set(c.node_ids.values())
+    assert f"cluster: 2 node(s), {c.total_cpus:g} CPU" in done.stdout + done.stderr, logs
+    if c.mode == "launcher":
+        down = c.ray("rsync-down", c.cluster_yaml, "~/poaql-runs/debug", "runs/")
+        assert down.returncode == 0, down.stdout[-3000:] + down.stderr[-3000:]
+        run_dir = c.wd / "runs" / "debug"
+    else:
+        run_dir = c.base / "home" / "poaql-runs" / "debug"
+    _assert_on_both_nodes(c, _assert_run_dir(run_dir, logs), logs)
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_ssh_nodes_take_keys_only_and_the_cluster_the_token_only(
+    two_node_cluster: TwoNodeCluster,
+) -> None:
+    c = two_node_cluster
+    _needs_launcher(c)
+    laptop = ["ip", "netns", "exec", c.namespaces["laptop"]]
+    # Key authentication only: a client with no key is offered nothing else.
+    ssh = ["ssh", "-F", "/dev/null", "-o", "BatchMode=yes", "-o", "StrictHostKeyChecking=no"]
+    ssh += ["-o", "UserKnownHostsFile=/dev/null", "-o", "IdentityFile=/dev/null"]
+    done = subprocess.run(
+        [*laptop, *ssh, f"root@{c.head_ip}", "true"], capture_output=True, text=True, timeout=30
+    )
+    assert done.returncode == 255 and "Permission denied (publickey)" in done.stderr, done.stderr
+    # Each sshd on its node's address only.
+    assert c._connect("head", "127.0.0.1", 22) == "ConnectionRefusedError"
+    assert c._connect("node2", c.head_ip, 22) == "open"
+    # The cluster the launcher started refuses a client without the token (the token file the
+    # launcher copied is there; RAY_AUTH_MODE=disabled only stops the client sending it).
+    done = c.ray("exec", c.cluster_yaml, "RAY_AUTH_MODE=disabled ray status", timeout=120)
+    assert done.returncode != 0, done.stdout[-3000:]
+    assert "InvalidAuthToken" in done.stdout + done.stderr, (done.stdout + done.stderr)[-3000:]
+    done = c.ray("exec", c.cluster_yaml, "ray status", timeout=120)
+    assert done.returncode == 0 and "2 local.cluster.node" in done.stdout, done.stdout[-3000:]
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_ray_down_leaves_no_process_behind(two_node_cluster: TwoNodeCluster) -> None:
+    """`ray down` (deploy/README.md step 6): no Ray process is left on either node; then the
+    test's sshds go, and nothing of the test is left in any namespace."""
+    c = two_node_cluster
+    _needs_launcher(c)
+    assert c.tunnel is not None
+    os.killpg(c.tunnel.pid, signal.SIGINT)  # Ctrl-C in the user's `ray dashboard` terminal
+    c.tunnel.wait(timeout=30)
+    started = time.time()
+    done = c.ray("down", "-y", c.cluster_yaml, timeout=180)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    # The head stops at once; node2 once its raylet has lost the head's GCS for 20 s
+    # (deploy/cluster.yaml's worker start commands).
+    left: dict[str, list[str]] = {}
+    while time.time() < started + 90:
+        left = {
+            name: [cmd for pid, cmd in node.processes().items() if "sshd" not in cmd]
+            for name, node in c.ssh_nodes.items()
+        }
+        if not any(left.values()):
+            break
+        time.sleep(1)
+    assert not any(left.values()), f"left behind by `ray down`: {left}"
+    print(f"\nray down: no Ray process left after {time.time() - started:.0f} s", file=sys.stderr)
+    for node in c.ssh_nodes.values():
+        node.stop()
+    deadline = time.time() + 20  # the launcher's SSH control masters linger 10 s
+    while time.time() < deadline and any(nodes.pids_in_netns(ns) for ns in c.namespaces.values()):
+        time.sleep(0.5)
+    still = {
+        ns: [nodes.cmdline(p) for p in nodes.pids_in_netns(ns)] for ns in c.namespaces.values()
+    }
+    assert not any(still.values()), f"processes left in the namespaces: {still}"

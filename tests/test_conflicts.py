@@ -13,14 +13,18 @@ from tests.drawing import parse
 SEEDS = range(200)
 
 
-def setup(picture: str, statuses: dict[str, int] | None = None):
-    """Positions, statuses and valid masks of the capital letters of a drawing."""
+def setup(picture: str, statuses: dict[str, int] | None = None, on_goal: str = ""):
+    """Positions, statuses and valid masks of the capital letters of a drawing; the letters in
+    `on_goal` stand on their goals (so `load` is valid for them while moving)."""
     obstacles, marks = parse(picture)
     letters = sorted(ch for ch in marks if ch.isupper())
     pos = np.array([marks[ch] for ch in letters], dtype=np.int64)
     status = np.array([(statuses or {}).get(ch, MOVING) for ch in letters], dtype=np.int8)
     # Goals far away (not on the start) so `load` is invalid for moving agents.
     goals = np.full_like(pos, -1)
+    for k, ch in enumerate(letters):
+        if ch in on_goal:
+            goals[k] = pos[k]
     valid = np.zeros((1, len(letters), 6), dtype=bool)
     kernels.valid_masks(obstacles[None], pos[None], goals[None], status[None], valid)
     return pos, status, valid[0], obstacles.shape
@@ -37,6 +41,19 @@ def outcomes(pos, status, valid, proposed, ranking, shape) -> set[tuple[int, ...
         res = resolve_bans(pos, status, valid, proposed, ranking, shape, rng_state=seed)
         assert find_conflicts(pos, res.actions, shape) == []
         seen.add(tuple(res.actions.tolist()))
+    return seen
+
+
+def one_mover_outcomes(pos, status, valid, proposed, shape) -> set[tuple[tuple[int, ...], ...]]:
+    """(resolved actions, penalised flags) seen over the seeds under penalty rule one_mover."""
+    seen = set()
+    ranking = rankings(*[[] for _ in proposed])
+    for seed in SEEDS:
+        res = resolve_penalty(
+            pos, status, valid, proposed, ranking, shape, rule="one_mover", rng_state=seed
+        )
+        assert find_conflicts(pos, res.actions, shape) == []
+        seen.add((tuple(res.actions.tolist()), tuple(res.penalized.tolist())))
     return seen
 
 
@@ -190,3 +207,104 @@ def test_penalty_chain_unwinds_one_link_per_pass():
     assert res.actions.tolist() == [STOP, STOP, STOP, LOAD]
     assert res.penalized.tolist() == [True, True, True, False]
     assert res.passes == 3
+
+
+def test_penalty_spares_a_moving_agent_that_loads_on_its_goal():
+    # G is still moving but stands on its goal and proposes its first load: it stays in its
+    # cell, so A's move into it is the conflict and only A is stopped and penalised.
+    pos, status, valid, shape = setup("A G .", on_goal="G")
+    assert valid[1, LOAD]
+    proposed = np.array([RIGHT, LOAD])
+    assert find_conflicts(pos, proposed, shape) == [(0, 1)]
+    for rule in ("all_stop", "one_mover"):
+        res = resolve_penalty(pos, status, valid, proposed, rankings([], []), shape, rule=rule)
+        assert res.actions.tolist() == [STOP, LOAD]
+        assert res.penalized.tolist() == [True, False]
+        assert res.passes == 1
+
+
+def test_penalty_spares_an_agent_that_stops():
+    pos, status, valid, shape = setup("A B .")
+    res = resolve_penalty(pos, status, valid, np.array([RIGHT, STOP]), rankings([], []), shape)
+    assert res.actions.tolist() == [STOP, STOP]
+    assert res.penalized.tolist() == [True, False]
+
+
+def test_penalty_chain_behind_a_loading_on_goal_agent_stops_its_movers_only():
+    pos, status, valid, shape = setup("A B G", on_goal="G")
+    proposed = np.array([RIGHT, RIGHT, LOAD])
+    res = resolve_penalty(pos, status, valid, proposed, rankings([], [], []), shape)
+    assert res.actions.tolist() == [STOP, STOP, LOAD]
+    assert res.penalized.tolist() == [True, True, False]
+    assert res.passes == 2
+
+
+def test_bans_may_ban_a_load_on_the_goal_like_any_action():
+    # Under bans a load on the goal ends in the agent's own cell: A's move into it conflicts,
+    # and either A yields or G's load is banned (G then stops, and the next pass lets A wait
+    # or G step aside with A following).
+    pos, status, valid, shape = setup("# . G A #", on_goal="G")
+    proposed = np.array([LEFT, LOAD])
+    ranking = rankings([LEFT, STOP], [LOAD, STOP, LEFT])
+    assert outcomes(pos, status, valid, proposed, ranking, shape) == {
+        (STOP, LOAD),
+        (STOP, STOP),
+        (LEFT, LEFT),
+    }
+
+
+def test_penalty_one_mover_lets_exactly_one_of_two_movers_into_a_free_cell():
+    pos, status, valid, shape = setup("A . B")
+    proposed = np.array([RIGHT, LEFT])
+    assert one_mover_outcomes(pos, status, valid, proposed, shape) == {
+        ((RIGHT, STOP), (False, True)),
+        ((STOP, LEFT), (True, False)),
+    }
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_penalty_one_mover_is_a_pure_function_of_the_seed(seed):
+    pos, status, valid, shape = setup("A . B")
+    proposed, ranking = np.array([RIGHT, LEFT]), rankings([], [])
+    a = resolve_penalty(pos, status, valid, proposed, ranking, shape, "one_mover", seed)
+    b = resolve_penalty(pos, status, valid, proposed, ranking, shape, "one_mover", seed)
+    assert a.actions.tolist() == b.actions.tolist() and a.rng_state == b.rng_state
+    assert a.penalized.tolist() == b.penalized.tolist()
+
+
+def test_penalty_one_mover_three_movers_into_one_cell():
+    pos, status, valid, shape = setup(". A .\nB . C")
+    proposed = np.array([DOWN, RIGHT, LEFT])
+    assert one_mover_outcomes(pos, status, valid, proposed, shape) == {
+        ((DOWN, STOP, STOP), (False, True, True)),
+        ((STOP, RIGHT, STOP), (True, False, True)),
+        ((STOP, STOP, LEFT), (True, True, False)),
+    }
+
+
+def test_penalty_one_mover_still_stops_both_agents_of_a_swap():
+    pos, status, valid, shape = setup("A B")
+    proposed = np.array([RIGHT, LEFT])
+    assert one_mover_outcomes(pos, status, valid, proposed, shape) == {
+        ((STOP, STOP), (True, True)),
+    }
+
+
+def test_penalty_one_mover_never_lets_a_mover_into_a_staying_agents_cell():
+    # A and B both want L's cell, but L is loading there: both stop, nobody is drawn.
+    pos, status, valid, shape = setup(". A .\nB L .", {"L": LOADING})
+    proposed = np.array([DOWN, RIGHT, LOAD])
+    assert one_mover_outcomes(pos, status, valid, proposed, shape) == {
+        ((STOP, STOP, LOAD), (True, True, False)),
+    }
+
+
+def test_penalty_one_mover_a_stopped_loser_stops_its_follower():
+    # A and B want the free middle cell; C follows A. If B wins, A stops, and C's move into
+    # A's cell is then a conflict with a stopped agent: C stops and is penalised too.
+    pos, status, valid, shape = setup("C A . B")
+    proposed = np.array([RIGHT, LEFT, RIGHT])
+    assert one_mover_outcomes(pos, status, valid, proposed, shape) == {
+        ((RIGHT, STOP, RIGHT), (False, True, False)),
+        ((STOP, LEFT, STOP), (True, False, True)),
+    }

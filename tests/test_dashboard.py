@@ -24,8 +24,8 @@ from poaql_dist.runtime.browser import dump_dom, find_chromium
 from poaql_dist.runtime.dashboard import CHARTS, StatusServer
 from poaql_dist.runtime.services import Coordinator
 from poaql_dist.runtime.status_cli import add_status_parser, api_url, format_status
+from tests.conftest import TINY
 
-TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 CHROMIUM = find_chromium()
 
 
@@ -149,6 +149,261 @@ def test_concurrent_requests(server: StatusServer, coordinator: Coordinator) -> 
     assert not errors
 
 
+# ---- the HTTP surface: bound interface, Host header, no files, malformed requests ---------------
+def _port(server: StatusServer) -> int:
+    port: int = server.httpd.server_address[1]
+    return port
+
+
+def _raw(port: int, data: bytes, timeout: float = 5.0, host: str = "127.0.0.1") -> bytes:
+    """Send raw bytes, read until the server closes (or resets) the connection."""
+    out = []
+    with socket.create_connection((host, port), timeout=timeout) as s:
+        try:
+            s.sendall(data)
+            while chunk := s.recv(65536):
+                out.append(chunk)
+        except TimeoutError:
+            raise
+        except OSError:
+            pass  # the server hung up on an oversized request: fine
+    return b"".join(out)
+
+
+def _code(reply: bytes) -> int | None:
+    match = re.match(rb"HTTP/1\.[01] (\d{3}) ", reply)
+    return int(match.group(1)) if match else None
+
+
+def _get_raw(port: int, path: str = "/api/status", host: str | None = None) -> int | None:
+    host_line = f"Host: {host}\r\n" if host is not None else ""
+    return _code(_raw(port, f"GET {path} HTTP/1.1\r\n{host_line}\r\n".encode("latin-1")))
+
+
+def test_the_host_header_must_name_the_server(server: StatusServer) -> None:
+    port = _port(server)
+    for good in (f"127.0.0.1:{port}", f"localhost:{port}", f"LOCALHOST:{port}", "localhost",
+                 "localhost:9000", f"[::1]:{port}", f"localhost.:{port}"):  # fmt: skip
+        assert _get_raw(port, host=good) == 200, good  # any port: SSH tunnels remap it
+    for bad in (f"evil.example:{port}", "evil.example", f"127.0.0.1.nip.io:{port}",
+                f"localhost.evil.example:{port}", "", f"127.0.0.1:{port}:1", "[::1",
+                "127.0.0.1:http", f"127.0.0.2:{port}", f"0.0.0.0:{port}"):  # fmt: skip
+        assert _get_raw(port, host=bad) == 421, bad  # DNS rebinding: refused
+    assert _get_raw(port, host=None) == 400  # no Host at all
+    two = f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nHost: evil.example\r\n\r\n"
+    assert _code(_raw(port, two.encode())) == 400
+    # urllib (and browsers) send the bound address: the ordinary path keeps working.
+    assert _get(server.url + "api/status")[0] == 200
+
+
+def test_host_rules_for_other_binds() -> None:
+    from poaql_dist.runtime.dashboard import HostCheck
+
+    lan = HostCheck("10.0.0.5", 8266, extra=("node1.cluster",))
+    assert lan.allows("10.0.0.5:8266") and lan.allows("node1.cluster:8266")
+    for bad in ("10.0.0.5", "10.0.0.5:8267", "localhost:8266", "10.0.0.6:8266", "evil:8266"):
+        assert not lan.allows(bad), bad
+    anywhere = HostCheck("0.0.0.0", 8266)
+    assert anywhere.allows("192.168.1.7:8266") and anywhere.allows("[fe80::1]:8266")
+    assert anywhere.allows("localhost:8266")
+    assert not anywhere.allows("192.168.1.7:9000") and not anywhere.allows("evil.example:8266")
+    assert HostCheck("127.0.0.1", 80).allows("127.0.0.1")  # no port means 80
+    assert not HostCheck("127.0.0.1", 8266).allows(None)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="127.0.0.2 is a loopback address on Linux")
+def test_answers_only_on_its_bound_interface(server: StatusServer) -> None:
+    port = _port(server)
+    assert _get_raw(port, host=f"127.0.0.1:{port}") == 200
+    with pytest.raises(OSError):  # the same port on another address of this machine: nobody
+        _raw(port, b"GET / HTTP/1.1\r\n\r\n", timeout=2, host="127.0.0.2")
+
+
+TRAVERSALS = [
+    "/../../../../etc/passwd",
+    "/%2e%2e/%2e%2e/%2e%2e/etc/passwd",
+    "/..%2f..%2f..%2fetc%2fpasswd",
+    "//etc/passwd",
+    "/index.html/../../etc/passwd",
+    "/api/status/../../../../etc/passwd",
+    "/api/../../poaql_dist/runtime/dashboard.py",
+    "/poaql_dist/runtime/dashboard.py",
+    "/dashboard.py",
+    "/\\..\\..\\etc\\passwd",
+    "/index.html%00.txt",
+    "/./index.htm",
+    "http://127.0.0.1/etc/passwd",
+    "file:///etc/passwd",
+    "*",
+]
+
+
+def test_no_file_outside_its_own_assets(server: StatusServer) -> None:
+    port = _port(server)
+    for path in TRAVERSALS:
+        reply = _raw(port, f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+        assert _code(reply) == 404, path
+        assert b"root:" not in reply and b"import" not in reply
+
+
+def _malformed(k: int, port: int, rng: Any) -> bytes:
+    host = f"Host: 127.0.0.1:{port}\r\n"
+    kinds = [
+        lambda: bytes(rng.integers(0, 256, int(rng.integers(1, 400)), dtype="uint8")) + b"\r\n\r\n",
+        lambda: b"GET /" + b"a" * 70_000 + b" HTTP/1.1\r\n" + host.encode() + b"\r\n",
+        lambda: b"GET / HTTP/1.1\r\n" + host.encode() + b"X-Big: " + b"b" * 20_000 + b"\r\n\r\n",
+        lambda: (
+            b"GET / HTTP/1.1\r\n"
+            + host.encode()
+            + b"".join(b"X-%d: y\r\n" % i for i in range(150))
+            + b"\r\n"
+        ),
+        lambda: (
+            rng.choice(
+                [
+                    b"DELETE",
+                    b"POST",
+                    b"PUT",
+                    b"TRACE",
+                    b"CONNECT",
+                    b"OPTIONS",
+                    b"PATCH",
+                    b"G\x00ET",
+                    b"get",
+                    b"HEAD",
+                    b"\xff\xfe",
+                ]
+            )
+            + b" / HTTP/1.1\r\n"
+            + host.encode()
+            + b"\r\n"
+        ),
+        lambda: b"GET / HTTP/1.1\r\nHost: evil.example\r\n\r\n",
+        lambda: f"GET {TRAVERSALS[k % len(TRAVERSALS)]} HTTP/1.1\r\n{host}\r\n".encode(),
+        lambda: b"GET /\r\n\r\n",  # HTTP/0.9, no Host
+        lambda: b"GET / HTTP/9.9\r\n" + host.encode() + b"\r\n",
+        lambda: b"GET / HTTP/1.1\r\n" + host.encode() + b"no colon here\r\n\r\n",
+        lambda: b"GET /\xc3\x28\xff HTTP/1.1\r\n" + host.encode() + b"\r\n",
+        lambda: b"GET / HTTP/1.1\r\n" + host.encode() + b"Content-Length: 99999999\r\n\r\nxx",
+        lambda: b"GET / HTTP/1.1\r\n" + host.encode(),  # never finished: cut at EOF
+        lambda: b"\r\n" * 200,
+        lambda: b"",
+    ]
+    data: bytes = kinds[k % len(kinds)]()
+    return data
+
+
+def test_survives_1000_malformed_requests(coordinator: Coordinator) -> None:
+    import numpy as np
+
+    srv = StatusServer(coordinator.status, request_timeout_s=0.5, max_connections=16)
+    port = _port(srv)
+    threads_before = threading.active_count()
+    try:
+        rng = np.random.default_rng(0)
+        codes: dict[int | None, int] = {}
+        t0 = time.perf_counter()
+        for k in range(1000):
+            data = _malformed(k, port, rng)
+            with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+                reply = b""
+                try:
+                    s.sendall(data)
+                    s.shutdown(socket.SHUT_WR)  # the client is done: EOF ends partial ones
+                    while chunk := s.recv(65536):
+                        reply += chunk
+                except TimeoutError:
+                    raise  # the server hung: a failure
+                except OSError:
+                    pass  # the server hung up first (an oversized request): fine
+            code = _code(reply)
+            codes[code] = codes.get(code, 0) + 1
+            assert code is None or code >= 400, (k, code, data[:80])
+        elapsed = time.perf_counter() - t0
+        print(
+            f"\n1000 malformed requests in {elapsed:.1f} s: replies {dict(sorted(codes.items(), key=str))}"
+        )
+        # Still serving, nothing leaked: good requests work, threads are back.
+        assert _get(srv.url + "api/status")[0] == 200
+        assert _get(srv.url)[0] == 200
+        deadline = time.time() + 5
+        while threading.active_count() > threads_before + 1 and time.time() < deadline:
+            time.sleep(0.05)
+        assert threading.active_count() <= threads_before + 1
+        assert {400, 404, 421, 431, 501} <= set(codes)  # each defence answered
+    finally:
+        srv.close()
+
+
+def test_slow_and_idle_connections_are_cut_and_capped(coordinator: Coordinator) -> None:
+    srv = StatusServer(coordinator.status, request_timeout_s=0.5, max_connections=8)
+    port = _port(srv)
+    head = f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-Slow: ".encode()
+    socks = []
+    try:
+        for _ in range(20):  # slowloris: headers that never end, a byte every 0.2 s
+            s = socket.create_connection(("127.0.0.1", port), timeout=5)
+            s.sendall(head)
+            socks.append(s)
+        open_ = set(range(len(socks)))
+        t0 = time.perf_counter()
+        while open_ and time.perf_counter() - t0 < 6:
+            time.sleep(0.2)
+            for i in list(open_):
+                try:
+                    socks[i].sendall(b"z")
+                    socks[i].setblocking(False)
+                    try:
+                        if socks[i].recv(65536) == b"":
+                            open_.discard(i)
+                    except BlockingIOError:
+                        pass
+                    finally:
+                        socks[i].setblocking(True)
+                except OSError:  # reset or broken pipe: the server cut it
+                    open_.discard(i)
+        cut_after = time.perf_counter() - t0
+        assert not open_, f"{len(open_)} trickling connections still open after {cut_after:.1f} s"
+        assert cut_after < 4  # per-connection deadline: 2 x request_timeout_s, reaped each 0.5 s
+        assert _get(srv.url + "api/status")[0] == 200  # the slots are free again
+    finally:
+        for s in socks:
+            s.close()
+        srv.close()
+
+
+def test_the_page_has_a_rejected_chunks_table(coordinator: Coordinator) -> None:
+    status = {**coordinator.status(), "rejected": {"ret": 5, "msgpack": 2}}
+    srv = StatusServer(lambda: status)
+    try:
+        page = _get(srv.url)[2].decode()
+        assert 'id="rejected"' in page and "s.rejected" in page
+        data = _no_nan(_get(srv.url + "api/status")[2].decode())
+        assert data["rejected"] == {"ret": 5, "msgpack": 2}
+    finally:
+        srv.close()
+
+
+@pytest.mark.slow
+@pytest.mark.requires(CHROMIUM is not None, "no chromium/chromium-browser/google-chrome on PATH")
+def test_browser_shows_rejected_chunks_by_reason(coordinator: Coordinator) -> None:
+    status = {**coordinator.status(), "rejected": {"ret": 5, "msgpack": 2, "view": 9}}
+    srv = StatusServer(lambda: status)
+    try:
+        dom, _ = _dom(srv.url)
+        assert dom.tables["rejected"] == [
+            ["reason", "count"],
+            ["view", "9"],
+            ["ret", "5"],
+            ["msgpack", "2"],
+        ]
+        status.pop("rejected")  # none reported: no table
+        dom, _ = _dom(srv.url)
+        assert dom.tables["rejected"] == []
+    finally:
+        srv.close()
+
+
 # ---- a real browser -----------------------------------------------------------------------------
 class _Dom(HTMLParser):
     """Text of every element with an id, and the cell texts of every table with an id."""
@@ -209,15 +464,16 @@ def _fmt(v: float) -> str:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(
-    CHROMIUM is None,
-    reason="no chromium/chromium-browser/google-chrome on PATH (Debian: apt-get install -y chromium)",
+@pytest.mark.requires(
+    CHROMIUM is not None,
+    "no chromium/chromium-browser/google-chrome on PATH (Debian: apt-get install -y chromium)",
 )
 def test_browser_renders_live_figures(server: StatusServer, coordinator: Coordinator) -> None:
     coordinator.publish(4, ["w"])
     coordinator.report_worker(0, {"env_steps": 300, "policy_version": 2, "pid": 1})
-    coordinator.report_worker(1, {"env_steps": 200, "policy_version": 4})
-    coordinator.worker_restarted(1)
+    coordinator.report_worker(1, {"env_steps": 150, "policy_version": 4, "pid": 7})
+    coordinator.report_worker(1, {"env_steps": 200, "policy_version": 4, "pid": 8})  # restarted
+    coordinator.worker_restarted(1)  # its loop failed again: shown as dead, not counted twice
     coordinator.set_evaluation(
         [
             {
@@ -358,9 +614,24 @@ def _fill(coordinator: Coordinator) -> None:
     for k in range(3):
         coordinator.add_row(_row(k))
     coordinator.report_worker(0, {"env_steps": 12_345, "policy_version": 11})
-    coordinator.report_worker(1, {"env_steps": 99, "policy_version": 12})
+    coordinator.report_worker(1, {"env_steps": 50, "policy_version": 12, "pid": 7})
+    coordinator.report_worker(1, {"env_steps": 99, "policy_version": 12, "pid": 8})  # restarted
     coordinator.worker_restarted(1)
     coordinator.set_evaluation([{"case": "6x6 d0.1 n3", "soc": 12.5, "success_rate": None}])
+    coordinator.report_learner(
+        {
+            "ranks": [
+                {"rank": 0, "alive": True, "restarts": 0, "updates": 40, "updates_per_s": 20.5},
+                {"rank": 1, "alive": False, "restarts": 1, "updates": 38, "updates_per_s": 0.0},
+            ],
+            "group_rebuilds": 1,
+            "quality": {
+                "quality_minute": 12.25,
+                "quality_env_steps": 150_000.0,
+                "target": "SoC <= 137.2, complete >= 0.98, success >= 0.84",
+            },
+        }
+    )
 
 
 def test_status_cli_summary(server: StatusServer, coordinator: Coordinator, capsys) -> None:
@@ -379,6 +650,14 @@ def test_status_cli_summary(server: StatusServer, coordinator: Coordinator, caps
     assert table[0].split() == ["worker", "alive", "restarts", "policy", "lag", "env", "steps"]
     assert table[1].split() == ["0", "yes", "0", "1", "12,345"]
     assert table[2].split() == ["1", "no", "1", "0", "99"]
+    ranks = out[out.index("learner ranks (2, group rebuilds 1):") :].splitlines()[1:4]
+    assert ranks[0].split() == ["rank", "alive", "restarts", "updates", "updates/s", "skipped"]
+    assert ranks[1].split() == ["0", "yes", "0", "40", "20.5", "0"]
+    assert ranks[2].split() == ["1", "no", "1", "38", "0", "0"]
+    assert (
+        "time to quality: 12.2 min, 150,000 env steps "
+        "(SoC <= 137.2, complete >= 0.98, success >= 0.84)" in out
+    )
 
 
 def test_status_cli_json_and_watch(server: StatusServer, coordinator: Coordinator, capsys) -> None:

@@ -91,6 +91,11 @@ def test_end_to_end_training_writes_the_run_directory(ray_session, tmp_path):
     assert {"env_steps", "updates_per_s", "policy_lag", "learner_idle"} <= set(table.column_names)
     assert trainer.counters.env_steps >= 800
     assert trainer.counters.updates > 0
+    import json
+
+    learners = json.loads((run / "learners.json").read_text())
+    assert [r["rank"] for r in learners["ranks"]] == [0] and learners["group_rebuilds"] == 0
+    assert learners["ranks"][0]["updates"] > 0
 
 
 def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
@@ -145,7 +150,8 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
         restored = get_when_up(shard.stats)
         assert restored["restored"] is True and restored["ego"] >= saved
 
-        # A crashed learner restarts from the latest checkpoint and the run continues.
+        # A crashed learner: the group (of one) is rebuilt from the latest checkpoint and the
+        # run continues.
         save_checkpoint(
             tmp_path / "faults" / "checkpoints",
             123,
@@ -154,6 +160,57 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
         os.kill(get_when_up(parts.learner.pid), signal.SIGKILL)
         steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 3, timeout=120)
         assert get_when_up(parts.learner.restored).endswith("ckpt-000000000123.pt")
+        assert parts.learner_restarts == 1 and parts.rank_restarts == [1]
+    finally:
+        parts.close()
+
+
+def test_a_learner_group_of_two_trains_in_lockstep_and_survives_a_killed_rank(
+    ray_session, tmp_path
+):
+    """runtime.learners=2: both ranks in one gloo group draw their own batches (the replay
+    ratio counts both), stay bit-identical, and a SIGKILLed rank makes the driver rebuild the
+    group from the latest checkpoint: one kill, one restart, no hang on a collective."""
+    import numpy as np
+
+    from poaql_dist.runtime.distributed import RayParts
+
+    cfg = load_config(
+        None, [*TINY, "runtime.workers=1", "runtime.learners=2", "runtime.learner_timeout_s=30"]
+    )
+    run = tmp_path / "group"
+    parts = RayParts(cfg, Counters(), run)
+    try:
+        totals = steps_until(parts, lambda t: t["updates"] >= 10)
+        drawn = ray.get([s.stats.remote() for s in parts.shards])[0]["drawn"]
+        assert drawn >= 2 * 10 * cfg.train.batch_size  # two batches per group update
+        # Ranks may be one update apart when read (each is read between its own updates):
+        # read until their update counts agree; then the parameters must be identical.
+        for _ in range(50):
+            a, b = ray.get([r.parameters.remote() for r in parts.learners])
+            if a["updates"] == b["updates"]:
+                break
+        assert a["updates"] == b["updates"] >= 10
+        assert all(np.array_equal(a[k], b[k]) for k in a)
+        status = ray.get(parts.coordinator.status.remote())
+        ranks = status["learner"]["ranks"]
+        assert [r["rank"] for r in ranks] == [0, 1] and all(r["alive"] for r in ranks)
+        assert all(r["updates_per_s"] >= 0 and r["restarts"] == 0 for r in ranks)
+
+        save_checkpoint(
+            run / "checkpoints",
+            777,
+            {"config": cfg.to_dict(), "learner": parts.learner_state(), "counters": {}},
+        )
+        before = totals["updates"]
+        os.kill(ray.get(parts.learners[1].pid.remote()), signal.SIGKILL)
+        after = steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 5)
+        assert after["updates"] > 5 and before >= 10
+        assert parts.learner_restarts == 1 and parts.rank_restarts == [0, 1]
+        assert ray.get(parts.learners[0].restored.remote()).endswith("ckpt-000000000777.pt")
+        status = ray.get(parts.coordinator.status.remote())
+        assert status["learner"]["group_rebuilds"] == 1
+        assert [r["restarts"] for r in status["learner"]["ranks"]] == [0, 1]
     finally:
         parts.close()
 
@@ -164,9 +221,12 @@ def test_status_page_in_a_real_browser_during_a_run(ray_session, tmp_path):
 
     from poaql_dist.runtime.browser import dump_dom, find_chromium
     from poaql_dist.runtime.distributed import RayParts
+    from tests.conftest import require
 
-    if find_chromium() is None:
-        pytest.skip("headless Chromium is not installed (Debian: apt-get install -y chromium)")
+    require(
+        find_chromium() is not None,
+        "headless Chromium is not installed (Debian: apt-get install -y chromium)",
+    )
     cfg = load_config(
         None, [*TINY, "train.total_env_steps=100000", "train.log_every=100", "name=ui"]
     )

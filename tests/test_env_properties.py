@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from poaql_dist.env.batched import WarehouseEnv
 from poaql_dist.env.config import EnvConfig
-from poaql_dist.env.rules import ACTION_DELTAS, LOADING, NUM_ACTIONS
+from poaql_dist.env.rules import ACTION_DELTAS, LOADING, MOVING, NUM_ACTIONS, STOP
 from poaql_dist.policies.selection import rank_actions
 
 
@@ -37,22 +38,40 @@ def check_step_invariants(env: WarehouseEnv, before_pos, before_status, res) -> 
     assert (act[loading] == 5).all(), "loading agents keep loading"
 
 
+def check_penalty_invariants(env: WarehouseEnv, live: np.ndarray, res) -> None:
+    """Penalty mode (SPEC section 3.2): only movers are changed, always to stop, and exactly
+    the changed ones are penalised; staying agents (stop, load) are left alone."""
+    act = res.actions.astype(np.int64)[live]
+    prop = res.proposed.astype(np.int64)[live]
+    changed = act != prop
+    assert (act[changed] == STOP).all() and (prop[changed] < STOP).all(), "movers only stop"
+    step_reward = np.where(env.status[live] == MOVING, -1.0, 0.0)
+    expected = step_reward + env.config.penalty * changed
+    assert np.array_equal(res.rewards[live], expected.astype(np.float32))
+
+
+# (conflict_mode, penalty_rule) pairs the env supports; the rule only matters under penalty.
+MODES = [("bans", "all_stop"), ("penalty", "all_stop"), ("penalty", "one_mover")]
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     size=st.integers(3, 12),
     density=st.sampled_from([0.0, 0.1, 0.2, 0.3]),
     agents_frac=st.floats(0.05, 0.6),
-    mode=st.sampled_from(["bans", "penalty"]),
+    mode_rule=st.sampled_from(MODES),
     seed=st.integers(0, 2**31 - 1),
 )
-def test_random_proposals_never_break_the_rules(size, density, agents_frac, mode, seed):
+def test_random_proposals_never_break_the_rules(size, density, agents_frac, mode_rule, seed):
     agents = max(1, int(size * size * (1 - density) * agents_frac * 0.5))
+    mode, rule = mode_rule
     cfg = EnvConfig(
         height=size,
         width=size,
         density=density,
         num_agents=agents,
         conflict_mode=mode,
+        penalty_rule=rule,
         loading_steps=2,
         max_steps=25,
     )
@@ -65,11 +84,15 @@ def test_random_proposals_never_break_the_rules(size, density, agents_frac, mode
     for _ in range(25):
         if env.done.all():
             break
-        before_pos, before_status = env.pos.copy(), env.status.copy()
+        before_pos, before_status, live = env.pos.copy(), env.status.copy(), ~env.done
         proposed, ranking = random_proposals(obs.valid, rng)
         res = env.step(proposed, ranking)
         check_step_invariants(env, before_pos, before_status, res)
-        assert res.conflict_passes.max() <= agents * NUM_ACTIONS + agents
+        if mode == "bans":
+            assert res.conflict_passes.max() <= agents * NUM_ACTIONS + agents
+        else:  # each penalty pass stops at least one mover
+            assert res.conflict_passes.max() <= agents
+            check_penalty_invariants(env, live, res)
         obs = res.obs
 
 
@@ -86,8 +109,17 @@ def run_batched(cfg: EnvConfig, seeds: list[int], steps: int, policy_seed: int):
     return trace, values
 
 
-def test_batched_env_equals_a_loop_over_single_envs():
-    cfg = EnvConfig(height=8, width=8, density=0.2, num_agents=6, max_steps=20)
+@pytest.mark.parametrize(("mode", "rule"), MODES)
+def test_batched_env_equals_a_loop_over_single_envs(mode, rule):
+    cfg = EnvConfig(
+        height=8,
+        width=8,
+        density=0.2,
+        num_agents=6,
+        max_steps=20,
+        conflict_mode=mode,
+        penalty_rule=rule,
+    )
     seeds = [11, 12, 13, 14]
     steps = 60  # spans auto-resets
     batched = WarehouseEnv(cfg, batch=4)

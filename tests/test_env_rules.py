@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from poaql_dist.config import ConfigError, load_config
 from poaql_dist.env.batched import WarehouseEnv, fixed_source
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.rules import DOWN, IDLE, LEFT, LOAD, LOADING, MOVING, RIGHT, STOP, UP
@@ -144,3 +145,78 @@ def test_step_with_rankings_uses_the_fallback():
     res = env.step(np.array([[RIGHT, LOAD]]), ranking)
     assert res.actions[0].tolist() == [DOWN, LOAD]
     assert env.pos[0, 0].tolist() == [1, 1]
+
+
+def walk_onto_goal(seed: int = 0, **overrides) -> WarehouseEnv:
+    # A corridor: A steps onto its goal while B waits; B's goal is A's start.
+    env = make("# A a B #", goals={"B": (0, 1)}, **overrides)
+    env.reset(seed=seed)
+    res = step(env, RIGHT, STOP)
+    assert env.pos[0].tolist() == [[0, 2], [0, 3]]
+    assert env.status[0].tolist() == [MOVING, MOVING] and res.rewards[0].tolist() == [-1, -1]
+    assert env.valid_actions()[0, 0, LOAD]
+    return env
+
+
+@pytest.mark.parametrize("rule", ["all_stop", "one_mover"])
+def test_penalty_mode_a_first_load_on_the_goal_is_not_bumped(rule):
+    # A proposes its first load (it stays in its cell) while B moves into that cell: only the
+    # mover B is stopped and penalised; A starts loading and is rewarded 0.
+    env = walk_onto_goal(conflict_mode="penalty", penalty_rule=rule)
+    res = step(env, LOAD, LEFT)
+    assert res.actions[0].tolist() == [LOAD, STOP]
+    assert res.proposed[0].tolist() == [LOAD, LEFT]
+    assert env.pos[0].tolist() == [[0, 2], [0, 3]]
+    assert env.status[0].tolist() == [LOADING, MOVING]
+    assert res.rewards[0].tolist() == [0.0, -6.0]
+
+
+def test_bans_mode_a_first_load_on_the_goal_can_be_banned_like_any_action():
+    # Under bans the load is an action like the others: either B yields, or A's load is banned
+    # (A stops) and the next pass makes B wait or A step aside with B following. No penalties.
+    outcomes = {}
+    ranking = np.array([[[LOAD, STOP, LEFT, UP, DOWN, RIGHT], [LEFT, STOP, UP, DOWN, RIGHT, LOAD]]])
+    for seed in range(64):
+        env = walk_onto_goal(seed)
+        res = env.step(np.array([[LOAD, LEFT]]), ranking)
+        outcomes[tuple(res.actions[0].tolist())] = (
+            env.pos[0].tolist(),
+            env.status[0].tolist(),
+            res.rewards[0].tolist(),
+        )
+    assert outcomes == {
+        (LOAD, STOP): ([[0, 2], [0, 3]], [LOADING, MOVING], [0.0, -1.0]),
+        (STOP, STOP): ([[0, 2], [0, 3]], [MOVING, MOVING], [-1.0, -1.0]),
+        (LEFT, LEFT): ([[0, 1], [0, 2]], [MOVING, MOVING], [-1.0, -1.0]),
+    }
+
+
+def test_penalty_one_mover_lets_one_of_two_movers_in_deterministically():
+    seen = {}
+    for seed in range(32):
+        env = make("A . B\na . b", conflict_mode="penalty", penalty_rule="one_mover")
+        env.reset(seed=seed)
+        res = step(env, RIGHT, LEFT)
+        assert res.proposed[0].tolist() == [RIGHT, LEFT]
+        outcome = (res.actions[0].tolist(), env.pos[0].tolist(), res.rewards[0].tolist())
+        assert outcome in (
+            ([RIGHT, STOP], [[0, 1], [0, 2]], [-1.0, -6.0]),
+            ([STOP, LEFT], [[0, 0], [0, 1]], [-6.0, -1.0]),
+        )
+        assert env.status[0].tolist() == [MOVING, MOVING]
+        again = make("A . B\na . b", conflict_mode="penalty", penalty_rule="one_mover")
+        again.reset(seed=seed)
+        res_again = step(again, RIGHT, LEFT)
+        assert res_again.actions[0].tolist() == outcome[0]  # same seed, same winner
+        seen[outcome[0][0]] = True
+    assert set(seen) == {RIGHT, STOP}  # both winners occur over the seeds
+
+
+def test_penalty_rule_is_validated():
+    assert EnvConfig().penalty_rule == "all_stop"  # the paper's text
+    with pytest.raises(ValueError, match=r"env\.penalty_rule must be one of"):
+        EnvConfig(penalty_rule="first_wins")
+    with pytest.raises(ConfigError, match=r"env\.penalty_rule must be one of"):
+        load_config(None, ["train.method=iql-penalty", "env.penalty_rule=first_wins"])
+    cfg = load_config(None, ["train.method=iql-penalty", "env.penalty_rule=one_mover"])
+    assert (cfg.env.conflict_mode, cfg.env.penalty_rule) == ("penalty", "one_mover")

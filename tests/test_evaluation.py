@@ -236,7 +236,7 @@ def test_checkpoint_import_failure_is_a_user_error(monkeypatch: pytest.MonkeyPat
         _run("eval", "--checkpoint", "nothing.pt", "--cases", "train")
 
 
-@pytest.mark.skipif(not DATA.is_dir(), reason="MovingAI data not present")
+@pytest.mark.requires(DATA.is_dir(), f"MovingAI data not present at {DATA}")
 def test_movingai_cases(tmp_path: Path) -> None:
     case = map_case(DATA / "empty-8-8.map", 4)
     assert (case.height, case.width, case.density) == (8, 8, 0.0)
@@ -305,3 +305,58 @@ def test_render_plays_a_checkpoint_under_its_own_conflict_mode(
     assert main(["render", "--checkpoint", str(tmp_path / "ck"), *common]) == 0
     assert main(["render", "--policy", "greedy", *common]) == 0
     assert modes == ["penalty", "bans"]
+
+
+def test_a_checkpoint_plays_under_its_own_penalty_rule(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`env.penalty_rule` travels with the checkpoint like the conflict mode: `poaql eval`,
+    `poaql render` and the experiment's evaluation jobs all play a one_mover-trained policy
+    under one_mover (and the reference policies under the default all_stop)."""
+    from poaql_dist import render
+    from poaql_dist.cli import main
+    from poaql_dist.config import load_config
+    from poaql_dist.evaluation import experiment
+    from poaql_dist.learning.learner import Learner
+    from poaql_dist.runtime.checkpoint import save_checkpoint
+
+    cfg = load_config(
+        None,
+        ["train.method=poaql-penalty", "env.conflict_mode=penalty", "env.penalty_rule=one_mover"],
+    )
+    ck = tmp_path / "ck"
+    save_checkpoint(ck, 1, {"config": cfg.to_dict(), "learner": Learner(cfg).state_dict()})
+    import poaql_dist.evaluation.runner as runner
+
+    seen: list[tuple[str, str]] = []
+    real_case = runner.evaluate_case
+
+    def spy_case(policy, case, episodes, *a, **kw):
+        seen.append((kw["conflict_mode"], kw["penalty_rule"]))
+        return real_case(policy, case, 1, *a, **kw)
+
+    monkeypatch.setattr(runner, "evaluate_case", spy_case)
+    common = ["--cases", "train", "--episodes", "1", "--out", str(tmp_path / "e")]
+    assert _run("eval", "--checkpoint", str(ck), *common) == 0
+    assert _run("eval", "--checkpoint", str(ck), "--conflict-mode", "bans", *common) == 0
+    assert _run("eval", "--policy", "greedy", *common) == 0
+    job = experiment.EvalJob("poaql-penalty", TINY, 1, str(ck), tmp_path / "x" / "p" / "c.parquet")
+    experiment._evaluate_job(job, 0.0)
+    assert seen == [
+        ("penalty", "one_mover"),
+        ("bans", "one_mover"),
+        ("bans", "all_stop"),
+        ("penalty", "one_mover"),
+    ]
+
+    rules: list[tuple[str, str]] = []
+
+    def fake_render(env, act, out, label, seed, max_frames):
+        rules.append((env.config.conflict_mode, env.config.penalty_rule))
+        return out
+
+    monkeypatch.setattr(render, "render_rollout", fake_render)
+    small = ["--size", "6", "--density", "0.1", "--agents", "3", "--out", str(tmp_path / "x.png")]
+    assert main(["render", "--checkpoint", str(ck), *small]) == 0
+    assert main(["render", "--policy", "greedy", *small]) == 0
+    assert rules == [("penalty", "one_mover"), ("bans", "all_stop")]

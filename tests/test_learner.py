@@ -19,10 +19,10 @@ from poaql_dist.learning.rollout import Rollout
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, take, unflatten
 from poaql_dist.policies.features import AgentRecord, decode
 from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel
+from tests.conftest import TINY
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
-TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 # Smaller networks than the defaults keep 150 CPU updates to a second or two.
 SMALL = ["model.conv_channels=8", "model.feature_dim=32", "model.gru_hidden=32"]
 SMALL += ["model.head_hidden=64"]

@@ -11,6 +11,7 @@ from poaql_dist.env.distances import largest_component
 from poaql_dist.env.instance import InstanceError
 from poaql_dist.env.instances import check_instance
 from poaql_dist.env.movingai import benchmark_maps_dir, instance_from_map, load_map, load_scen
+from tests.conftest import require
 
 DATA = benchmark_maps_dir()
 SCEN = "random-32-32-10-random-1.scen"
@@ -29,8 +30,7 @@ KNOWN_MAPS = {
 
 @pytest.fixture
 def data() -> Path:
-    if not DATA.is_dir():
-        pytest.skip(f"MovingAI data not found at {DATA}")
+    require(DATA.is_dir(), f"MovingAI data not found at {DATA}")
     return DATA
 
 

@@ -3,9 +3,17 @@ that round-trip bit for bit. Samples have the real shapes: they come from a tiny
 
 from __future__ import annotations
 
+import itertools
+import os
+import shutil
+import signal
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.ipc as ipc
 import pytest
 import torch
@@ -22,10 +30,9 @@ from poaql_dist.learning.samples import (
     take,
     unflatten,
 )
+from tests.conftest import TINY
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
-
-TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 
 
 @pytest.fixture(scope="module")
@@ -196,3 +203,131 @@ def test_concat_and_take_are_inverse(samples) -> None:
     joined = concat(parts)
     for (_, a), (_, b) in zip(flatten(joined), flatten(take(ego, np.arange(12))), strict=True):
         assert np.array_equal(a, b)
+
+
+# ---- torn writes: SIGKILL during a snapshot leaves a loadable one ------------------------------
+FS_CALLS = ("replace", "unlink", "fsync")
+
+
+def _run_killed(fn: Callable[[], None], at_call: int | None = None, after_s: float = 0.0) -> bool:
+    """Run `fn` in a forked child and SIGKILL it at its `at_call`-th file-system call (os.replace,
+    os.unlink, os.fsync: the steps of a save), or `after_s` seconds in. True if it died."""
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            if at_call is not None:
+                calls = itertools.count()
+
+                def hook(real: Callable[..., Any]) -> Callable[..., Any]:
+                    def hooked(*args: Any, **kw: Any) -> Any:
+                        if next(calls) == at_call:
+                            os.kill(os.getpid(), signal.SIGKILL)
+                        return real(*args, **kw)
+
+                    return hooked
+
+                for name in FS_CALLS:
+                    setattr(os, name, hook(getattr(os, name)))
+            fn()
+        except BaseException:
+            code = 3
+        os._exit(code)
+    if at_call is None:
+        time.sleep(after_s)
+        os.kill(pid, signal.SIGKILL)  # a child that already exited is a zombie: still fine
+    _, status = os.waitpid(pid, 0)
+    if os.WIFSIGNALED(status):
+        assert os.WTERMSIG(status) == signal.SIGKILL
+        return True
+    assert os.WEXITSTATUS(status) == 0, "the save raised in the child"
+    return False
+
+
+def _which(states: list[Replay], directory: Path) -> int:
+    """Index of the state `directory` loads as (both buffers from that one save)."""
+    back = Replay(states[0].ego.capacity)
+    back.load(directory)
+    for k, state in enumerate(states):
+        if (back.ego.inserted, back.alt.inserted) == (state.ego.inserted, state.alt.inserted):
+            _assert_same(state.ego, back.ego)
+            _assert_same(state.alt, back.alt)
+            return k
+    raise AssertionError(f"loaded a pair from no single save: {back.ego.inserted}, "
+                         f"{back.alt.inserted}")  # fmt: skip
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_kill_at_any_step_of_a_snapshot_leaves_a_loadable_one(samples, tmp_path: Path) -> None:
+    old, new = _filled(samples, 50, 60, 33), _filled(samples, 50, 81, 47)
+    directory = tmp_path / "replay"
+    old.save(directory)
+    killed_at = []
+    for step in itertools.count():
+        died = _run_killed(lambda: new.save(directory), at_call=step)
+        loaded = _which([old, new], directory)
+        if not died:
+            assert loaded == 1  # the save completed
+            assert sorted(p.name for p in directory.iterdir()) == ["alt.arrow", "ego.arrow"]
+            break
+        killed_at.append(loaded)
+        old.save(directory)  # back to the old state, from whatever the kill left
+        assert _which([old, new], directory) == 0
+    # Killed at each of the save's steps: the old pair until both new files are in place.
+    assert len(killed_at) >= 8 and killed_at[0] == 0 and 0 in killed_at and 1 in killed_at
+    assert killed_at == sorted(killed_at)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_kill_at_random_times_during_snapshots_leaves_a_loadable_one(
+    samples, tmp_path: Path
+) -> None:
+    states = [_filled(samples, 600, n, m) for n, m in ((500, 700), (650, 610), (720, 800))]
+    directory = tmp_path / "replay"
+    states[0].save(directory)
+
+    def save_forever() -> None:
+        for k in itertools.count(1):
+            states[k % 3].save(directory)
+
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(12):
+        assert _run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.08)))
+        seen.add(_which(states, directory))  # one whole save, whichever
+    assert len(seen) >= 2  # the kills fell into different saves
+
+
+def test_a_mixed_pair_is_never_loaded(samples, tmp_path: Path) -> None:
+    a, b = _filled(samples, 50, 60, 33), _filled(samples, 50, 81, 47)
+    a.save(tmp_path / "a")
+    b.save(tmp_path / "b")
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    shutil.copy(tmp_path / "b" / "ego.arrow", mixed / "ego.arrow")
+    shutil.copy(tmp_path / "a" / "alt.arrow", mixed / "alt.arrow")
+    with pytest.raises(ValueError, match="different snapshots"):
+        Replay(50).load(mixed)
+    # With the previous pair beside it (a save killed between its renames), that one loads.
+    shutil.copy(tmp_path / "a" / "ego.arrow", mixed / "ego.prev.arrow")
+    shutil.copy(tmp_path / "a" / "alt.arrow", mixed / "alt.prev.arrow")
+    assert Replay.has_snapshot(mixed)
+    assert _which([a, b], mixed) == 0
+    # The next save tidies up and wins.
+    b.save(mixed)
+    assert sorted(p.name for p in mixed.iterdir()) == ["alt.arrow", "ego.arrow"]
+    assert _which([a, b], mixed) == 1
+
+
+def test_snapshots_written_before_snapshot_ids_still_load(samples, tmp_path: Path) -> None:
+    replay = _filled(samples, 50, 60, 33)
+    directory = tmp_path / "old"
+    directory.mkdir()
+    for name, buf in (("ego", replay.ego), ("alt", replay.alt)):  # the earlier save, verbatim
+        table = buf.to_arrow()
+        with pa.OSFile(str(directory / f"{name}.arrow"), "wb") as sink:
+            with ipc.new_file(sink, table.schema) as writer:
+                writer.write_table(table)
+    assert _which([replay], directory) == 0
+    replay.save(directory)  # and a new save over them
+    assert _which([replay], directory) == 0

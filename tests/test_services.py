@@ -5,6 +5,7 @@ status). No Ray: the classes are driven directly, with real chunks from a tiny r
 from __future__ import annotations
 
 import copy
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -20,10 +21,10 @@ from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import flatten
 from poaql_dist.runtime.services import Coordinator, ReplayServer
 from poaql_dist.runtime.wire import encode_chunk
+from tests.conftest import TINY
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
-TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 # Horizon 4 so that 6-step chunks carry finished episodes; a small gate to exercise.
 SERVER = [
     *TINY,
@@ -152,15 +153,58 @@ def test_malformed_chunks_are_rejected_and_change_nothing(cfg: Config, chunks: l
         assert server.stats()["rejected"] == k, what
     after = server.stats()
     assert after["rejected"] == len(bad)
-    assert {k: v for k, v in after.items() if k != "rejected"} == {
-        k: v for k, v in before_stats.items() if k != "rejected"
+    counters = ("rejected", "rejected_by_reason", "rejected_by_worker", "rejection_streaks")
+    assert {k: v for k, v in after.items() if k not in counters} == {
+        k: v for k, v in before_stats.items() if k not in counters
     }
+    assert sum(after["rejected_by_reason"].values()) == len(bad)
+    assert sum(after["rejected_by_worker"].values()) == len(bad)
+    assert after["rejected_by_reason"]["msgpack"] == 4  # random, empty, truncated twice
     _assert_same_replay(before_replay, _replay_state(server.replay))
     assert server._pending == before_pending
     _same_batch(server.replay.sample(8), twin.sample(8))
     # ... and the server still takes good chunks afterwards.
     assert server.add_encoded(encode_chunk(chunks[1]))["accepted"]
     assert server.stats()["inserted"] == _n(chunks[0]) + _n(chunks[1])
+
+
+def test_rejections_are_counted_by_reason_and_worker_and_logged_once_per_reason(
+    cfg: Config, chunks: list[Chunk], caplog: pytest.LogCaptureFixture
+) -> None:
+    server = ReplayServer(cfg)
+    good = encode_chunk(chunks[0])  # from worker 2
+    message = msgpack.unpackb(good, raw=False)
+
+    def with_ret(value: float) -> bytes:
+        m = copy.deepcopy(message)
+        item = next(a for a in m["ego"]["arrays"] if a[0] == "ret")
+        ret = np.frombuffer(item[3], np.float32).copy()
+        ret[0] = value
+        item[3] = ret.tobytes()
+        return msgpack.packb(m, use_bin_type=True)
+
+    with caplog.at_level(logging.WARNING, logger="poaql.replay"):
+        for _ in range(5):
+            reply = server.add_encoded(with_ret(np.nan))
+            assert reply["accepted"] is False and reply["reason"] == "ret"
+        for _ in range(3):
+            assert server.add_encoded(b"junk")["reason"] == "msgpack"
+        assert server.consecutive_rejections(2) == 5
+        assert server.consecutive_rejections("unknown") == 3
+        assert server.consecutive_rejections(7) == 0  # never seen
+        stats = server.stats()
+        assert stats["rejected"] == 8
+        assert stats["rejected_by_reason"] == {"ret": 5, "msgpack": 3}
+        assert stats["rejected_by_worker"] == {2: 5, "unknown": 3}
+        # An accepted chunk ends the worker's run of rejections; the counters keep the totals.
+        assert server.add_encoded(good)["accepted"]
+        assert server.consecutive_rejections(2) == 0
+        assert server.add_encoded(with_ret(np.inf))["accepted"] is False
+        assert server.consecutive_rejections(2) == 1
+        assert server.stats()["rejected_by_reason"]["ret"] == 6
+    lines = [r.getMessage() for r in caplog.records if r.name == "poaql.replay"]
+    assert len(lines) == 2, lines  # one line per reason, not one per chunk
+    assert "worker 2" in lines[0] and "ret" in lines[0] and "msgpack" in lines[1]
 
 
 def test_sampling_gate_holds_learning_starts_and_the_replay_ratio(
@@ -305,15 +349,20 @@ def test_worker_reports_policy_lag_and_restarts(cfg: Config) -> None:
     coord.publish(12, ["w"])
     coord.report_worker(0, {"env_steps": 200, "policy_version": 10})
     assert coord.status()["workers"][0]["policy_lag"] == 2
+    coord.report_worker(1, {"env_steps": 55, "policy_version": 10, "pid": 21})
+    # One SIGKILL: the driver may see the loop fail twice while Ray brings the actor back ...
     coord.worker_restarted(1)
     coord.worker_restarted(1)
-    coord.worker_restarted(5)  # restarted before it ever reported
+    coord.worker_restarted(5)  # failed before it ever reported
     rows = {w["worker"]: w for w in coord.status()["workers"]}
-    assert rows[1]["restarts"] == 2 and rows[1]["alive"] is False
-    assert rows[5]["restarts"] == 1 and rows[5]["alive"] is False
-    coord.report_worker(1, {"env_steps": 60, "policy_version": 12})  # back after the restart
+    assert rows[1]["restarts"] == 0 and rows[1]["alive"] is False
+    assert rows[5]["restarts"] == 0 and rows[5]["alive"] is False
+    # ... but a restart is a new process: counted once, when the new pid reports.
+    coord.report_worker(1, {"env_steps": 60, "policy_version": 12, "pid": 22})
+    coord.report_worker(1, {"env_steps": 70, "policy_version": 12, "pid": 22})
     rows = {w["worker"]: w for w in coord.status()["workers"]}
-    assert rows[1]["restarts"] == 2 and rows[1]["alive"] is True and rows[1]["policy_lag"] == 0
+    assert rows[1]["restarts"] == 1 and rows[1]["alive"] is True and rows[1]["policy_lag"] == 0
+    assert coord.restart_total() == 1
     coord.workers[0]["last_seen"] = time.time() - 60  # silent for a minute: shown as dead
     assert coord.status()["workers"][0]["alive"] is False
 
@@ -358,10 +407,57 @@ def test_resource_requests_the_cluster_cannot_meet_are_refused_at_start() -> Non
     from poaql_dist.runtime.distributed import check_resources
 
     gpu = load_config(None, ["runtime.learner_num_gpus=1"])
-    with pytest.raises(ConfigError, match=r"learner_num_gpus=1 but the Ray cluster has 0 GPUs"):
+    with pytest.raises(
+        ConfigError,
+        match=r"learner_num_gpus=1 per rank x runtime.learners=1 but the Ray cluster has 0 GPUs",
+    ):
         check_resources(gpu, {"CPU": 16.0})
     check_resources(gpu, {"CPU": 16.0, "GPU": 1.0})
     big = load_config(None, ["runtime.worker_cpus=4"])
     with pytest.raises(ConfigError, match="asks for 4 CPUs"):
         check_resources(big, {"CPU": 2.0})
     check_resources(load_config(None, []), {"CPU": 2.0})
+
+
+def test_a_worker_whose_last_k_chunks_were_all_rejected_is_restarted_once(cfg: Config) -> None:
+    """RayParts' decision, driven with shard stats and fakes for Ray (no Ray needed)."""
+    from types import SimpleNamespace
+
+    from poaql_dist.config import load_config
+    from poaql_dist.runtime.distributed import RayParts
+
+    calls: list[tuple[str, object]] = []
+
+    def remote(name: str):
+        return SimpleNamespace(remote=lambda *a: calls.append((name, a)))
+
+    parts = RayParts.__new__(RayParts)
+    parts.cfg = load_config(None, ["runtime.max_rejected_chunks=4"])
+    parts.workers = ["actor-0", "actor-1"]
+    parts.coordinator = SimpleNamespace(
+        worker_restarted=remote("worker_restarted"), set_rejected=remote("set_rejected")
+    )
+    parts.ray = SimpleNamespace(kill=lambda actor, no_restart: calls.append(("kill", actor)))
+    parts.rejected, parts.rejected_by_reason, parts.rejection_restarts = 0, {}, 0
+    parts._rejected_at_restart = {}
+
+    def shard(streaks: dict, by_worker: dict, reasons: dict) -> dict:
+        total = sum(reasons.values())
+        return {"rejection_streaks": streaks, "rejected_by_worker": by_worker,
+                "rejected_by_reason": reasons, "rejected": total}  # fmt: skip
+
+    # Worker 1 (chunk id 2): 3 rejected in a row on one shard, 1 on the other: 4 = K.
+    stats = [shard({2: 3}, {2: 3}, {"view": 3}), shard({2: 1, 1: 0}, {2: 1}, {"ret": 1})]
+    parts._restart_rejected_workers(stats)
+    assert ("kill", "actor-1") in calls and ("kill", "actor-0") not in calls
+    assert parts.rejection_restarts == 1 and parts.rejected == 4
+    assert parts.rejected_by_reason == {"view": 3, "ret": 1}
+    assert ("set_rejected", ({"view": 3, "ret": 1},)) in calls
+    # The same streak, seen again before the restarted worker sent anything: no second kill.
+    calls.clear()
+    parts._restart_rejected_workers(stats)
+    assert not [c for c in calls if c[0] == "kill"] and parts.rejection_restarts == 1
+    # A worker whose latest chunk on one shard was accepted (streak 0 there) is left alone.
+    calls.clear()
+    parts._restart_rejected_workers([shard({1: 9}, {1: 9}, {"view": 9}), shard({1: 0}, {}, {})])
+    assert not [c for c in calls if c[0] == "kill"]

@@ -52,3 +52,59 @@ def test_tiny_case_learns(tmp_path):
     # Measured on the development machine: random 0.27, greedy 0.76, learned 0.83.
     assert learned >= random + 0.4, (learned, random)
     assert learned >= greedy - 0.02, (learned, greedy)
+
+
+def test_time_to_quality_is_recorded_once_and_survives_a_resume(tmp_path):
+    """The first periodic evaluation that meets train.quality_target sets quality_* in every
+    later metric row, in summary.json and on the status page; a resumed run keeps it."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    quick = [
+        "train.total_env_steps=1280",  # chunks of 16 steps x 8 envs = 128 env steps
+        "train.eval_every=512",
+        "train.eval_episodes=4",
+        "train.log_every=512",
+        "train.learning_starts=200",
+    ]
+    # complete >= 0 is met by any evaluation: the first one, at 512 env steps.
+    cfg = load_config(None, [*TINY, *quick, "train.quality_target=complete=0"])
+    Trainer(cfg, tmp_path / "q").run()
+    rows = pq.read_table(tmp_path / "q" / "metrics.parquet").to_pylist()
+    met = [r for r in rows if r["quality_env_steps"] is not None]
+    assert met and met[0]["env_steps"] == 512 and met[0]["quality_env_steps"] == 512.0
+    assert all(r["quality_env_steps"] == 512.0 for r in rows[rows.index(met[0]) :])
+    first_minute = met[0]["quality_minute"]
+    assert 0 < first_minute <= met[0]["wall_s"] / 60
+    summary = json.loads((tmp_path / "q" / "summary.json").read_text())
+    assert summary["time_to_quality"]["quality_env_steps"] == 512.0
+    assert summary["quality_target"] == "complete >= 0"
+
+    more = load_config(tmp_path / "q" / "config.yaml", ["train.total_env_steps=2000"])
+    Trainer(more, tmp_path / "q", resume=True).run()
+    rows = pq.read_table(tmp_path / "q" / "metrics.parquet").to_pylist()
+    assert rows[-1]["env_steps"] >= 2000
+    assert rows[-1]["quality_env_steps"] == 512.0 and rows[-1]["quality_minute"] == first_minute
+
+    # An unreachable target is never met: null in the rows and in the summary.
+    never = load_config(None, [*TINY, *quick, "train.quality_target=soc=0", "name=never"])
+    Trainer(never, tmp_path / "never").run()
+    rows = pq.read_table(tmp_path / "never" / "metrics.parquet").to_pylist()
+    assert all(r["quality_minute"] is None for r in rows)
+    assert json.loads((tmp_path / "never" / "summary.json").read_text())["time_to_quality"] is None
+
+
+def test_quality_target_strings() -> None:
+    from poaql_dist.config import ConfigError, QualityTarget, parse_quality_target
+
+    assert parse_quality_target("paper", "poaql") == QualityTarget(137.2, 0.98, 0.84)
+    assert parse_quality_target("paper", "vdn") == QualityTarget(287.2, 0.95, 0.58)
+    assert parse_quality_target("none", "poaql") is None
+    target = parse_quality_target("soc=100,success=0.5", "poaql")
+    assert target == QualityTarget(soc=100.0, success=0.5)
+    assert target.met(100.0, 0.0, 0.5) and not target.met(100.1, 1.0, 1.0)
+    assert QualityTarget(complete=0.99).met(0, 3960 / 4000, 0)  # 0.98999.. rounds to 0.99
+    for bad in ("fast", "soc=x", "soc=1,soc=2", "speed=3"):
+        with pytest.raises(ConfigError, match=r"train\.quality_target"):
+            load_config(None, [f"train.quality_target={bad}"])

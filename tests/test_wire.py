@@ -5,6 +5,7 @@ data, extra arrays) is a `WireError`, never a crash or a silently wrong chunk.""
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 from typing import Any
 
 import msgpack
@@ -22,10 +23,10 @@ from poaql_dist.runtime.wire import (
     encode_chunk,
     expected_layout,
 )
+from tests.conftest import TINY
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
-TINY = ["env.height=6", "env.width=6", "env.num_agents=3", "env.density=0.1", "train.num_envs=2"]
 METHODS = ("poaql", "vdn", "iql-team")
 
 
@@ -132,9 +133,13 @@ def test_round_trip_of_special_floats_and_empty_chunks(chunks) -> None:
     cfg, chunk = chunks["poaql"]
     assert chunk.ego is not None
     ret = chunk.ego.ret.copy()
-    ret[:4] = [np.nan, -0.0, np.inf, -np.inf]
-    odd = Chunk(ego=chunk.ego._replace(ret=ret), alt=None, env_steps=0, worker=7)
+    ret[:2] = [-0.0, 0.0]  # bit for bit: -0.0 stays -0.0
+    odd = Chunk(ego=chunk.ego._replace(ret=ret), alt=None, env_steps=chunk.env_steps, worker=7)
     _assert_same_chunk(odd, decode_chunk(cfg, encode_chunk(odd)))
+    for special in (np.nan, np.inf, -np.inf):  # no env produces them (tests/test_validation.py)
+        ret[2] = special
+        with pytest.raises(WireError, match="ret"):
+            decode_chunk(cfg, encode_chunk(replace(odd, ego=chunk.ego._replace(ret=ret))))
     empty = Chunk(ego=None, alt=None, env_steps=12, policy_version=4)
     _assert_same_chunk(empty, decode_chunk(cfg, encode_chunk(empty)))
 

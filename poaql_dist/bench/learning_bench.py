@@ -1,9 +1,11 @@
 """`poaql bench learner` and `poaql bench replay`: throughput of the learning side.
 
-learner: Adam updates per second at batch 64 per buffer on the local config (the paper's
-training case), one torch thread, for `poaql` (egoistic + altruistic batch) and `vdn` (one
-batch of joint samples). Each update is what the serial driver does: `Replay.sample` then
-`Learner.update` (forward of online and target nets, backward, clip, step).
+learner: Adam updates per second at batch 64 per buffer per rank on the local config (the
+paper's training case), one torch thread per rank, for `poaql` (egoistic + altruistic batch)
+and `vdn` (one batch of joint samples), for each learner-group size N: N processes in a real
+torch.distributed group (gloo; NCCL with --device cuda). Each update is what a learner rank
+does: `Replay.sample` then `Learner.update` (forward of online and target nets, backward,
+all_reduce of the gradients when N > 1, clip, step).
 
 replay: samples per second through `Replay.add` of rollout-sized chunks (both buffers),
 `Replay.sample` calls per second (a batch of 64 from each buffer), and the bytes one stored
@@ -19,6 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -28,25 +31,38 @@ from poaql_dist.learning.learner import Learner
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import size
+from poaql_dist.methods import POAQL, VDN
 
 LOCAL = Path(__file__).resolve().parents[2] / "configs" / "local.yaml"
-METHODS = ("poaql", "vdn")
+# The learner bench measures one altruistic and one joint method.
+METHODS = (POAQL.name, VDN.name)
 
 
 @dataclass(frozen=True)
 class LearnerBenchResult:
     method: str
-    batch: int
+    learners: int
+    """Ranks of the learner group (a real torch.distributed group, one process each)."""
+    batch_per_rank: int
     buffers: int
     """Buffers each update draws a batch from (2 for POAQL, 1 for VDN's joint samples)."""
     updates_per_s: float
+    """Group updates per second (every rank takes each one)."""
     samples_per_s: float
-    """buffers x batch x updates_per_s."""
+    """learners x buffers x batch_per_rank x updates_per_s."""
+    speedup: float
+    """samples_per_s over that of one rank (nan when 1 was not measured)."""
     agents_per_sample: int
     """Agents in one egoistic sample (VDN's joint samples hold every agent)."""
+    device: str
+    backend: str
     threads: int
     repeats: int
     seconds: float
+
+    @property
+    def batch(self) -> int:
+        return self.batch_per_rank
 
 
 @dataclass(frozen=True)
@@ -84,7 +100,7 @@ def _fill(cfg: Config, capacity: int, fill_chunks: int) -> Replay:
     while (
         chunks < fill_chunks
         or replay.ego.size < batch
-        or (cfg.train.method.startswith("poaql") and replay.alt.size < batch)
+        or (cfg.train.descriptor.altruistic and replay.alt.size < batch)
     ):
         chunk = rollout.collect(cfg.train.chunk_steps, cfg.train.epsilon_start)
         replay.add(chunk.ego, chunk.alt)
@@ -105,43 +121,96 @@ def _rate(step: Callable[[], int], seconds: float, repeats: int) -> float:
     return float(np.median(rates))
 
 
+def _bench_rank(
+    sync: Any,
+    method: str,
+    config: str | Path | None,
+    seconds: float,
+    repeats: int,
+    fill_chunks: int,
+    device: str,
+) -> dict[str, Any]:
+    """One rank of `learner_bench` (a spawned process): updates per second, median over the
+    repeats. Rank 0 keeps the time and ends each repeat with `Learner.leave`, so every rank
+    takes the same number of updates and none waits on a collective."""
+    import torch.distributed as dist
+
+    cfg = _config(method, config)
+    replay = _fill(cfg, capacity=50_000, fill_chunks=fill_chunks)
+    replay.rng = np.random.default_rng(cfg.train.seed + 1000 * sync.rank)  # own batches
+    learner = Learner(cfg, device=torch.device(device), sync=sync)
+    batch = cfg.train.batch_size
+    for _ in range(2):  # warm up allocator and kernels
+        learner.update(*replay.sample(batch))
+    rates = []
+    for _ in range(repeats):
+        if sync.world_size > 1:
+            dist.barrier()
+        count, start = 0, time.perf_counter()
+        while True:
+            if sync.rank == 0 and time.perf_counter() - start >= seconds:
+                learner.leave()
+                break
+            if "stop" in learner.update(*replay.sample(batch)):
+                break
+            count += 1
+        if device == "cuda":
+            torch.cuda.synchronize()
+        rates.append(count / (time.perf_counter() - start))
+    ego = replay.ego.sample(1, replay.rng)
+    return {
+        "updates_per_s": float(np.median(rates)),
+        "buffers": 2 if replay.alt.size else 1,
+        "batch": batch,
+        "agents": int(ego.action.shape[1]) if ego.action.ndim > 1 else 1,
+        "threads": torch.get_num_threads(),
+    }
+
+
 def learner_bench(
     seconds: float = 2.0,
     repeats: int = 5,
     methods: tuple[str, ...] = METHODS,
     config: str | Path | None = None,
     fill_chunks: int = 4,
+    learners: tuple[int, ...] = (1,),
+    device: str = "cpu",
 ) -> list[LearnerBenchResult]:
-    torch.set_num_threads(1)
+    """Each (method, N) in a fresh group of N processes: what `runtime.learners=N` ranks do
+    per update (sample from a filled replay, forward, backward, all_reduce, clip, step)."""
+    from poaql_dist.learning.learner_group import backend_for, run_ranks
+
+    backend = backend_for(torch.device(device))
     results = []
     for method in methods:
-        cfg = _config(method, config)
-        batch = cfg.train.batch_size
-        replay = _fill(cfg, capacity=50_000, fill_chunks=fill_chunks)
-        learner = Learner(cfg)
-        buffers = 2 if replay.alt.size else 1
-
-        def update(replay: Replay = replay, learner: Learner = learner, batch: int = batch) -> int:
-            learner.update(*replay.sample(batch))
-            return 1
-
-        for _ in range(2):  # warm up allocator and kernels
-            update()
-        ups = _rate(update, seconds, repeats)
-        ego = replay.ego.sample(1, replay.rng)
-        results.append(
-            LearnerBenchResult(
-                method=method,
-                batch=batch,
-                buffers=buffers,
-                updates_per_s=ups,
-                samples_per_s=buffers * batch * ups,
-                agents_per_sample=int(ego.action.shape[1]) if ego.action.ndim > 1 else 1,
-                threads=torch.get_num_threads(),
-                repeats=repeats,
-                seconds=seconds,
+        one_rank: float | None = None
+        for n in learners:
+            ranks = run_ranks(
+                n, _bench_rank, method, config, seconds, repeats, fill_chunks, device,
+                backend=backend, timeout_s=120 + 3 * seconds * repeats,
+            )  # fmt: skip
+            r0 = ranks[0]
+            ups = r0["updates_per_s"]
+            samples = n * r0["buffers"] * r0["batch"] * ups
+            if n == 1:
+                one_rank = samples
+            results.append(
+                LearnerBenchResult(
+                    method=method,
+                    learners=n,
+                    batch_per_rank=r0["batch"],
+                    buffers=r0["buffers"],
+                    updates_per_s=ups,
+                    samples_per_s=samples,
+                    speedup=samples / one_rank if one_rank else float("nan"),
+                    agents_per_sample=r0["agents"],
+                    device=device,
+                    backend=backend,
+                    threads=r0["threads"],
+                    repeats=repeats,
+                    seconds=seconds,
+                )
             )
-        )
     return results
 
 
@@ -153,7 +222,7 @@ def replay_bench(
     capacity: int | None = None,
 ) -> ReplayBenchResult:
     torch.set_num_threads(1)
-    cfg = _config("poaql", config)
+    cfg = _config(POAQL.name, config)  # both buffers
     batch = cfg.train.batch_size
     capacity = capacity or cfg.train.replay_capacity
     parts = _chunks(cfg, chunks)

@@ -1,4 +1,5 @@
-"""`poaql bench pipeline`: end-to-end training throughput, serial vs Ray rollout workers.
+"""`poaql bench pipeline`: end-to-end training throughput, serial vs Ray rollout workers and
+learner ranks.
 
 Each setting trains the local config (POAQL, 10x10, 10 agents) for a fixed wall time at the
 same replay ratio, evaluation off, in a throw-away run directory. Throughput is measured from
@@ -24,6 +25,7 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "local.yaml"
 @dataclass(frozen=True)
 class PipelineResult:
     workers: int
+    learners: int
     env_steps_per_s: float
     updates_per_s: float
     replay_ratio: float
@@ -46,10 +48,16 @@ def _rate(rows: list[dict], key: str, warmup_s: float) -> float:
 
 
 def run_one(
-    workers: int, seconds: float, replay_ratio: float, config: Path = CONFIG
+    workers: int,
+    seconds: float,
+    replay_ratio: float,
+    config: Path = CONFIG,
+    learners: int = 1,
+    extra: tuple[str, ...] = (),
 ) -> PipelineResult:
     overrides = [
         f"runtime.workers={workers}",
+        f"runtime.learners={learners}",
         f"train.max_minutes={seconds / 60}",
         f"train.replay_ratio={replay_ratio}",
         "train.eval_every=0",
@@ -57,7 +65,8 @@ def run_one(
         "train.log_every=1000",
         "train.total_env_steps=100000000",
         "runtime.dashboard_port=0",
-        f"name=bench-w{workers}",
+        f"name=bench-w{workers}-l{learners}",
+        *extra,
     ]
     cfg = load_config(config, overrides)
     with tempfile.TemporaryDirectory() as tmp:
@@ -77,6 +86,7 @@ def run_one(
     learn = last.get("learn_s") or float("nan")
     return PipelineResult(
         workers=workers,
+        learners=learners,
         env_steps_per_s=_rate(rows, "env_steps", warmup),
         updates_per_s=_rate(rows, "updates", warmup),
         replay_ratio=c.samples_drawn / max(c.samples_inserted, 1),

@@ -135,7 +135,7 @@ class WarehouseEnv:
         self.source = source or random_source(config)
         self.autoreset = autoreset
         b, n, h, w = batch, config.num_agents, config.height, config.width
-        self._mode = 0 if config.conflict_mode == "bans" else 1
+        self._mode = kernels.conflict_mode_code(config.conflict_mode, config.penalty_rule)
         self.obstacles = np.zeros((b, h, w), dtype=np.bool_)
         self.pos = np.zeros((b, n, 2), dtype=np.int64)
         self.goals = np.zeros((b, n, 2), dtype=np.int64)

@@ -6,6 +6,9 @@ from dataclasses import dataclass
 
 from poaql_dist.env.rules import CONFLICT_MODES
 
+# Readings of the penalty rule for several movers into one free cell (docs/env.md).
+PENALTY_RULES = ("all_stop", "one_mover")
+
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -31,6 +34,11 @@ class EnvConfig:
     """`bans` (the paper's coordination loop) or `penalty` (PRIMAL-style forced stop)."""
     penalty: float = -5.0
     """Reward added once per step to an agent forced to stop in `penalty` mode."""
+    penalty_rule: str = "all_stop"
+    """How `penalty` mode treats several movers that want the same free cell: `all_stop` (the
+    paper's text: all of them stop) or `one_mover` (one, drawn by the env's seeded generator,
+    goes; the others stop, as in PRIMAL and DHC). Swaps and moves into the cell of an agent
+    that stays stop the movers under both. Ignored under `bans`."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
 
@@ -52,6 +60,10 @@ class EnvConfig:
         if self.conflict_mode not in CONFLICT_MODES:
             raise ValueError(
                 f"env.conflict_mode must be one of {CONFLICT_MODES}, got {self.conflict_mode!r}"
+            )
+        if self.penalty_rule not in PENALTY_RULES:
+            raise ValueError(
+                f"env.penalty_rule must be one of {PENALTY_RULES}, got {self.penalty_rule!r}"
             )
         if self.max_neighbors < 0:
             raise ValueError(f"env.max_neighbors must be >= 0, got {self.max_neighbors}")

@@ -81,14 +81,26 @@ def resolve_penalty(
     proposed: np.ndarray,
     ranking: np.ndarray,
     grid_shape: tuple[int, int],
+    rule: str = "all_stop",
+    rng_state: int = 0,
 ) -> Resolution:
-    """PRIMAL-style resolution: every agent of a conflict that was moving is forced to stop
-    (and penalised once), until conflict-free."""
-    return _resolve(1, positions, statuses, valid, proposed, ranking, grid_shape, 0)
+    """PRIMAL/DHC-style resolution: every mover (a move action) in a conflict is forced to stop
+    and penalised once, until conflict-free. An agent staying in its cell (stop, load on its
+    goal, or loading) is never changed nor penalised.
+
+    rule `all_stop` stops every mover of a conflict (the paper's text); `one_mover` lets one
+    mover, drawn from the splitmix64 `rng_state`, take a cell that only movers want. Swaps and
+    moves into a staying agent's cell are stopped under both rules.
+    """
+    mode = kernels.conflict_mode_code("penalty", rule)
+    return _resolve(mode, positions, statuses, valid, proposed, ranking, grid_shape, rng_state)
 
 
 def find_conflicts(positions: np.ndarray, actions: np.ndarray, grid_shape: tuple[int, int]):
-    """All conflicting pairs (a < b) of a joint action: list of (a, b)."""
+    """All conflicting pairs (a < b) of a joint action: list of (a, b).
+
+    Stop and load end in the agent's own cell, so a move into the cell of an agent that stops
+    or loads is a vertex conflict."""
     pos = np.ascontiguousarray(positions, dtype=np.int64)
     n = pos.shape[0]
     height, width = grid_shape

@@ -61,6 +61,17 @@ def _rand_below(state: np.ndarray, b: int, n: int) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+def conflict_mode_code(conflict_mode: str, penalty_rule: str = "all_stop") -> int:
+    """The `mode` argument of the kernels: 0 bans, 1 penalty all_stop, 2 penalty one_mover
+    (the penalty rule is ignored under bans)."""
+    if conflict_mode == "bans":
+        return 0
+    if conflict_mode == "penalty" and penalty_rule in ("all_stop", "one_mover"):
+        return 1 if penalty_rule == "all_stop" else 2
+    raise ValueError(f"unknown conflict mode {conflict_mode!r} / penalty rule {penalty_rule!r}")
+
+
+# --------------------------------------------------------------------------------------------
 @njit(cache=True)
 def valid_masks(
     obstacles: np.ndarray, pos: np.ndarray, goals: np.ndarray, status: np.ndarray, out: np.ndarray
@@ -145,6 +156,76 @@ def _alternative(i: int, act: np.ndarray, valid: np.ndarray, banned: np.ndarray,
 
 
 @njit(cache=True)
+def _same_target(pos: np.ndarray, act: np.ndarray, x: int, y: int) -> bool:
+    return (
+        pos[x, 0] + _DELTAS[act[x], 0] == pos[y, 0] + _DELTAS[act[y], 0]
+        and pos[x, 1] + _DELTAS[act[x], 1] == pos[y, 1] + _DELTAS[act[y], 1]
+    )
+
+
+@njit(cache=True)
+def _resolve_penalty_pass(
+    one_mover: bool,
+    pos: np.ndarray,
+    act: np.ndarray,
+    m: int,
+    pair_a: np.ndarray,
+    pair_b: np.ndarray,
+    rng_state: np.ndarray,
+    b: int,
+    penalized: np.ndarray,
+) -> None:
+    """One pass of penalty mode over the m conflicting pairs of the current actions.
+
+    Only movers (actions 0-3) are ever stopped: stop and load end in the agent's own cell, so
+    an agent staying there did not cause the conflict (SPEC section 3.2). With all_stop every
+    mover of every pair stops. With one_mover the pairs that are a vertex conflict between two
+    movers are put aside, and the rest (swaps, moves into a staying agent's cell) stop their
+    movers first; only when nothing else is left does each cell that several movers (and no
+    staying agent) want go to one of them, drawn uniformly, and the others stop. Resolving the
+    other conflicts first means the draw happens only for cells that stay free of stayers in
+    this pass. The pairs are classified from the actions at the start of the pass.
+    """
+    n = act.shape[0]
+    stop = np.zeros(n, dtype=np.bool_)
+    contested = np.zeros(n, dtype=np.bool_)
+    for k in range(m):
+        x, y = pair_a[k], pair_b[k]
+        if one_mover and act[x] < 4 and act[y] < 4 and _same_target(pos, act, x, y):
+            contested[x] = contested[y] = True
+            continue
+        for i in (x, y):
+            if act[i] < 4:
+                stop[i] = True
+    any_stop = False
+    for i in range(n):
+        if stop[i]:
+            act[i] = STOP
+            penalized[i] = True
+            any_stop = True
+    if any_stop:
+        return
+    # Only vertex conflicts among movers remain: one draw per contested cell, cells taken in
+    # order of their lowest agent index so the result is a pure function of the generator.
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        if not contested[i]:
+            continue
+        count = 0
+        for j in range(i, n):
+            if contested[j] and _same_target(pos, act, i, j):
+                members[count] = j
+                count += 1
+        winner = members[_rand_below(rng_state, b, count)]
+        for k in range(count):
+            j = members[k]
+            contested[j] = False
+            if j != winner:
+                act[j] = STOP
+                penalized[j] = True
+
+
+@njit(cache=True)
 def resolve_env(
     mode: int,
     pos: np.ndarray,
@@ -166,10 +247,14 @@ def resolve_env(
     two, one with an alternative (chosen uniformly if both have one) has its current action
     banned and switches to its best remaining action by its ranking; if neither has one, both
     are frozen in place (stop, or load for a loading agent). Bans accumulate within the step.
-    mode 1 = penalty: every agent of a conflicting pair that was not already staying in place
-    is forced to stay and penalised once.
-    Terminates: each pass adds a ban or freezes an agent, and agents staying in place never
-    conflict with each other (starts are distinct).
+    mode 1 = penalty, rule all_stop: every mover (an agent whose action is a move) of a
+    conflicting pair is forced to stop and penalised once; an agent staying in its cell (stop,
+    load on its goal, loading) is never changed. Repeated until conflict-free.
+    mode 2 = penalty, rule one_mover: as mode 1, except that a vertex conflict among movers
+    only is resolved by letting one of them (drawn from the env's generator) go; see
+    `_resolve_penalty_pass`.
+    Terminates: each bans pass adds a ban or freezes an agent, each penalty pass stops at least
+    one mover, and agents staying in place never conflict with each other (starts are distinct).
     """
     n = pos.shape[0]
     cell_first = scratch[0]
@@ -189,13 +274,8 @@ def resolve_env(
         if m == 0:
             return passes
         passes += 1
-        if mode == 1:
-            for k in range(m):
-                for i in (pair_a[k], pair_b[k]):
-                    stay = LOAD if status[i] == LOADING else STOP
-                    if act[i] != stay:
-                        act[i] = stay
-                        penalized[i] = True
+        if mode != 0:
+            _resolve_penalty_pass(mode == 2, pos, act, m, pair_a, pair_b, rng_state, b, penalized)
             continue
         k = _rand_below(rng_state, b, m)
         x, y = pair_a[k], pair_b[k]

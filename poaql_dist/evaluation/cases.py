@@ -17,9 +17,11 @@ from typing import Any
 import numpy as np
 import yaml
 
+from poaql_dist.config import PAPER_TABLE_II
 from poaql_dist.env.instance import Instance, InstanceError
 from poaql_dist.env.instances import random_instance
 from poaql_dist.env.movingai import instance_from_map, load_map, load_scen
+from poaql_dist.methods import METHODS, POAQL
 
 PAPER_SIZES = (10, 40, 100)
 PAPER_DENSITIES = (0.1, 0.2, 0.3)
@@ -29,13 +31,10 @@ _ENV_STREAM = 1
 
 # Table II/III of the paper, as (size, density, agents, method) -> (SoC, complete, success).
 PAPER_FIGURES: dict[tuple[int, float, int, str], tuple[float, float, float]] = {
-    (10, 0.2, 10, "POAQL"): (137.2, 0.98, 0.84),
-    (10, 0.2, 10, "IQL-team"): (174.4, 0.95, 0.58),
-    (10, 0.2, 10, "VDN"): (287.2, 0.95, 0.58),
-    (10, 0.2, 10, "IQL-penalty"): (243.8, 0.88, 0.32),
-    (10, 0.2, 10, "POAQL-penalty"): (190.5, 0.96, 0.71),
-    (40, 0.2, 40, "POAQL"): (1511.0, 0.99, 0.64),
-    (100, 0.2, 100, "POAQL"): (8609.0, 0.99, 0.42),
+    # Table II (the training case) is typed once, in config.PAPER_TABLE_II.
+    **{(10, 0.2, 10, m.paper_label): PAPER_TABLE_II[m.name] for m in METHODS},
+    (40, 0.2, 40, POAQL.paper_label): (1511.0, 0.99, 0.64),
+    (100, 0.2, 100, POAQL.paper_label): (8609.0, 0.99, 0.42),
 }
 
 
@@ -103,6 +102,18 @@ def paper_key(case: EvalCase) -> tuple[int, float, int] | None:
     if case.map_file or case.scen_file or case.height != case.width:
         return None
     return case.height, case.density, case.agents
+
+
+def paper_figures_for(row: dict[str, Any]) -> dict[str, tuple[float, float, float]]:
+    """The paper's (SoC, complete, success) per method for this summary row's case."""
+    case = EvalCase(
+        row["case"], row["height"], row["width"], row["density"], row["agents"],
+        row["map_file"], row["scen_file"],
+    )  # fmt: skip
+    key = paper_key(case)
+    if key is None:
+        return {}
+    return {m: v for (s, d, n, m), v in PAPER_FIGURES.items() if (s, d, n) == key}
 
 
 def _file_id(path: str | None) -> int:

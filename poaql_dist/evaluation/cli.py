@@ -11,15 +11,11 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from poaql_dist.errors import UserError
+
 if TYPE_CHECKING:
     from poaql_dist.evaluation.cases import EvalCase
     from poaql_dist.policies.reference import Policy
-
-
-def _user_error(message: str) -> Exception:
-    from poaql_dist.cli import UserError  # lazy: poaql_dist.cli imports this module
-
-    return UserError(message)
 
 
 def _cases(args: argparse.Namespace) -> list[EvalCase]:
@@ -32,59 +28,67 @@ def _cases(args: argparse.Namespace) -> list[EvalCase]:
     )
 
     if args.map_file and args.scen:
-        raise _user_error("give --map or --scen, not both")
+        raise UserError("give --map or --scen, not both")
     if (args.map_file or args.scen) and args.cases is not None:
-        raise _user_error("--cases cannot be combined with --map or --scen")
+        raise UserError("--cases cannot be combined with --map or --scen")
     if args.agents is not None and args.agents < 1:
-        raise _user_error(f"--agents must be >= 1, got {args.agents}")
+        raise UserError(f"--agents must be >= 1, got {args.agents}")
     if args.map_file:
         if args.agents is None:
-            raise _user_error("--map needs --agents N")
+            raise UserError("--map needs --agents N")
         return [map_case(args.map_file, args.agents)]
     if args.scen:
         return [scen_case(args.scen, args.agents)]
     if args.agents is not None:
-        raise _user_error("--agents applies only to --map or --scen")
+        raise UserError("--agents applies only to --map or --scen")
     which = args.cases or "paper"
     if which == "paper":
         return paper_cases()
     if which == "train":
         return [train_case()]
     if not Path(which).is_file():
-        raise _user_error(f"--cases: {which!r} is neither 'paper', 'train' nor a YAML file")
+        raise UserError(f"--cases: {which!r} is neither 'paper', 'train' nor a YAML file")
     try:
         return load_cases(which)
     except ValueError as exc:
-        raise _user_error(str(exc)) from None
+        raise UserError(str(exc)) from None
 
 
-def _policy(args: argparse.Namespace) -> tuple[Policy, str, str]:
-    """(policy, its name in the tables, the conflict mode to evaluate it under)."""
+def _policy(args: argparse.Namespace) -> tuple[Policy, str, str, str]:
+    """(policy, its name in the tables, the conflict mode and penalty rule to evaluate it
+    under): a checkpoint's own unless --conflict-mode says otherwise; bans for the references."""
     if args.checkpoint:
         try:
-            from poaql_dist.policies.learned import load_policy_and_mode
+            from poaql_dist.policies.learned import load_policy_and_env
         except ImportError as exc:
-            raise _user_error(f"--checkpoint: cannot import the learned policies: {exc}") from None
+            raise UserError(f"--checkpoint: cannot import the learned policies: {exc}") from None
         name = args.name or Path(args.checkpoint).stem or "learned"
-        learned, mode = load_policy_and_mode(args.checkpoint)
-        return learned, name, args.conflict_mode or mode
+        learned, env = load_policy_and_env(args.checkpoint)
+        return learned, name, args.conflict_mode or env.conflict_mode, env.penalty_rule
+    from poaql_dist.env.config import EnvConfig
     from poaql_dist.policies.reference import make_policy
 
     try:
         policy = make_policy(args.policy, seed=args.seed)
     except ValueError as exc:
-        raise _user_error(str(exc)) from None
-    return policy, args.name or args.policy, args.conflict_mode or "bans"
+        raise UserError(str(exc)) from None
+    default = EnvConfig()
+    return (
+        policy,
+        args.name or args.policy,
+        args.conflict_mode or default.conflict_mode,
+        default.penalty_rule,
+    )
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Run the evaluation protocol and print the summary table."""
     if args.episodes < 1:
-        raise _user_error(f"--episodes must be >= 1, got {args.episodes}")
+        raise UserError(f"--episodes must be >= 1, got {args.episodes}")
     if args.batch is not None and args.batch < 1:
-        raise _user_error(f"--batch must be >= 1, got {args.batch}")
+        raise UserError(f"--batch must be >= 1, got {args.batch}")
     cases = _cases(args)
-    policy, name, conflict_mode = _policy(args)
+    policy, name, conflict_mode, penalty_rule = _policy(args)
     from poaql_dist.evaluation.runner import evaluate, summarize, summary_markdown
 
     out = Path(args.out or f"runs/eval-{name}")
@@ -97,6 +101,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         batch=args.batch,
         base_seed=args.seed,
         conflict_mode=conflict_mode,
+        penalty_rule=penalty_rule,
         diagnose=args.diagnose,
     )
     print(summary_markdown(summarize(table)))
@@ -108,19 +113,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_plot(args: argparse.Namespace) -> int:
     """Learning curves of one run, or criteria of several evaluation outputs side by side."""
     if bool(args.run_dir) == bool(args.compare):
-        raise _user_error("give either RUN_DIR or --compare DIR1 DIR2 ...")
+        raise UserError("give either RUN_DIR or --compare DIR1 DIR2 ...")
     if args.run_dir:
         from poaql_dist.evaluation.plots import plot_learning_curves
 
         metrics = Path(args.run_dir) / "metrics.parquet"
         if not metrics.is_file():
-            raise _user_error(f"{metrics}: no such file (is {args.run_dir} a training run?)")
+            raise UserError(f"{metrics}: no such file (is {args.run_dir} a training run?)")
         try:
             out = plot_learning_curves(
                 metrics, Path(args.out or args.run_dir) / "learning_curves.png"
             )
         except ValueError as exc:
-            raise _user_error(str(exc)) from None
+            raise UserError(str(exc)) from None
         print(f"wrote {out}")
         return 0
     import pyarrow.parquet as pq
@@ -130,7 +135,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     try:
         table = combine(args.compare)
     except (FileNotFoundError, ValueError) as exc:
-        raise _user_error(str(exc)) from None
+        raise UserError(str(exc)) from None
     out_dir = Path(args.out or "runs/compare")
     out_dir.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, out_dir / "episodes.parquet")

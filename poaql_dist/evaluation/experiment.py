@@ -36,16 +36,12 @@ from poaql_dist.evaluation.cases import (
     random_case,
     train_case,
 )
+from poaql_dist.methods import METHOD_NAMES, POAQL
+from poaql_dist.methods import METHODS as ALL_METHODS
 
-METHODS = ("poaql", "iql-team", "vdn", "iql-penalty", "poaql-penalty")
+METHODS = METHOD_NAMES  # trained in this order (poaql_dist/methods.py)
 # Names in the paper's tables.
-PAPER_NAME = {
-    "poaql": "POAQL",
-    "iql-team": "IQL-team",
-    "vdn": "VDN",
-    "iql-penalty": "IQL-penalty",
-    "poaql-penalty": "POAQL-penalty",
-}
+PAPER_NAME = {m.name: m.paper_label for m in ALL_METHODS}
 REFERENCES = ("greedy", "pibt")
 FULL_MINUTES = 120.0  # budget 1.0: the issue's "within 2 hours of training"
 # The real maps of the issue, with 16, 32 and 64 agents each.
@@ -89,7 +85,7 @@ class Plan:
     except Table III's 100 x 100 / 100-agent case, whose goal is measured on `episodes`."""
     episodes_maps: int = 100
     """Fixed instances per real-map case."""
-    generalize: tuple[str, ...] = ("poaql", "greedy", "pibt")
+    generalize: tuple[str, ...] = (POAQL.name, "greedy", "pibt")
     """Policies evaluated on all 27 cases (and the real maps); every policy gets the training
     case and the Table III cases."""
     extra: tuple[tuple[str, str], ...] = ()
@@ -301,16 +297,17 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from poaql_dist.env.config import EnvConfig
     from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
     from poaql_dist.policies.reference import Policy, make_policy
 
-    mode = "bans"
+    env = EnvConfig()  # the reference policies play under the default conflict settings
     policy: Policy
     if job.checkpoint is not None:
-        from poaql_dist.policies.learned import load_policy_and_mode
+        from poaql_dist.policies.learned import load_policy_and_env
 
-        policy, mode = load_policy_and_mode(job.checkpoint)
+        policy, env = load_policy_and_env(job.checkpoint)  # a checkpoint under its own
     else:
         policy = make_policy(job.policy)
     left: list[dict] = []
@@ -319,7 +316,8 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
         job.case,
         job.episodes,
         policy_name=job.policy,
-        conflict_mode=mode,
+        conflict_mode=env.conflict_mode,
+        penalty_rule=env.penalty_rule,
         unfinished=left,
     )
     # The unfinished agents first: the episode file's existence means the job is done.

@@ -9,7 +9,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from poaql_dist.evaluation.cli import _user_error
+from poaql_dist.errors import UserError
 
 STAGES = ("train", "eval", "report")
 
@@ -19,7 +19,7 @@ def _names(value: str, allowed: tuple[str, ...] | None, what: str) -> tuple[str,
     if allowed is not None:
         bad = [n for n in names if n not in allowed]
         if bad:
-            raise _user_error(f"{what}: unknown {', '.join(bad)} (valid: {', '.join(allowed)})")
+            raise UserError(f"{what}: unknown {', '.join(bad)} (valid: {', '.join(allowed)})")
     return names
 
 
@@ -27,21 +27,21 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
     from poaql_dist.evaluation.experiment import METHODS, Plan
 
     if not 0 < args.budget <= 10:
-        raise _user_error(f"--budget must be in (0, 10], got {args.budget}")
+        raise UserError(f"--budget must be in (0, 10], got {args.budget}")
     for flag in ("parallel", "episodes", "episodes_100", "episodes_maps"):
         if getattr(args, flag) < 1:
-            raise _user_error(f"--{flag.replace('_', '-')} must be >= 1")
+            raise UserError(f"--{flag.replace('_', '-')} must be >= 1")
     if args.workers < 0:
-        raise _user_error("--workers must be >= 0")
+        raise UserError("--workers must be >= 0")
     extra = []
     for item in args.extra:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
-            raise _user_error(f"--extra expects NAME=CHECKPOINT, got {item!r}")
+            raise UserError(f"--extra expects NAME=CHECKPOINT, got {item!r}")
         if not Path(path).exists():
-            raise _user_error(f"--extra {name}: {path}: no such checkpoint")
+            raise UserError(f"--extra {name}: {path}: no such checkpoint")
         if name in METHODS or name in ("greedy", "pibt", "random"):
-            raise _user_error(f"--extra: name {name!r} is taken by a method or planner")
+            raise UserError(f"--extra: name {name!r} is taken by a method or planner")
         extra.append((name, path))
     from poaql_dist.env.movingai import benchmark_maps_dir
 
@@ -90,11 +90,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from poaql_dist.evaluation.results import write_results
 
     if args.which != "paper":
-        raise _user_error(f"unknown experiment {args.which!r} (valid: paper)")
+        raise UserError(f"unknown experiment {args.which!r} (valid: paper)")
     plan = plan_from_args(args)
     for method in plan.methods:
         if not (plan.configs / f"{method}.yaml").is_file():
-            raise _user_error(f"{plan.configs}/{method}.yaml: no such recipe")
+            raise UserError(f"{plan.configs}/{method}.yaml: no such recipe")
     commands = _record(plan, args.argv)
     status = 0
     if "train" in plan.stages:
@@ -106,7 +106,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if "report" in plan.stages:
         missing = [n for n in args.notes if not Path(n).is_file()]
         if missing:
-            raise _user_error(f"--notes: {missing[0]}: no such file")
+            raise UserError(f"--notes: {missing[0]}: no such file")
         notes = "\n\n".join(Path(n).read_text().strip() for n in args.notes)
         out = write_results(plan, commands, notes)
         print(f"wrote {out}, {plan.artifacts}/fig4-*.png and {plan.artifacts}/episodes.parquet")

@@ -12,6 +12,8 @@ from typing import Any
 
 import matplotlib
 
+from poaql_dist.methods import POAQL
+
 matplotlib.use("Agg")
 
 CRITERIA = (
@@ -29,7 +31,7 @@ LEARNING_METRICS = (
     "eval_soc",
     "wall_s",
 )
-_PAPER_METHOD = "POAQL"  # the paper's method drawn as markers beside our bars
+_PAPER_METHOD = POAQL.paper_label  # the paper's method drawn as markers beside our bars
 
 
 def _group(row: dict[str, Any]) -> str:
@@ -50,7 +52,7 @@ def plot_criteria(summary_rows: list[dict[str, Any]], out_png: str | Path) -> Pa
     """
     import matplotlib.pyplot as plt
 
-    from poaql_dist.evaluation.runner import paper_figures_for
+    from poaql_dist.evaluation.cases import paper_figures_for
 
     if not summary_rows:
         raise ValueError("plot_criteria: no summary rows")
@@ -115,8 +117,12 @@ def plot_criterion_grid(summary_rows: list[dict[str, Any]], key: str, out_png: s
     """
     import matplotlib.pyplot as plt
 
-    from poaql_dist.evaluation.cases import PAPER_AGENT_RATIOS, PAPER_DENSITIES, PAPER_SIZES
-    from poaql_dist.evaluation.runner import paper_figures_for
+    from poaql_dist.evaluation.cases import (
+        PAPER_AGENT_RATIOS,
+        PAPER_DENSITIES,
+        PAPER_SIZES,
+        paper_figures_for,
+    )
 
     label = dict(CRITERIA)[key]
     rows = [

@@ -19,6 +19,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from poaql_dist.config import PAPER_TABLE_II
 from poaql_dist.evaluation.cases import PAPER_FIGURES, paper_cases, train_case
 from poaql_dist.evaluation.experiment import (
     PAPER_NAME,
@@ -29,6 +30,7 @@ from poaql_dist.evaluation.experiment import (
     trained_minutes,
 )
 from poaql_dist.evaluation.runner import read_episodes, summarize
+from poaql_dist.methods import IQL_TEAM, POAQL
 
 
 def _fmt(value: Any, spec: str) -> str:
@@ -228,25 +230,26 @@ def goal_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> li
         mark = "not measured" if ok is None else ("met" if ok else "NOT met")
         lines.append(f"- {label}: **{mark}** ({detail})")
 
-    for p in ("poaql", *(n for n, _ in plan.extra)):
+    goal = PAPER_TABLE_II[POAQL.name]  # the paper's Table II row: SoC, complete, success
+    for p in (POAQL.name, *(n for n, _ in plan.extra)):
         r = summary.get((p, train))
         if r is None:
             check(f"{_label(p)} at or beyond Table II", None, "no evaluation")
             continue
         ok = (
-            _at_most(r["soc"], 137.2)
-            and _at_least(r["complete_rate"], 0.98)
-            and _at_least(r["success_rate"], 0.84)
+            _at_most(r["soc"], goal[0])
+            and _at_least(r["complete_rate"], goal[1])
+            and _at_least(r["success_rate"], goal[2])
         )
         check(
-            f"{_label(p)} at or beyond the paper's Table II row (SoC <= 137.2, complete >= 0.98, "
-            "success >= 0.84)",
+            f"{_label(p)} at or beyond the paper's Table II row (SoC <= {goal[0]:g}, complete "
+            f">= {goal[1]:g}, success >= {goal[2]:g})",
             ok,
             f"SoC {r['soc']:.1f}, complete {r['complete_rate']:.3f}, success "
             f"{r['success_rate']:.2f}",
         )
-    poaql = summary.get(("poaql", train))
-    for rival in ("greedy", "iql-team"):
+    poaql = summary.get((POAQL.name, train))
+    for rival in ("greedy", IQL_TEAM.name):
         r = summary.get((rival, train))
         if poaql is None or r is None:
             check(f"POAQL ahead of {rival}", None, "missing evaluation")
@@ -264,11 +267,11 @@ def goal_lines(plan: Plan, summary: dict[tuple[str, str], dict[str, Any]]) -> li
             f"{r['success_rate']:.2f}",
         )
     for case in table3_cases()[1:]:
-        for p in ("poaql", *(n for n, _ in plan.extra)):
+        for p in (POAQL.name, *(n for n, _ in plan.extra)):
             r = summary.get((p, case.name))
             if r is None:
                 continue
-            paper = PAPER_FIGURES[(case.height, case.density, case.agents, "POAQL")]
+            paper = PAPER_FIGURES[(case.height, case.density, case.agents, POAQL.paper_label)]
             check(
                 f"{_label(p)} complete rate >= 0.99 on {case.name}",
                 _at_least(r["complete_rate"], 0.99),

@@ -24,11 +24,10 @@ import pyarrow.parquet as pq
 from poaql_dist.env.batched import EpisodeStats, WarehouseEnv, fixed_source
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.evaluation.cases import (
-    PAPER_FIGURES,
     EvalCase,
     case_instances,
     episode_seeds,
-    paper_key,
+    paper_figures_for,
 )
 from poaql_dist.evaluation.unfinished import (
     UNFINISHED_SCHEMA,
@@ -109,6 +108,7 @@ def evaluate_case(
     policy_name: str | None = None,
     base_seed: int = 0,
     conflict_mode: str = "bans",
+    penalty_rule: str = "all_stop",
     unfinished: list[dict[str, Any]] | None = None,
     trail_window: int = 100,
 ) -> list[dict[str, Any]]:
@@ -120,7 +120,8 @@ def evaluate_case(
     `wall_s_per_step` is the chunk's wall time over its live env-steps: the policy's and
     env's cost of one step of one episode, roughly. Given a list, `unfinished` receives one
     row per agent left moving at truncation (`unfinished.unfinished_rows`, over the last
-    `trail_window` steps of its trail).
+    `trail_window` steps of its trail). `conflict_mode` and `penalty_rule` are the env's
+    conflict settings (`EnvConfig`): a checkpoint's own (`load_policy_and_env`).
     """
     instances = case_instances(case, episodes, base_seed)
     seeds = episode_seeds(case, episodes, base_seed)
@@ -130,6 +131,7 @@ def evaluate_case(
         density=case.density,
         num_agents=case.agents,
         conflict_mode=conflict_mode,
+        penalty_rule=penalty_rule,
     )
     name = policy_name or type(policy).__name__
     chunk = batch or default_batch(case, len(instances))
@@ -210,18 +212,6 @@ def summarize(table: pa.Table) -> list[dict[str, Any]]:
     return out
 
 
-def paper_figures_for(row: dict[str, Any]) -> dict[str, tuple[float, float, float]]:
-    """The paper's (SoC, complete, success) per method for this summary row's case."""
-    case = EvalCase(
-        row["case"], row["height"], row["width"], row["density"], row["agents"],
-        row["map_file"], row["scen_file"],
-    )  # fmt: skip
-    key = paper_key(case)
-    if key is None:
-        return {}
-    return {m: v for (s, d, n, m), v in PAPER_FIGURES.items() if (s, d, n) == key}
-
-
 def _fmt(value: float, spec: str) -> str:
     return "-" if value is None or math.isnan(value) else format(value, spec)
 
@@ -283,6 +273,7 @@ def evaluate(
     batch: int | None = None,
     base_seed: int = 0,
     conflict_mode: str = "bans",
+    penalty_rule: str = "all_stop",
     diagnose: bool = False,
 ) -> pa.Table:
     """Evaluate on every case; write episodes.parquet and the report into out_dir, and with
@@ -302,6 +293,7 @@ def evaluate(
             policy_name=policy_name,
             base_seed=base_seed,
             conflict_mode=conflict_mode,
+            penalty_rule=penalty_rule,
             unfinished=case_left,
         )
         rows += case_rows

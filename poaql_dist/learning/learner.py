@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from poaql_dist.config import Config
+from poaql_dist.learning.learner_group import GradientBuckets, GradientSync
 from poaql_dist.learning.losses import LOSSES, Metrics
 from poaql_dist.learning.samples import AltSamples, EgoSamples
 from poaql_dist.policies.qmodel import QModel
@@ -26,26 +27,87 @@ def learner_device(cfg: Config) -> torch.device:
     return torch.device("cpu")
 
 
+class LearnerDiverged(RuntimeError):
+    """Too many non-finite updates in a row, or non-finite parameters: the run must stop."""
+
+
 class Learner:
-    def __init__(self, cfg: Config, device: torch.device | None = None) -> None:
+    """Adam on the method's loss. With a `GradientSync` of N ranks every update averages the
+    gradients (and the loss) of all ranks before the step, so identical ranks stay identical.
+
+    The guard: an update whose loss or gradient is not finite (on any rank) is skipped before
+    it reaches the parameters or Adam's moments; `train.max_skipped_updates` in a row raise
+    `LearnerDiverged`.
+    """
+
+    def __init__(
+        self, cfg: Config, device: torch.device | None = None, sync: GradientSync | None = None
+    ) -> None:
         self.cfg = cfg
         torch.manual_seed(cfg.train.seed)
         self.device = device or learner_device(cfg)
         self.online = QModel(cfg).to(self.device)
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.train.lr)
-        self.loss_fn = LOSSES[cfg.train.method]
+        self.params = list(self.online.parameters())
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr)
+        self.loss_fn = LOSSES[cfg.train.descriptor.loss]
+        self.sync: GradientSync | None = None
+        self.buckets: GradientBuckets | None = None
+        if sync is not None:
+            self.attach(sync)
         self.updates = 0
+        self.skipped = 0
+        self.skipped_in_row = 0
+
+    def attach(self, sync: GradientSync) -> None:
+        """Join a group of ranks (a group of one changes nothing)."""
+        if sync.world_size > 1:
+            self.sync = sync
+            self.buckets = GradientBuckets(self.params, sync)
+
+    @property
+    def rank(self) -> int:
+        return self.sync.rank if self.sync is not None else 0
 
     def update(self, ego: EgoSamples, alt: AltSamples | None) -> Metrics:
+        """One update on this rank's batch. The metrics say `skipped` (a non-finite update)
+        or `stop` (another rank is leaving: nothing was stepped) when that happened."""
         loss, metrics = self.loss_fn(self.online, self.target, ego, alt)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if self.cfg.train.grad_clip > 0:
-            norm = torch.nn.utils.clip_grad_norm_(
-                self.online.parameters(), self.cfg.train.grad_clip
-            )
+        return self._step(loss.detach(), metrics, stop=False)
+
+    def leave(self) -> None:
+        """Join the other ranks' collective with the stop flag set (this rank saw the stop
+        signal first): every rank then returns `stop` from the same update. No-op alone."""
+        if self.sync is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+            self._step(torch.zeros((), device=self.device), {}, stop=True)
+
+    def _step(self, loss: torch.Tensor, metrics: Metrics, stop: bool) -> Metrics:
+        if self.sync is not None:
+            loss, stop = self._average(loss, stop)
+            if stop:
+                self.optimizer.zero_grad(set_to_none=True)
+                return {"stop": 1.0}
+        # The gradient norm doubles as the finiteness check (inf or NaN in any gradient
+        # makes it non-finite); with clipping off, max_norm=inf scales by exactly 1.0.
+        clip = self.cfg.train.grad_clip
+        norm = torch.nn.utils.clip_grad_norm_(self.params, clip if clip > 0 else float("inf"))
+        if not (torch.isfinite(norm) and torch.isfinite(loss)):
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped += 1
+            self.skipped_in_row += 1
+            if self.skipped_in_row >= self.cfg.train.max_skipped_updates:
+                raise LearnerDiverged(
+                    f"learner: {self.skipped_in_row} updates in a row had a non-finite loss or "
+                    "gradient; stopping (the parameters and the checkpoints stay those of the "
+                    "last good update)"
+                )
+            return {"skipped": 1.0}
+        self.skipped_in_row = 0
+        if clip > 0:
             metrics["grad_norm"] = float(norm)
         self.optimizer.step()
         self.updates += 1
@@ -54,11 +116,24 @@ class Learner:
         metrics["loss"] = loss.item()
         return metrics
 
+    def _average(self, loss: torch.Tensor, stop: bool) -> tuple[torch.Tensor, bool]:
+        """The mean over ranks of the gradients (already in flight, see `GradientBuckets`),
+        the loss and the stop flag."""
+        assert self.buckets is not None
+        control = torch.stack(
+            [loss.reshape(()).float(), torch.tensor(1.0 if stop else 0.0, device=self.device)]
+        )
+        mean = self.buckets.finish(control)
+        return mean[0], bool(mean[1] > 0)
+
     def weights(self) -> tuple[int, dict[str, np.ndarray]]:
-        """(policy version = updates so far, online parameters as numpy arrays)."""
-        return self.updates, {
-            k: v.detach().cpu().numpy().copy() for k, v in self.online.state_dict().items()
-        }
+        """(policy version = updates so far, online parameters as numpy arrays). Refuses to
+        hand out non-finite parameters: rollout workers would adopt them."""
+        arrays = {k: v.detach().cpu().numpy().copy() for k, v in self.online.state_dict().items()}
+        bad = [k for k, a in arrays.items() if a.dtype.kind == "f" and not np.isfinite(a).all()]
+        if bad:
+            raise LearnerDiverged(f"learner: non-finite parameters ({bad[0]}); not publishing")
+        return self.updates, arrays
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -66,6 +141,7 @@ class Learner:
             "target": self.target.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "updates": self.updates,
+            "skipped": self.skipped,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -75,6 +151,7 @@ class Learner:
         # would share (and step on) the moments of the learner the state came from.
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.updates = int(state["updates"])
+        self.skipped = int(state.get("skipped", 0))
 
 
 def load_weights(model: QModel, arrays: dict[str, np.ndarray]) -> None:

@@ -106,10 +106,5 @@ def vdn_loss(
     return loss, {"loss_ego": loss.item(), "q_tot": q_tot.mean().item()}
 
 
-LOSSES: dict[str, LossFn] = {
-    "poaql": poaql_loss,
-    "poaql-penalty": poaql_loss,
-    "iql-team": iql_loss,
-    "iql-penalty": iql_loss,
-    "vdn": vdn_loss,
-}
+# Keyed by `Method.loss` (poaql_dist/methods.py): the penalty variants share POAQL's and IQL's.
+LOSSES: dict[str, LossFn] = {"poaql": poaql_loss, "iql": iql_loss, "vdn": vdn_loss}

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,7 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, size, unflatten
+from poaql_dist.storage import fsync_dir, fsync_file
 
 
 class RingBuffer:
@@ -130,28 +133,122 @@ class Replay:
             f"{a} B/altruistic sample, {total / 2**20:,.1f} MiB when full"
         )
 
+    # ---- snapshots: a pair of Arrow IPC files that a kill at any moment leaves loadable ----
+    # Each file carries its snapshot's id. `save` writes and fsyncs the new pair under temporary
+    # names, keeps the current pair as {ego,alt}.prev.arrow while it renames the new one into
+    # place, and drops the old pair last; `load` takes the first pair whose ids agree, so a kill
+    # between the two renames never pairs a new ego with an old alt.
+    PAIRS = (
+        ("ego.arrow", "alt.arrow"),
+        ("ego.prev.arrow", "alt.arrow"),  # killed between moving ego and alt aside
+        ("ego.prev.arrow", "alt.prev.arrow"),  # killed before both new files were in place
+        ("ego.arrow", "alt.prev.arrow"),
+    )
+
+    @staticmethod
+    def has_snapshot(directory: str | Path) -> bool:
+        """Whether `directory` holds a snapshot (or what is left of one) to `load`."""
+        d = Path(directory)
+        return any((d / e).is_file() for e, _ in Replay.PAIRS)
+
     def save(self, directory: str | Path) -> None:
-        """Write each buffer to `directory/{ego,alt}.arrow` (Arrow IPC), atomically."""
+        """Write both buffers to `directory/{ego,alt}.arrow` (Arrow IPC), torn-write safe."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        for name, buf in (("ego", self.ego), ("alt", self.alt)):
+        snapshot = uuid.uuid4().hex
+        names = ("ego", "alt")
+        for name, buf in zip(names, (self.ego, self.alt), strict=True):
             tmp = directory / f".{name}.arrow.tmp"
+            table = buf.to_arrow()
+            meta = dict(table.schema.metadata or {})
+            meta[_SNAPSHOT_KEY] = snapshot.encode()
+            table = table.replace_schema_metadata(meta)
             with pa.OSFile(str(tmp), "wb") as sink:
-                table = buf.to_arrow()
                 with ipc.new_file(sink, table.schema) as writer:
                     writer.write_table(table)
-            os.replace(tmp, directory / f"{name}.arrow")
+            fsync_file(tmp)
+        # Move the pair `load` would take now aside as the fallback, dropping what is not part
+        # of it (a mixed pair an interrupted save left); each step keeps one pair loadable.
+        keep = self._loadable_pair(directory)
+        for n in names:
+            if f"{n}.arrow" not in keep:
+                (directory / f"{n}.arrow").unlink(missing_ok=True)
+        for n in names:  # ego first: in between, (ego.prev, alt) is the loadable pair
+            if f"{n}.arrow" in keep:
+                os.replace(directory / f"{n}.arrow", directory / f"{n}.prev.arrow")
+        fsync_dir(directory)
+        for n in names:  # in between, the .prev pair is the loadable one
+            os.replace(directory / f".{n}.arrow.tmp", directory / f"{n}.arrow")
+        fsync_dir(directory)
+        for n in names:
+            (directory / f"{n}.prev.arrow").unlink(missing_ok=True)
+        fsync_dir(directory)
+
+    @classmethod
+    def _loadable_pair(cls, directory: Path) -> tuple[str, ...]:
+        """The file names of the first pair whose snapshot ids agree (by their schemas only)."""
+        ids = {n: _snapshot_id(directory / n) for pair in cls.PAIRS for n in pair}
+        for pair in cls.PAIRS:
+            a, b = (ids[n] for n in pair)
+            if a == b and a not in (_MISSING, _UNREADABLE):
+                return pair
+        return ()
 
     def load(self, directory: str | Path) -> None:
+        """Load the newest complete pair of `save` (or of the single-pair snapshots written
+        before snapshot ids existed)."""
         directory = Path(directory)
-        for name, buf in (("ego", self.ego), ("alt", self.alt)):
+        errors: list[str] = []
+        for k, (ego_name, alt_name) in enumerate(self.PAIRS):
+            if not ((directory / ego_name).is_file() and (directory / alt_name).is_file()):
+                if k == 0:
+                    missing = ego_name if not (directory / ego_name).is_file() else alt_name
+                    errors.append(f"cannot read {missing} (missing)")
+                continue
             try:
-                with pa.memory_map(str(directory / f"{name}.arrow"), "r") as source:
-                    table = ipc.open_file(source).read_all()
-            except (OSError, pa.ArrowInvalid) as exc:
-                raise ValueError(
-                    f"replay snapshot {directory}: cannot read {name}.arrow ({exc})"
-                ) from None
-            meta = json.loads(table.schema.metadata[b"poaql"])
-            if meta["size"]:
-                buf.load_arrow(table)
+                tables = [_read_table(directory / n) for n in (ego_name, alt_name)]
+            except ValueError as exc:
+                errors.append(str(exc))
+                continue
+            ids = [(t.schema.metadata or {}).get(_SNAPSHOT_KEY) for t in tables]
+            if ids[0] != ids[1]:
+                errors.append(f"{ego_name} and {alt_name} belong to different snapshots")
+                continue
+            ego, alt = (
+                RingBuffer(self.ego.capacity, EgoSamples),
+                RingBuffer(self.alt.capacity, AltSamples),
+            )
+            for buf, table in ((ego, tables[0]), (alt, tables[1])):
+                meta = json.loads(table.schema.metadata[b"poaql"])
+                if meta["size"]:
+                    buf.load_arrow(table)
+            self.ego, self.alt = ego, alt
+            if k:
+                print(f"warning: replay snapshot {directory}: {errors[0]}; loaded the previous "
+                      f"snapshot ({ego_name}, {alt_name})", file=sys.stderr)  # fmt: skip
+            return
+        raise ValueError(f"replay snapshot {directory}: {errors[0]}")
+
+
+_SNAPSHOT_KEY = b"poaql_snapshot"
+_MISSING, _UNREADABLE = b"<missing>", b"<unreadable>"
+
+
+def _read_table(path: Path) -> pa.Table:
+    try:
+        with pa.memory_map(str(path), "r") as source:
+            return ipc.open_file(source).read_all()
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise ValueError(f"cannot read {path.name} ({exc})") from None
+
+
+def _snapshot_id(path: Path) -> bytes | None:
+    """The snapshot id in a file's schema (None for files written before ids existed)."""
+    if not path.is_file():
+        return _MISSING
+    try:
+        with pa.memory_map(str(path), "r") as source:
+            meta = ipc.open_file(source).schema.metadata or {}
+    except (OSError, pa.ArrowInvalid):
+        return _UNREADABLE
+    return meta.get(_SNAPSHOT_KEY)

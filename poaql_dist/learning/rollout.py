@@ -45,7 +45,9 @@ class Rollout:
         self.version = -1
 
     def set_weights(self, version: int, arrays: dict[str, np.ndarray]) -> None:
-        if version > self.version:
+        # Any other version, older included: a learner group rebuilt from a checkpoint
+        # publishes the checkpoint's (older) version, and those are the weights to act with.
+        if version != self.version:
             load_weights(self.model, arrays)
             self.version = version
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from poaql_dist.config import Config, config_from_dict
+from poaql_dist.env.config import EnvConfig
 from poaql_dist.policies.qmodel import LearnedPolicy, QModel
-from poaql_dist.runtime.checkpoint import load_checkpoint
+from poaql_dist.storage import load_checkpoint
 
 
 def load_model(path: str | Path) -> tuple[QModel, Config]:
@@ -21,11 +22,19 @@ def load_model(path: str | Path) -> tuple[QModel, Config]:
 
 
 def load_policy(path: str | Path, epsilon: float = 0.0) -> LearnedPolicy:
-    return load_policy_and_mode(path, epsilon)[0]
+    return load_policy_and_env(path, epsilon)[0]
+
+
+def load_policy_and_env(path: str | Path, epsilon: float = 0.0) -> tuple[LearnedPolicy, EnvConfig]:
+    """The policy and the env settings it was trained under. Evaluation and rendering take
+    its conflict settings (`conflict_mode` and `penalty_rule`) from here: a penalty-trained
+    checkpoint is played under the penalty resolution, and the reading of it, that its values
+    were learned for."""
+    model, cfg = load_model(path)
+    return LearnedPolicy(model, epsilon=epsilon), cfg.env
 
 
 def load_policy_and_mode(path: str | Path, epsilon: float = 0.0) -> tuple[LearnedPolicy, str]:
-    """The policy and the conflict mode it was trained under: a penalty-trained checkpoint is
-    evaluated and rendered under `penalty`, the resolution its values were learned for."""
-    model, cfg = load_model(path)
-    return LearnedPolicy(model, epsilon=epsilon), cfg.env.conflict_mode
+    """The policy and the conflict mode it was trained under (see `load_policy_and_env`)."""
+    policy, env = load_policy_and_env(path, epsilon)
+    return policy, env.conflict_mode

@@ -26,7 +26,7 @@ class QModel(nn.Module):
     def __init__(self, cfg: Config) -> None:
         super().__init__()
         self.method = cfg.train.method
-        self.altruistic = self.method.startswith("poaql")
+        self.altruistic = cfg.train.descriptor.altruistic
         self.fov = cfg.env.fov
         self.radius = cfg.env.radius
         self.ego = EgoisticNet(cfg.env, cfg.model, with_status=not self.altruistic)

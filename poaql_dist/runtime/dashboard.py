@@ -7,9 +7,12 @@ unless configured otherwise. No external assets: the page draws its charts as in
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
+import socket
 import threading
+import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -43,8 +46,11 @@ table{border-collapse:collapse;margin-top:1em} td,th{border:1px solid #ddd;paddi
 <b id="updates">0</b> &middot; policy version <b id="version"></b> &middot; epsilon <b id="epsilon"></b>
 &middot; uptime <b id="uptime"></b> s &middot; refreshed <b id="refreshes">0</b> times</div>
 <div class="grid" id="charts"></div>
+<div>time to quality <b id="quality">not yet</b></div>
 <h2 style="font-size:1em">Workers</h2><table id="workers"></table>
+<h2 style="font-size:1em">Learner ranks</h2><table id="learners"></table>
 <h2 style="font-size:1em">Latest evaluation</h2><table id="evaluation"></table>
+<h2 style="font-size:1em;display:none" id="rejected-title">Rejected chunks</h2><table id="rejected"></table>
 <script>
 const CHARTS = __CHARTS__;
 let refreshes = 0;
@@ -92,6 +98,18 @@ async function refresh(){
       restarts:w.restarts, policy_lag:w.policy_lag ?? null, env_steps:w.env_steps ?? 0,
       policy_version:w.policy_version ?? -1})));
     table(document.getElementById('evaluation'), s.evaluation);
+    const rejected = (s.rejected && typeof s.rejected === 'object') ? Object.entries(s.rejected) : [];
+    document.getElementById('rejected-title').style.display = rejected.length ? '' : 'none';
+    if(rejected.length){ table(document.getElementById('rejected'),
+      rejected.sort((a,b)=>b[1]-a[1]).map(([reason, count])=>({reason, count}))); }
+    else { document.getElementById('rejected').innerHTML = ''; }
+    const lg = s.learner || {};
+    table(document.getElementById('learners'), (lg.ranks || []).map(r=>({rank:r.rank, alive:r.alive,
+      restarts:r.restarts ?? 0, updates:r.updates ?? 0, updates_per_s:r.updates_per_s ?? null,
+      skipped:r.skipped ?? 0, idle:r.idle ?? null, node:r.node ?? ''})));
+    const q = lg.quality;
+    document.getElementById('quality').textContent = q ? (fmt(q.quality_minute)+' min, '+
+      fmt(q.quality_env_steps)+' env steps ('+q.target+')') : 'not yet';
   }catch(e){ document.getElementById('refreshes').textContent = 'error: '+e; }
 }
 refresh(); setInterval(refresh, 2000);
@@ -110,21 +128,218 @@ def _clean(value: Any) -> Any:
     return value
 
 
-class StatusServer:
-    """Serves `/` (the page) and `/api/status` (JSON from `get_status()`) in a thread."""
+class _Budget:
+    """A request's reader that hands out at most `budget` bytes (request line and headers: a
+    status page takes no bodies), then reads as end of input and sets `exhausted`."""
+
+    def __init__(self, raw: Any, budget: int) -> None:
+        self.raw, self.budget = raw, budget
+        self.exhausted = False
+        self.eof = False  # the client stopped before the blank line that ends the headers
+
+    def readline(self, limit: int = -1) -> bytes:
+        if self.budget <= 0:
+            self.exhausted = True
+            return b""
+        line: bytes = self.raw.readline(self.budget if limit < 0 else min(limit, self.budget))
+        self.budget -= len(line)
+        self.eof = not line.endswith(b"\n")
+        return line
+
+    def read(self, n: int = -1) -> bytes:
+        return b""  # no request bodies
+
+    def close(self) -> None:
+        self.raw.close()
+
+
+class _Server(ThreadingHTTPServer):
+    """One thread per connection, at most `max_connections` at once (a connection over the cap
+    is closed at once), each closed `deadline_s` after it opened whatever it still sends (a
+    slowloris trickle); handler errors stay out of the run's terminal."""
+
+    daemon_threads = True
 
     def __init__(
-        self, get_status: Callable[[], dict[str, Any]], host: str = "127.0.0.1", port: int = 0
+        self, address: tuple[str, int], handler: Any, max_connections: int, deadline_s: float
+    ) -> None:
+        super().__init__(address, handler)
+        self.slots = threading.BoundedSemaphore(max_connections)
+        self.deadline_s = deadline_s
+        self.open: dict[socket.socket, float] = {}
+        self.open_lock = threading.Lock()
+        self.errors = 0
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self.slots.acquire(blocking=False):
+            self.shutdown_request(request)
+            return
+        with self.open_lock:
+            self.open[request] = time.monotonic() + self.deadline_s
+        try:
+            super().process_request(request, client_address)
+        except BaseException:  # no thread started: give the slot back
+            self._done(request)
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._done(request)
+
+    def _done(self, request: Any) -> None:
+        with self.open_lock:
+            if self.open.pop(request, None) is None:
+                return
+        self.slots.release()
+
+    def service_actions(self) -> None:
+        """Called by serve_forever every poll (0.5 s): cut connections past their deadline."""
+        now = time.monotonic()
+        with self.open_lock:
+            late = [r for r, deadline in self.open.items() if deadline < now]
+        for request in late:
+            try:
+                request.shutdown(socket.SHUT_RDWR)  # the handler's blocked read returns
+            except OSError:
+                pass
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        self.errors += 1  # a client that vanished mid-reply, garbage on the socket: not ours
+
+
+LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+
+
+def _host_port(value: str) -> tuple[str, int | None] | None:
+    """`name`, `name:port`, `[v6]` or `[v6]:port` -> (lower-case name, port or None)."""
+    value = value.strip()
+    if value.startswith("["):
+        end = value.find("]")
+        if end < 0:
+            return None
+        name, rest = value[1:end], value[end + 1 :]
+        if rest and not rest.startswith(":"):
+            return None
+        port_text = rest[1:] if rest else ""
+    elif value.count(":") == 1:
+        name, port_text = value.split(":")
+    elif ":" in value:
+        return None  # a bare IPv6 address must be bracketed
+    else:
+        name, port_text = value, ""
+    if port_text and not (port_text.isdigit() and len(port_text) <= 5):
+        return None
+    name = name.lower().rstrip(".")
+    if not name:
+        return None
+    return name, int(port_text) if port_text else None
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
+class HostCheck:
+    """Which Host headers the status page answers (DNS rebinding: a page of evil.example whose
+    name resolves to 127.0.0.1 reaches the server with `Host: evil.example`).
+
+    Accepted: the bound address with the bound port; bound to a loopback address, also
+    localhost / 127.0.0.1 / [::1] with any port (a loopback name cannot be rebound, and SSH
+    tunnels, deploy/README.md, change the port); bound to a wildcard (0.0.0.0, ::), any IP
+    literal and the machine's own name with the bound port; plus `extra` names with the bound
+    port. Everything else is refused with 421.
+    """
+
+    def __init__(self, host: str, port: int, extra: tuple[str, ...] = ()) -> None:
+        self.port = port
+        bound = host.lower().strip("[]")
+        try:
+            ip = ipaddress.ip_address(bound)
+            self.loopback, self.wildcard = ip.is_loopback, ip.is_unspecified
+        except ValueError:  # bound by name (`localhost`)
+            self.loopback, self.wildcard = bound == "localhost", False
+        self.names = {bound, *(e.lower().rstrip(".") for e in extra)}
+        if self.wildcard:
+            self.names.update({socket.gethostname().lower(), socket.getfqdn().lower()})
+
+    def allows(self, header: str | None) -> bool:
+        parsed = _host_port(header) if header else None
+        if parsed is None:
+            return False
+        name, port = parsed
+        if self.loopback and name in LOOPBACK_NAMES:
+            return True
+        port_ok = (port or 80) == self.port
+        if self.wildcard and (_is_ip(name) or name in LOOPBACK_NAMES):
+            return port_ok
+        return port_ok and name in self.names
+
+
+MAX_REQUEST_BYTES = 16 * 1024
+"""Request line plus headers; a browser's GET needs well under 2 KiB."""
+
+
+class StatusServer:
+    """Serves `/` (the page) and `/api/status` (JSON from `get_status()`) in a thread.
+
+    Nothing else: no files, no other methods than GET (501), no Host but the bound one (421,
+    see `HostCheck`), no request over 16 KiB (431); a connection gets `request_timeout_s` per
+    read and twice that in all, and at most `max_connections` are served at once.
+    """
+
+    def __init__(
+        self,
+        get_status: Callable[[], dict[str, Any]],
+        host: str = "127.0.0.1",
+        port: int = 0,
+        allowed_hosts: tuple[str, ...] = (),
+        request_timeout_s: float = 5.0,
+        max_connections: int = 32,
     ) -> None:
         page = PAGE.replace("__CHARTS__", json.dumps([list(c) for c in CHARTS])).encode()
+        checks: list[HostCheck] = []  # set once the socket is bound (port 0 picks one)
 
         class Handler(BaseHTTPRequestHandler):
+            timeout = request_timeout_s  # per read of the socket
+
+            def setup(self) -> None:
+                super().setup()
+                self.rfile = _Budget(self.rfile, MAX_REQUEST_BYTES)  # type: ignore[assignment]
+
             def do_GET(self) -> None:  # the name http.server calls
+                if self.rfile.exhausted:  # type: ignore[attr-defined]
+                    self.send_error(431)
+                    return
+                if self.rfile.eof or self.headers.defects:  # type: ignore[attr-defined]
+                    self.send_error(400, "incomplete or malformed headers")
+                    return
+                length = self.headers.get("Content-Length", "0").strip()
+                if length != "0" or "Transfer-Encoding" in self.headers:
+                    self.send_error(400, "a GET takes no body")
+                    return
+                hosts = self.headers.get_all("Host") or []
+                if len(hosts) != 1:
+                    self.send_error(400, "exactly one Host header, please")
+                    return
+                if not checks[0].allows(hosts[0]):
+                    self.send_error(421, "this server answers only to its own address")
+                    return
                 path = self.path.split("?")[0]
                 if path in ("/", "/index.html"):
                     body, kind = page, "text/html; charset=utf-8"
                 elif path in ("/api/status", "/api/status/"):
-                    body, kind = json.dumps(_clean(get_status())).encode(), "application/json"
+                    try:
+                        body = json.dumps(_clean(get_status())).encode()
+                    except Exception:  # the coordinator's bug, not the client's
+                        self.send_error(500)
+                        return
+                    kind = "application/json"
                 else:
                     self.send_error(404)
                     return
@@ -132,14 +347,16 @@ class StatusServer:
                 self.send_header("Content-Type", kind)
                 self.send_header("Content-Length", str(len(body)))
                 self.send_header("Cache-Control", "no-store")
+                self.send_header("X-Content-Type-Options", "nosniff")
+                self.send_header("X-Frame-Options", "DENY")
                 self.end_headers()
                 self.wfile.write(body)
 
             def log_message(self, *args: Any) -> None:  # keep the run's terminal quiet
                 pass
 
-        self.httpd = ThreadingHTTPServer((host, port), Handler)
-        self.httpd.daemon_threads = True
+        self.httpd = _Server((host, port), Handler, max_connections, 2 * request_timeout_s)
+        checks.append(HostCheck(host, self.httpd.server_address[1], allowed_hosts))
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
         self.thread.start()
 

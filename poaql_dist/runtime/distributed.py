@@ -24,28 +24,29 @@ def check_resources(cfg: Config, available: dict[str, float]) -> None:
     more GPUs or CPUs than the whole cluster has is never scheduled, and the run would hang."""
     rt = cfg.runtime
     gpus = available.get("GPU", 0.0)
-    if rt.learner_num_gpus > gpus:
+    if rt.learner_num_gpus * rt.learners > gpus:
         raise ConfigError(
-            f"runtime.learner_num_gpus={rt.learner_num_gpus:g} but the Ray cluster has "
+            f"runtime.learner_num_gpus={rt.learner_num_gpus:g} per rank x runtime.learners="
+            f"{rt.learners} but the Ray cluster has "
             f"{gpus:g} GPUs: use a GPU node (deploy/cluster-aws.yaml ray.head.gpu) or set it to 0"
         )
     cpus = available.get("CPU", 0.0)
     biggest = max(rt.worker_cpus, rt.learner_cpus)
-    if biggest > cpus:
+    if biggest > cpus or rt.learners * rt.learner_cpus > cpus:
         raise ConfigError(
-            f"an actor asks for {biggest:g} CPUs (runtime.worker_cpus / learner_cpus) but the "
-            f"Ray cluster has {cpus:g}"
+            f"an actor asks for {biggest:g} CPUs (runtime.worker_cpus / learner_cpus; "
+            f"{rt.learners} learner ranks) but the Ray cluster has {cpus:g}"
         )
 
 
 class RayParts:
     POLL_S = 1.0
+    MAX_GROUP_REBUILDS = 5
 
     def __init__(self, cfg: Config, counters: Counters, run_dir: Path) -> None:
-        import ray
-
         from poaql_dist.runtime import ray_actors
 
+        ray = ray_actors.ray  # Ray is imported in ray_actors only (tests/test_layering.py)
         self.ray = ray
         self.cfg = cfg
         self.counters = counters
@@ -60,7 +61,7 @@ class RayParts:
                 context = ray.init(address="auto", log_to_driver=True)
             else:
                 context = ray.init(
-                    num_cpus=cfg.runtime.workers + 2,
+                    num_cpus=cfg.runtime.workers + cfg.runtime.learners + 1,
                     include_dashboard=True,
                     dashboard_host="127.0.0.1",
                     log_to_driver=True,
@@ -71,33 +72,62 @@ class RayParts:
         check_resources(cfg, ray.cluster_resources())
         self.actors = ray_actors.start_actors(cfg, run_dir, resume=counters.env_steps > 0)
         self.coordinator = self.actors["coordinator"]
-        self.learner = self.actors["learner"]
         self.shards = self.actors["shards"]
         self.workers = self.actors["workers"]
+        self.group = ray_actors.LearnerGroup(cfg)
         self.worker_runs: dict[int, Any] = {}
-        self.learner_run = None
-        self.restarts = {w: 0 for w in range(len(self.workers))}
-        self.learner_restarts = 0
+        self.learner_runs: list[Any] = []
+        self.rank_restarts = [0] * cfg.runtime.learners
+        self.rank_stats: list[dict[str, Any]] = [{} for _ in range(cfg.runtime.learners)]
         self.rejected = 0
+        self.rejected_by_reason: dict[str, int] = {}
+        self.rejection_restarts = 0
+        self._rejected_at_restart: dict[int, int] = {}
         self.last_idle = float("nan")
+        self.last_drain = time.perf_counter()
         self.url = ray.get(self.coordinator.url.remote())
         print(f"status page: {self.url}  (JSON: {self.url}api/status)", file=sys.stderr)
+        self._state: dict[str, Any] | None = None  # set by restore() on a resumed run
         self._launched = False
 
+    @property
+    def learners(self) -> list[Any]:
+        return self.group.ranks
+
+    @property
+    def learner(self) -> Any:
+        """Rank 0: it publishes weights and its state is the run's checkpoint."""
+        return self.group.ranks[0]
+
+    @property
+    def learner_restarts(self) -> int:
+        """Rebuilds of the learner group after a failure."""
+        return max(0, self.group.builds - 1)
+
+    @property
+    def restarts(self) -> dict[int, int]:
+        """Rollout worker restarts, one per new process (the coordinator counts pids)."""
+        status = self.ray.get(self.coordinator.status.remote())
+        counted = {int(w["worker"]): int(w.get("restarts", 0)) for w in status["workers"]}
+        return {w: counted.get(w, 0) for w in range(len(self.workers))}
+
     def _launch(self) -> None:
-        self.learner_run = self.learner.run.remote(self.coordinator, self.shards)
+        if not self.group.ranks:
+            self.group.build(self._state)
+        self.learner_runs = [r.run.remote(self.coordinator, self.shards) for r in self.learners]
         for w, actor in enumerate(self.workers):
             self.worker_runs[w] = actor.run.remote(self.coordinator, self.shards)
         self._launched = True
 
     def restore(self, learner_state: dict[str, Any], replay_dir: Path) -> None:
-        # The learner actor restores itself from run_dir/checkpoints and the shards from
-        # run_dir/replay when they start, so there is nothing left to do here.
-        restored = self.ray.get(self.learner.restored.remote())
-        if restored is None:
-            self.ray.get(self.learner.load_state_dict.remote(learner_state))
+        # The shards restore themselves from run_dir/replay when they start; the learner
+        # group starts from this state (rank 0 gets it and broadcasts it).
+        self._state = {"learner": learner_state}
+        self.group.build(self._state)
 
     def _supervise(self) -> None:
+        from poaql_dist.learning.learner import LearnerDiverged
+
         ray = self.ray
         for w, ref in list(self.worker_runs.items()):
             done, _ = ray.wait([ref], timeout=0)
@@ -107,27 +137,80 @@ class RayParts:
                 ray.get(ref)
                 continue  # finished normally (stop)
             except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as exc:
-                self.restarts[w] += 1
                 print(
                     f"rollout worker {w} failed ({type(exc).__name__}); Ray restarts it",
                     file=sys.stderr,
                 )
                 self.coordinator.worker_restarted.remote(w)
                 self.worker_runs[w] = self.workers[w].run.remote(self.coordinator, self.shards)
-        if self.learner_run is not None:
-            done, _ = ray.wait([self.learner_run], timeout=0)
-            if done:
-                try:
-                    ray.get(self.learner_run)
-                except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as exc:
-                    self.learner_restarts += 1
-                    if self.learner_restarts > 5:
-                        raise RuntimeError("the learner failed 5 times; stopping the run") from exc
-                    print(
-                        f"learner failed ({type(exc).__name__}); restarting from the latest checkpoint",
-                        file=sys.stderr,
-                    )
-                    self.learner_run = self.learner.run.remote(self.coordinator, self.shards)
+        failed = []
+        for rank, ref in enumerate(self.learner_runs):
+            done, _ = ray.wait([ref], timeout=0)
+            if not done:
+                continue
+            try:
+                ray.get(ref)
+            except LearnerDiverged:
+                raise  # the guard's verdict: stop the run with its one-line error
+            except ray.exceptions.RayActorError:
+                failed.append((rank, True))
+            except ray.exceptions.RayTaskError:
+                failed.append((rank, False))  # e.g. a collective whose peer died
+        if failed:
+            self._rebuild_group(failed)
+
+    def _rebuild_group(self, failed: list[tuple[int, bool]]) -> None:
+        """A rank died (or its collective failed): end every rank, rebuild the group from the
+        latest checkpoint, relaunch. The rank whose process died counts the restart; if no
+        process died, rank 0's does (one failure, one restart)."""
+        from poaql_dist.runtime.checkpoint import load_latest
+
+        if self.group.builds > self.MAX_GROUP_REBUILDS:
+            raise RuntimeError(
+                f"the learner group failed {self.MAX_GROUP_REBUILDS} times; stopping the run"
+            )
+        dead = [rank for rank, died in failed if died] or [failed[0][0]]
+        for rank in dead:
+            self.rank_restarts[rank] += 1
+        print(
+            f"learner rank(s) {', '.join(map(str, dead))} failed; rebuilding the group of "
+            f"{self.cfg.runtime.learners} from the latest checkpoint",
+            file=sys.stderr,
+        )
+        self.group.kill()
+        ckpt_dir = self.run_dir / "checkpoints"
+        state = load_latest(ckpt_dir) if any(ckpt_dir.glob("ckpt-*.pt")) else self._state
+        self.coordinator.reset_version.remote()
+        self.group.build(state)
+        self.learner_runs = [r.run.remote(self.coordinator, self.shards) for r in self.learners]
+
+    def _restart_rejected_workers(self, stats: list[dict[str, Any]]) -> None:
+        """A worker whose last `max_rejected_chunks` chunks were all rejected (by every shard
+        it sent to) is restarted: Ray brings up a fresh process, which the coordinator counts
+        as one restart when it reports."""
+        limit = self.cfg.runtime.max_rejected_chunks
+        by_reason: dict[str, int] = {}
+        for st in stats:
+            for reason, n in st.get("rejected_by_reason", {}).items():
+                by_reason[reason] = by_reason.get(reason, 0) + n
+        self.rejected_by_reason = by_reason
+        self.rejected = sum(st.get("rejected", 0) for st in stats)
+        self.coordinator.set_rejected.remote(by_reason)
+        for w, actor in enumerate(self.workers):
+            wid = w + 1  # chunk ids: worker index + 1 (0 is the serial rollout)
+            streaks = [st.get("rejection_streaks", {}).get(wid, 0) for st in stats]
+            total = sum(st.get("rejected_by_worker", {}).get(wid, 0) for st in stats)
+            fresh = total - self._rejected_at_restart.get(w, 0)  # since the last restart
+            if sum(streaks) >= limit and min(streaks) > 0 and fresh >= limit:
+                print(
+                    f"rollout worker {w}: its last {sum(streaks)} chunks were all rejected "
+                    f"(reasons so far: {by_reason}); restarting it",
+                    file=sys.stderr,
+                )
+                self._rejected_at_restart[w] = total
+                self.rejection_restarts += 1
+                self.coordinator.worker_restarted.remote(w)
+                self.ray.kill(actor, no_restart=False)
 
     def step(self, epsilon: float) -> Progress:
         ray = self.ray
@@ -136,21 +219,44 @@ class RayParts:
         self.coordinator.set_epsilon.remote(epsilon)
         time.sleep(self.POLL_S)
         self._supervise()
+        self._restart_rejected_workers(ray.get([s.stats.remote() for s in self.shards]))
         prog = Progress()
         for reply in ray.get([s.drain.remote() for s in self.shards]):
             prog.env_steps += reply["env_steps"]
             prog.episodes.extend(reply["episodes"])
             prog.samples_inserted += reply["inserted"]
-        try:
-            lr = ray.get(self.learner.drain.remote(), timeout=30)
-            prog.updates, prog.samples_drawn, prog.metrics = (
-                lr["updates"],
-                lr["drawn"],
-                lr["metrics"],
-            )
-            self.last_idle = lr["idle_fraction"]
-        except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
-            pass
+        now = time.perf_counter()
+        dt, self.last_drain = max(now - self.last_drain, 1e-9), now
+        replies = []
+        for actor in self.learners:
+            try:
+                replies.append(ray.get(actor.drain.remote(), timeout=30))
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+                replies.append(None)
+        if replies and replies[0] is not None:
+            # The ranks step together: rank 0's updates are the group's; draws add up.
+            prog.updates = replies[0]["updates"]
+            prog.metrics = replies[0]["metrics"]
+            self.last_idle = replies[0]["idle_fraction"]
+        for rank, reply in enumerate(replies):
+            if reply is None:
+                self.rank_stats[rank] = {**self.rank_stats[rank], "alive": False}
+                continue
+            prog.samples_drawn += reply["drawn"]
+            self.rank_stats[rank] = {
+                "rank": rank,
+                "alive": True,
+                "pid": reply["pid"],
+                "node": reply["node"],
+                "updates": reply["updates_total"],
+                "updates_per_s": reply["updates"] / dt,
+                "skipped": reply["skipped_total"],
+                "idle": reply["idle_fraction"],
+                "restarts": self.rank_restarts[rank],
+            }
+        self.coordinator.report_learner.remote(
+            {"ranks": self.rank_stats, "group_rebuilds": self.learner_restarts}
+        )
         return prog
 
     def weights(self) -> tuple[int, dict[str, np.ndarray]]:
@@ -181,9 +287,12 @@ class RayParts:
         return {
             "policy_lag": float(np.mean(lags)) if lags else float("nan"),
             "learner_idle": self.last_idle,
-            "worker_restarts": float(sum(self.restarts.values())),
+            "worker_restarts": float(sum(int(w.get("restarts", 0)) for w in status["workers"])),
             "learner_restarts": float(self.learner_restarts),
             "rejected_chunks": float(self.rejected),
+            "rejection_restarts": float(self.rejection_restarts),
+            **{f"rejected_{k}": float(v) for k, v in sorted(self.rejected_by_reason.items())},
+            "skipped_updates": float(sum(r.get("skipped", 0) for r in self.rank_stats)),
         }
 
     def publish_row(self, row: dict[str, Any]) -> None:
@@ -191,6 +300,9 @@ class RayParts:
 
     def publish_evaluation(self, table: list[dict[str, Any]]) -> None:
         self.coordinator.set_evaluation.remote(table)
+
+    def publish_quality(self, quality: dict[str, Any]) -> None:
+        self.coordinator.report_learner.remote({"quality": quality})
 
     def close(self) -> None:
         ray = self.ray
@@ -200,16 +312,25 @@ class RayParts:
 
             status = ray.get(self.coordinator.status.remote(), timeout=10)
             (self.run_dir / "workers.json").write_text(json.dumps(status["workers"], indent=1))
+            # ... and the learner ranks (node, updates, restarts), with the group's rebuilds.
+            ranks = {"ranks": self.rank_stats, "group_rebuilds": self.learner_restarts}
+            (self.run_dir / "learners.json").write_text(json.dumps(ranks, indent=1))
         except Exception as exc:  # shutting down: report, never hang
             print(f"warning: could not save the worker table: {exc}", file=sys.stderr)
         try:
             ray.get(self.coordinator.stop.remote(), timeout=10)
-            refs = list(self.worker_runs.values()) + (
-                [self.learner_run] if self.learner_run else []
-            )
+            refs = list(self.worker_runs.values()) + list(self.learner_runs)
             ray.wait(refs, num_returns=len(refs), timeout=30)
         except Exception as exc:  # shutting down: report, never hang
             print(f"warning while stopping actors: {exc}", file=sys.stderr)
+        # End every actor of this run now: on a shared Ray instance (a cluster, or a test
+        # session) their CPUs would otherwise stay reserved until Ray collects the handles.
+        self.group.kill()
+        for actor in [*self.workers, *self.shards, self.coordinator]:
+            try:
+                ray.kill(actor, no_restart=True)
+            except Exception as exc:  # already gone
+                print(f"warning while ending an actor: {exc}", file=sys.stderr)
         if self.started_ray:
             ray.shutdown()
 

@@ -17,10 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from poaql_dist.config import Config, ConfigError, config_from_dict, save_config
+from poaql_dist.config import (
+    Config,
+    ConfigError,
+    config_from_dict,
+    parse_quality_target,
+    save_config,
+)
 from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.learner import Learner
-from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.policies.qmodel import QModel
 from poaql_dist.runtime.checkpoint import load_latest, save_checkpoint
@@ -54,14 +59,18 @@ class Progress:
 
 
 class SerialParts:
-    """One rollout, one replay, one learner, all in this process; `step` runs one chunk and
-    the updates that hold the replay ratio (samples drawn per egoistic sample inserted)."""
+    """One rollout, one replay server, one learner, all in this process; `step` runs one
+    chunk, then updates while the replay server's ratio gate admits a batch (the same gate
+    the Ray mode's shards apply: samples drawn <= replay_ratio x egoistic samples inserted)."""
 
     def __init__(self, cfg: Config, counters: Counters, run_dir: Path | None = None) -> None:
+        from poaql_dist.runtime.services import ReplayServer
+
         self.cfg = cfg
         self.counters = counters
         self.rollout = Rollout(cfg)
-        self.replay = Replay(cfg.train.replay_capacity, seed=cfg.train.seed)
+        self.server = ReplayServer(cfg)
+        self.replay = self.server.replay
         self.learner = Learner(cfg)
         self.rollout.set_weights(*self.learner.weights())
         self.act_s = 0.0  # seconds spent acting (rollout) and learning (sample + update)
@@ -70,30 +79,25 @@ class SerialParts:
     def restore(self, learner_state: dict[str, Any], replay_dir: Path) -> None:
         self.learner.load_state_dict(learner_state)
         if replay_dir.is_dir():
-            self.replay.load(replay_dir)
+            self.server.restore(replay_dir)
         self.rollout.set_weights(*self.learner.weights())
-
-    def _updates_due(self, inserted: int) -> int:
-        """Updates that bring samples drawn up to replay_ratio x samples inserted, counting the
-        chunk just inserted (the trainer adds it to the counters after `step`)."""
-        t, c = self.cfg.train, self.counters
-        if self.replay.ego.size < t.learning_starts:
-            return 0
-        wanted = t.replay_ratio * (c.samples_inserted + inserted)
-        return max(0, int((wanted - c.samples_drawn) // t.batch_size))
 
     def step(self, epsilon: float) -> Progress:
         t = self.cfg.train
         chunk = self.rollout.collect(t.chunk_steps, epsilon)
-        self.replay.add(chunk.ego, chunk.alt)
+        self.server.add_chunk(chunk)
+        self.server.drain()  # the driver counts this chunk from `Progress`
         inserted = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
         prog = Progress(chunk.env_steps, chunk.episodes, samples_inserted=inserted)
         self.act_s += chunk.act_seconds
         learn_start = time.perf_counter()
-        for _ in range(self._updates_due(inserted)):
-            prog.metrics.append(self.learner.update(*self.replay.sample(t.batch_size)))
-            prog.updates += 1
+        while (batch := self.server.sample(t.batch_size)) is not None:
+            metrics = self.learner.update(*batch)
             prog.samples_drawn += t.batch_size
+            if "skipped" in metrics:
+                continue
+            prog.metrics.append(metrics)
+            prog.updates += 1
             if self.learner.updates % self.cfg.runtime.sync_every == 0:
                 self.rollout.set_weights(*self.learner.weights())
         self.learn_s += time.perf_counter() - learn_start
@@ -115,12 +119,19 @@ class SerialParts:
         return self.replay.ego.size, self.replay.alt.size
 
     def extra_metrics(self) -> dict[str, float]:
-        return {"act_s": self.act_s, "learn_s": self.learn_s}
+        return {
+            "act_s": self.act_s,
+            "learn_s": self.learn_s,
+            "skipped_updates": float(self.learner.skipped),
+        }
 
     def publish_row(self, row: dict[str, Any]) -> None:
         """Serial mode has no status page."""
 
     def publish_evaluation(self, table: list[dict[str, Any]]) -> None:
+        """Serial mode has no status page."""
+
+    def publish_quality(self, quality: dict[str, Any]) -> None:
         """Serial mode has no status page."""
 
     def close(self) -> None:
@@ -209,6 +220,9 @@ class Trainer:
         self.metrics = MetricsWriter(self.run_dir / "metrics.parquet", resume=resume)
         self.eval_instances = _eval_instances(cfg) if cfg.train.eval_every else []
         self.last_eval: dict[str, float] = {}
+        self.quality_target = parse_quality_target(cfg.train.quality_target, cfg.train.method)
+        self.quality = self._resumed_quality()
+        self._wall0 = time.perf_counter() - self._resumed_wall()
         self._stop = False
 
     # ----------------------------------------------------------------------------------------
@@ -234,6 +248,25 @@ class Trainer:
     def evaluate(self) -> None:
         _, weights = self.parts.weights()
         self.last_eval = greedy_evaluation(self.cfg, weights, self.eval_instances)
+        ev, target = self.last_eval, self.quality_target
+        if (
+            not self.quality
+            and target is not None
+            and target.met(ev["eval_soc"], ev["eval_complete_rate"], ev["eval_success_rate"])
+        ):
+            # Time to quality: the first periodic evaluation that meets the target.
+            wall = time.perf_counter() - self._wall0
+            self.quality = {
+                "quality_minute": wall / 60,
+                "quality_env_steps": float(self.counters.env_steps),
+                "quality_updates": float(self.counters.updates),
+            }
+            print(
+                f"time to quality: {target.describe()} met at {wall / 60:.1f} min, "
+                f"{self.counters.env_steps:,} env steps",
+                file=sys.stderr,
+            )
+            self.parts.publish_quality({**self.quality, "target": target.describe()})
         e = self.cfg.env
         self.parts.publish_evaluation(
             [
@@ -256,8 +289,7 @@ class Trainer:
         # Ctrl-C stops cleanly with a final checkpoint; signals only reach the main thread.
         main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, self._on_sigint) if main else None
-        start = time.perf_counter()
-        wall0 = start - self._resumed_wall()
+        self._wall0 = wall0 = time.perf_counter() - self._resumed_wall()
         next_log = c.env_steps + t.log_every
         next_eval = c.env_steps + t.eval_every if t.eval_every else None
         next_ckpt = c.env_steps + t.checkpoint_every
@@ -295,13 +327,42 @@ class Trainer:
             try:
                 path = self.checkpoint()
                 print(f"final checkpoint {path}", file=sys.stderr)
+                self._write_summary(time.perf_counter() - wall0)
             finally:
                 self.parts.close()
         return path
 
+    def _write_summary(self, wall_s: float) -> None:
+        """run_dir/summary.json: the counters, wall time, last evaluation and time to quality
+        (null when the target was never met)."""
+        import json
+
+        target = self.quality_target
+        summary = {
+            "name": self.cfg.name,
+            "method": self.cfg.train.method,
+            "workers": self.cfg.runtime.workers,
+            "learners": self.cfg.runtime.learners,
+            "wall_minutes": wall_s / 60,
+            **vars(self.counters),
+            "last_eval": self.last_eval or None,
+            "quality_target": target.describe() if target else None,
+            "time_to_quality": self.quality or None,
+        }
+        tmp = self.run_dir / ".summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=1))
+        tmp.replace(self.run_dir / "summary.json")
+
     def _resumed_wall(self) -> float:
         rows = self.metrics.rows
         return float(rows[-1].get("wall_s") or 0.0) if rows else 0.0
+
+    def _resumed_quality(self) -> dict[str, float]:
+        rows = self.metrics.rows
+        last = rows[-1] if rows else {}
+        if last.get("quality_minute") is None:
+            return {}
+        return {k: float(last[k]) for k in QUALITY_KEYS if last.get(k) is not None}
 
     def _on_sigint(self, signum, frame) -> None:
         if self._stop:  # a second Ctrl-C stops at once
@@ -335,6 +396,7 @@ class Trainer:
             **{k: mean.get(k, float("nan")) for k in keys},
             **{k: self.last_eval.get(k, float("nan")) for k in EVAL_KEYS},
             **self.parts.extra_metrics(),
+            **{k: self.quality.get(k, float("nan")) for k in QUALITY_KEYS},
         }
         self.metrics.add(row)
         self.metrics.flush()
@@ -355,6 +417,7 @@ class Trainer:
 
 
 EVAL_KEYS = ("eval_soc", "eval_complete_rate", "eval_success_rate")
+QUALITY_KEYS = ("quality_minute", "quality_env_steps", "quality_updates")
 
 
 def train(cfg: Config, run_dir: str | Path, resume: bool = False) -> Path:

@@ -1,11 +1,12 @@
 """The one module that imports Ray: thin actor wrappers around the plain classes.
 
-- RolloutWorker: a `Rollout`; pushes msgpack chunks straight to a replay shard with at most
-  `max_inflight` pushes outstanding (backpressure), adopts the newest published weights between
-  chunks, pauses while the learner is behind the replay ratio.
+- RolloutWorker: a `Rollout` running a `RolloutLoop` (runtime/loops.py: backpressure, weight
+  adoption, pausing while the learner is behind the replay ratio).
 - ReplayShard: a `ReplayServer`; restores from its last pyarrow snapshot when Ray restarts it.
-- LearnerWorker: a `Learner`; keeps two sampled batches in flight, publishes weights with one
-  `ray.put` every `sync_every` updates; restores from the latest checkpoint after a restart.
+- LearnerRank / LearnerGroup: N ranks of a `Learner` in one torch.distributed group (a
+  placement group places them); each runs a `LearnerLoop` (two sampled batches in flight);
+  rank 0 publishes weights with one `ray.put` every `sync_every` updates. A lost rank makes
+  the driver rebuild the group from the latest checkpoint.
 - CoordinatorActor: a `Coordinator` plus the status page and Ray's Prometheus metrics.
 
 Weights and sampled batches travel through Ray's object store as numpy arrays (zero-copy
@@ -17,8 +18,6 @@ from __future__ import annotations
 import logging
 import os
 import threading
-import time
-from collections import deque
 from pathlib import Path
 from typing import Any, TypeVar, cast
 
@@ -28,10 +27,15 @@ from ray.util import metrics as ray_metrics
 
 from poaql_dist.config import Config, config_from_dict
 from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner_group import (
+    ProcessGroupSync,
+    backend_for,
+    free_port,
+)
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.runtime.dashboard import StatusServer
+from poaql_dist.runtime.loops import LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import Coordinator, ReplayServer
-from poaql_dist.runtime.wire import encode_chunk
 
 log = logging.getLogger("poaql.ray")
 
@@ -53,10 +57,62 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
+class RayPending:
+    """A `Pending` over an ObjectRef: a dead actor surfaces as `PartLost`."""
+
+    def __init__(self, ref: Any) -> None:
+        self.ref = ref
+
+    def result(self) -> Any:
+        try:
+            return ray.get(self.ref)
+        except ray.exceptions.RayActorError:
+            raise PartLost("actor died") from None
+
+
+class RayReplayPort:
+    """A `ReplayPort` over a ReplayShard actor handle."""
+
+    def __init__(self, shard: Any) -> None:
+        self.shard = shard
+
+    def add_encoded(self, payload: bytes) -> RayPending:
+        return RayPending(self.shard.add_encoded.remote(payload))
+
+    def sample(self, batch: int) -> RayPending:
+        return RayPending(self.shard.sample.remote(batch))
+
+    def lag(self) -> float:
+        return float(RayPending(self.shard.lag.remote()).result())
+
+
+class RayControl:
+    """A `ControlPort` over the CoordinatorActor: weights travel as one `ray.put` per
+    publication, read by every worker of a node from that node's object store."""
+
+    def __init__(self, coordinator: Any) -> None:
+        self.coordinator = coordinator
+
+    def latest(self) -> tuple[int, Any, float, bool]:
+        version, ref, epsilon, stopped = ray.get(self.coordinator.latest.remote())
+        return version, (ref[0] if ref else None), epsilon, stopped
+
+    def fetch(self, handle: Any) -> dict[str, Any]:
+        return cast("dict[str, Any]", ray.get(handle))
+
+    def publish(self, version: int, weights: dict[str, Any]) -> None:
+        self.coordinator.publish.remote(version, [ray.put(weights)])
+
+    def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
+        self.coordinator.report_worker.remote(worker, stats)
+
+
 class _RolloutWorker:
     def __init__(self, cfg_dict: dict[str, Any], worker: int) -> None:
         _one_thread()
         self.cfg = config_from_dict(cfg_dict)
+        if self.cfg.runtime.worker_nice:
+            os.nice(self.cfg.runtime.worker_nice)  # see RuntimeConfig.worker_nice
         self.worker = worker
         self.node = ray.get_runtime_context().get_node_id()
         self.rollout = Rollout(self.cfg, worker=worker + 1)
@@ -67,52 +123,19 @@ class _RolloutWorker:
 
     def run(self, coordinator: Any, shards: list[Any], max_inflight: int = 2) -> int:
         """Collect and push chunks until the coordinator says stop; returns env steps."""
-        cfg, t = self.cfg, self.cfg.train
-        inflight: deque[Any] = deque()
-        pushes = 0
-        max_lag = cfg.runtime.max_replay_lag * t.batch_size
-        while True:
-            version, ref, epsilon, stopped = ray.get(coordinator.latest.remote())
-            if stopped:
-                break
-            if version > self.rollout.version and ref:
-                self.rollout.set_weights(version, ray.get(ref[0]))
-            chunk = self.rollout.collect(t.chunk_steps, epsilon)
-            shard = shards[pushes % len(shards)]
-            inflight.append(shard.add_encoded.remote(encode_chunk(chunk)))
-            pushes += 1
-            self.env_steps += chunk.env_steps
-            coordinator.report_worker.remote(
-                self.worker,
-                {
-                    "env_steps": self.env_steps,
-                    "policy_version": self.rollout.version,
-                    "pid": os.getpid(),
-                    "node": self.node,
-                },
-            )
-            while len(inflight) >= max_inflight:
-                try:
-                    reply = ray.get(inflight.popleft())
-                except ray.exceptions.RayActorError:
-                    continue  # the shard restarted: that chunk is lost, training goes on
-                # Throttle while the learner is behind the replay ratio (it draws too few):
-                # poll the shard's lag every 20 ms, the stop flag every half second.
-                polls = 0
-                while reply["lag"] > max_lag:
-                    time.sleep(0.02)
-                    polls += 1
-                    if polls % 25 == 0 and ray.get(coordinator.latest.remote())[3]:
-                        break
-                    try:
-                        reply = {"lag": ray.get(shard.lag.remote())}
-                    except ray.exceptions.RayActorError:
-                        break
-        for ref_ in inflight:
-            try:
-                ray.get(ref_)
-            except ray.exceptions.RayActorError:
-                pass
+        t = self.cfg.train
+        loop = RolloutLoop(
+            self.rollout,
+            RayControl(coordinator),
+            [RayReplayPort(s) for s in shards],
+            worker=self.worker,
+            chunk_steps=t.chunk_steps,
+            max_lag=self.cfg.runtime.max_replay_lag * t.batch_size,
+            max_inflight=max_inflight,
+            node=self.node,
+        )
+        loop.env_steps = self.env_steps  # a relaunched loop in the same process goes on counting
+        self.env_steps = loop.run()
         return self.env_steps
 
 
@@ -133,89 +156,87 @@ class _ReplayShard(ReplayServer):
         return os.getpid()
 
 
-class _LearnerWorker:
-    def __init__(self, cfg_dict: dict[str, Any], checkpoint_dir: str, resume: bool) -> None:
+class _LearnerRank:
+    """One rank of the learner group: a `Learner` and its `LearnerLoop`.
+
+    Built by `build_learner_group`: `rendezvous` (rank 0's address and a free port), then
+    `join` on every rank at once (the process group forms; rank 0's state, from the driver,
+    is broadcast so all ranks start bit-identical), then `run`. Ranks are not restarted by
+    Ray: when one dies the driver rebuilds the whole group from the latest checkpoint.
+    """
+
+    def __init__(self, cfg_dict: dict[str, Any], rank: int, world_size: int) -> None:
         _one_thread()
         self.cfg = config_from_dict(cfg_dict)
+        self.rank = rank
+        self.world_size = world_size
+        self.node = ray.get_runtime_context().get_node_id()
         self.learner = Learner(self.cfg)
         self.lock = threading.Lock()
-        self.restored_from = None
-        restarted = _restarted()
-        if (resume or restarted) and any(Path(checkpoint_dir).glob("ckpt-*.pt")):
-            from poaql_dist.runtime.checkpoint import load_latest
-
-            state = load_latest(checkpoint_dir)
-            self.learner.load_state_dict(state["learner"])
-            self.restored_from = state["path"]
+        self.loop: LearnerLoop | None = None
+        self.restored_from: str | None = None
         self._pending: dict[str, Any] = {"updates": 0, "drawn": 0, "metrics": []}
-        self.idle_s = 0.0
-        self.busy_s = 0.0
-        self.running = False
 
-    def publish(self, coordinator: Any) -> int:
-        version, weights = self.learner.weights()
-        coordinator.publish.remote(version, [ray.put(weights)])
-        return version
+    def rendezvous(self) -> tuple[str, int]:
+        """Rank 0's node address (as Ray knows it) and a port free there."""
+        host = ray.util.get_node_ip_address()
+        return host, free_port(host)
+
+    def join(self, address: str, port: int, state: dict[str, Any] | None) -> str | None:
+        """Form the process group and start from rank 0's `state` (None: fresh)."""
+        if self.world_size > 1:
+            sync = ProcessGroupSync(
+                self.rank,
+                self.world_size,
+                address,
+                port,
+                backend=backend_for(self.learner.device),
+                timeout_s=self.cfg.runtime.learner_timeout_s,
+                local_ip=ray.util.get_node_ip_address(),
+            )
+            self.learner.attach(sync)
+            state = sync.broadcast(state if self.rank == 0 else None)
+        if state is not None:
+            self.learner.load_state_dict(state["learner"])
+            self.restored_from = state.get("path")
+        return self.restored_from
+
+    def _on_update(self, metrics: dict[str, float], drawn: float) -> None:
+        with self.lock:
+            p = self._pending
+            p["updates"] += 0 if "skipped" in metrics else 1
+            p["skipped"] = p.get("skipped", 0) + (1 if "skipped" in metrics else 0)
+            p["drawn"] += drawn
+            if "skipped" not in metrics:
+                p["metrics"].append(metrics)
 
     def run(self, coordinator: Any, shards: list[Any]) -> int:
         """Update until the coordinator says stop, two sample requests always in flight."""
         t, rt = self.cfg.train, self.cfg.runtime
-        self.running = True
-        self.publish(coordinator)
-        pending: deque[tuple[Any, Any]] = deque()
-        k = 0
-
-        def request() -> None:
-            nonlocal k
-            shard = shards[k % len(shards)]
-            k += 1
-            pending.append((shard, shard.sample.remote(t.batch_size)))
-
-        for _ in range(2):
-            request()
-        stop_check = time.perf_counter()
-        while True:
-            if time.perf_counter() - stop_check > 0.5:
-                stop_check = time.perf_counter()
-                if ray.get(coordinator.latest.remote())[3]:
-                    break
-            wait_start = time.perf_counter()
-            _, ref = pending.popleft()
-            try:
-                batch = ray.get(ref)
-            except ray.exceptions.RayActorError:
-                batch = None
-                time.sleep(0.2)  # the shard is restarting
-            request()
-            if batch is None:
-                time.sleep(0.005)
-                self.idle_s += time.perf_counter() - wait_start
-                continue
-            self.idle_s += time.perf_counter() - wait_start
-            busy_start = time.perf_counter()
-            with self.lock:
-                metrics = self.learner.update(*batch)
-                p = self._pending
-                p["updates"] += 1
-                p["drawn"] += t.batch_size
-                p["metrics"].append(metrics)
-            self.busy_s += time.perf_counter() - busy_start
-            if self.learner.updates % rt.sync_every == 0:
-                self.publish(coordinator)
-        self.running = False
-        return self.learner.updates
+        self.loop = LearnerLoop(
+            self.learner,
+            RayControl(coordinator),
+            [RayReplayPort(s) for s in shards],
+            batch=t.batch_size,
+            sync_every=rt.sync_every,
+            on_update=self._on_update,
+            lock=self.lock,
+        )
+        return self.loop.run()
 
     def drain(self) -> dict[str, Any]:
         with self.lock:
             out = self._pending
             self._pending = {"updates": 0, "drawn": 0, "metrics": []}
-        total = self.idle_s + self.busy_s
-        out["idle_fraction"] = self.idle_s / total if total > 0 else float("nan")
+        loop = self.loop
+        total = (loop.idle_s + loop.busy_s) if loop else 0.0
+        out["idle_fraction"] = loop.idle_s / total if loop and total > 0 else float("nan")
         out["updates_total"] = self.learner.updates
+        out["skipped_total"] = self.learner.skipped
+        out["rank"] = self.rank
+        out["pid"] = os.getpid()
+        out["node"] = self.node
         return out
-
-    def reset_timers(self) -> None:
-        self.idle_s = self.busy_s = 0.0
 
     def weights(self) -> tuple[int, dict[str, Any]]:
         with self.lock:
@@ -225,9 +246,18 @@ class _LearnerWorker:
         with self.lock:
             return self.learner.state_dict()
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def parameters(self) -> dict[str, Any]:
+        """Online and target parameters as numpy arrays (the bit-identity test reads them)."""
         with self.lock:
-            self.learner.load_state_dict(state)
+            models = (("online", self.learner.online), ("target", self.learner.target))
+            return {
+                "updates": self.learner.updates,
+                **{
+                    f"{name}.{k}": v.detach().cpu().numpy().copy()
+                    for name, model in models
+                    for k, v in model.state_dict().items()
+                },
+            }
 
     def restored(self) -> str | None:
         return self.restored_from
@@ -276,9 +306,11 @@ class _CoordinatorActor(Coordinator):
             if isinstance(v, (int, float)) and v == v:
                 g.set(float(v), tags={"run": self.cfg.name})
 
-    def worker_restarted(self, worker: int) -> None:
-        super().worker_restarted(worker)
-        self.restart_counter.inc(1.0, tags={"run": self.cfg.name})
+    def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
+        before = self.restart_total()
+        super().report_worker(worker, stats)
+        if (grown := self.restart_total() - before) > 0:
+            self.restart_counter.inc(float(grown), tags={"run": self.cfg.name})
 
 
 def _actor_class(cls: type[_T], **options: Any) -> ActorClass[_T]:
@@ -290,14 +322,94 @@ def _actor_class(cls: type[_T], **options: Any) -> ActorClass[_T]:
 # Threaded so that pid() and other small calls are served while run() loops.
 RolloutWorker = _actor_class(_RolloutWorker, num_cpus=1, max_restarts=-1, max_concurrency=2)
 ReplayShard = _actor_class(_ReplayShard, num_cpus=0.5, max_restarts=-1)
-LearnerWorker = _actor_class(_LearnerWorker, num_cpus=1, max_restarts=-1, max_concurrency=4)
+# max_restarts=0: a lost rank is replaced by rebuilding the whole group (a process group
+# cannot take in a new member), see `LearnerGroup`.
+LearnerRank = _actor_class(_LearnerRank, num_cpus=1, max_restarts=0, max_concurrency=4)
 CoordinatorActor = _actor_class(_CoordinatorActor, num_cpus=0, max_restarts=-1, max_concurrency=8)
 
 
-def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
-    """Create coordinator, replay shards, learner and rollout workers for one run.
+class LearnerGroup:
+    """N `LearnerRank` actors in one placement group (strategy `runtime.learner_placement`)
+    forming one torch.distributed group. `build` starts them from a learner state (None:
+    fresh); `kill` ends them all (a rebuild after a failure is `kill` then `build`)."""
 
-    Workers are spread over nodes (SPREAD); replay and learner share the driver's node.
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.ranks: list[Any] = []
+        self.placement: Any = None
+        self.builds = 0
+
+    def build(self, state: dict[str, Any] | None, timeout_s: float = 300.0) -> str | None:
+        from ray.util.placement_group import placement_group
+        from ray.util.scheduling_strategies import (
+            NodeAffinitySchedulingStrategy,
+            PlacementGroupSchedulingStrategy,
+        )
+
+        rt, n = self.cfg.runtime, self.cfg.runtime.learners
+        cfg_dict = self.cfg.to_dict()
+        if n == 1:
+            # One rank keeps today's placement: beside the driver and its replay shards.
+            here = ray.get_runtime_context().get_node_id()
+            strategies: list[Any] = [NodeAffinitySchedulingStrategy(node_id=here, soft=True)]
+        else:
+            bundle = {"CPU": rt.learner_cpus} | (
+                {"GPU": rt.learner_num_gpus} if rt.learner_num_gpus else {}
+            )
+            self.placement = placement_group([bundle] * n, strategy=rt.learner_placement)
+            ready, _ = ray.wait([self.placement.ready()], timeout=timeout_s)
+            if not ready:
+                raise RuntimeError(
+                    f"the {n} learner ranks ({bundle} each, {rt.learner_placement}) could not be "
+                    f"placed within {timeout_s:.0f} s: the cluster lacks the resources"
+                )
+            strategies = [
+                PlacementGroupSchedulingStrategy(self.placement, placement_group_bundle_index=r)
+                for r in range(n)
+            ]
+        self.ranks = [
+            LearnerRank.options(
+                scheduling_strategy=strategies[r],
+                num_cpus=rt.learner_cpus,
+                num_gpus=rt.learner_num_gpus,
+            ).remote(cfg_dict, r, n)
+            for r in range(n)
+        ]
+        try:
+            address, port = ray.get(self.ranks[0].rendezvous.remote(), timeout=timeout_s)
+        except ray.exceptions.GetTimeoutError:
+            raise RuntimeError(
+                f"learner rank 0 was not scheduled within {timeout_s:.0f} s: the Ray cluster "
+                f"has no {rt.learner_cpus:g} CPUs (runtime.learner_cpus) free"
+            ) from None
+        state_ref = ray.put(state)
+        joined = [
+            rank.join.remote(address, port, state_ref if r == 0 else None)
+            for r, rank in enumerate(self.ranks)
+        ]
+        restored = ray.get(joined, timeout=timeout_s)
+        self.builds += 1
+        return cast("str | None", restored[0])
+
+    def kill(self) -> None:
+        from ray.util.placement_group import remove_placement_group
+
+        for rank in self.ranks:
+            try:
+                ray.kill(rank, no_restart=True)
+            except Exception as exc:  # already gone
+                log.debug("kill learner rank: %s", exc)
+        self.ranks = []
+        if self.placement is not None:
+            remove_placement_group(self.placement)
+            self.placement = None
+
+
+def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
+    """Create coordinator, replay shards and rollout workers for one run (the learner group
+    is built by the driver, `LearnerGroup`, from the state it holds).
+
+    Workers are spread over nodes (SPREAD); replay shards share the driver's node.
     """
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
@@ -318,13 +430,10 @@ def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
                 cfg_dict, k, str(snap), resume
             )
         )
-    learner = LearnerWorker.options(
-        scheduling_strategy=near, num_gpus=rt.learner_num_gpus, num_cpus=rt.learner_cpus
-    ).remote(cfg_dict, str(run_dir / "checkpoints"), resume)
     workers = [
         RolloutWorker.options(scheduling_strategy="SPREAD", num_cpus=rt.worker_cpus).remote(
             cfg_dict, w
         )
         for w in range(cfg.runtime.workers)
     ]
-    return {"coordinator": coordinator, "shards": shards, "learner": learner, "workers": workers}
+    return {"coordinator": coordinator, "shards": shards, "workers": workers}

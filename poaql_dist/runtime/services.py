@@ -9,12 +9,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
 from poaql_dist.config import Config
 from poaql_dist.learning.replay import Replay
+from poaql_dist.learning.rollout import Chunk
 from poaql_dist.runtime.wire import WireError, decode_chunk
 
 log = logging.getLogger("poaql.replay")
@@ -40,22 +41,36 @@ class ReplayServer:
         self.inserted = 0
         self.drawn = 0
         self.rejected = 0
+        # Rejected chunks by reason and by sender (worker id, or 'unknown' when the metadata
+        # could not be read), and each sender's current run of rejections (0 after an accept).
+        self.rejected_by_reason: Counter[str] = Counter()
+        self.rejected_by_worker: Counter[int | str] = Counter()
+        self._consecutive: dict[int | str, int] = {}
         self.restored = False
         self._pending: dict[str, Any] = {"env_steps": 0, "episodes": [], "inserted": 0, "chunks": 0}
         self._versions: deque[tuple[int, int]] = deque(maxlen=64)  # (worker, policy version)
-        if snapshot_dir and (Path(snapshot_dir) / "ego.arrow").is_file():
-            self.replay.load(snapshot_dir)
-            self.inserted = self.replay.ego.inserted
-            self.drawn = int(self.inserted * cfg.train.replay_ratio)
-            self.restored = True
+        if snapshot_dir and Replay.has_snapshot(snapshot_dir):
+            self.restore(snapshot_dir)
+
+    def restore(self, snapshot_dir: str | Path) -> None:
+        """Load a replay snapshot; the ratio gate restarts caught up (drawn = ratio x
+        inserted), so a resumed run neither bursts updates nor waits for new samples."""
+        self.replay.load(snapshot_dir)
+        self.inserted = self.replay.ego.inserted
+        self.drawn = int(self.inserted * self.cfg.train.replay_ratio)
+        self.restored = True
 
     def add_encoded(self, payload: bytes) -> dict[str, Any]:
         try:
             chunk = decode_chunk(self.cfg, payload)
         except WireError as exc:
-            self.rejected += 1
-            log.warning("replay shard %d: rejected a chunk: %s", self.shard, exc)
-            return {"accepted": False, "error": str(exc), "lag": self.lag()}
+            self._count_rejection(exc)
+            return {"accepted": False, "error": str(exc), "reason": exc.reason, "lag": self.lag()}
+        self._consecutive[chunk.worker] = 0
+        return self.add_chunk(chunk)
+
+    def add_chunk(self, chunk: Chunk) -> dict[str, Any]:
+        """Insert a decoded (or in-process) chunk; the serial mode calls this directly."""
         self.replay.add(chunk.ego, chunk.alt)
         n = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
         self.inserted += n
@@ -66,6 +81,24 @@ class ReplayServer:
         p["chunks"] += 1
         self._versions.append((chunk.worker, chunk.policy_version))
         return {"accepted": True, "lag": self.lag()}
+
+    def _count_rejection(self, exc: WireError) -> None:
+        worker: int | str = "unknown" if exc.worker is None else exc.worker
+        self.rejected += 1
+        first = exc.reason not in self.rejected_by_reason
+        self.rejected_by_reason[exc.reason] += 1
+        self.rejected_by_worker[worker] += 1
+        self._consecutive[worker] = self._consecutive.get(worker, 0) + 1
+        if first:  # one line per reason: a flood of bad chunks must not flood the log
+            log.warning(
+                "replay shard %d: rejected a chunk from worker %s: %s (further '%s' "
+                "rejections are only counted: stats()['rejected_by_reason'])",
+                self.shard, worker, exc, exc.reason,
+            )  # fmt: skip
+
+    def consecutive_rejections(self, worker: int | str) -> int:
+        """Chunks of `worker` rejected in a row since its last accepted one."""
+        return self._consecutive.get(worker, 0)
 
     def lag(self) -> float:
         """Samples the learner is behind the target ratio (positive: workers are ahead)."""
@@ -95,6 +128,9 @@ class ReplayServer:
             "inserted": self.inserted,
             "drawn": self.drawn,
             "rejected": self.rejected,
+            "rejected_by_reason": dict(self.rejected_by_reason),
+            "rejected_by_worker": dict(self.rejected_by_worker),
+            "rejection_streaks": dict(self._consecutive),
             "restored": self.restored,
             "memory": self.replay.memory_estimate() if self.replay.ego.storage else "",
         }
@@ -117,6 +153,7 @@ class Coordinator:
         self.learner: dict[str, Any] = {}
         self.rows: list[dict[str, Any]] = []
         self.evaluation: list[dict[str, Any]] = []
+        self.rejected: dict[str, int] = {}
         self.started = time.time()
 
     # weights and control --------------------------------------------------------------------
@@ -139,18 +176,32 @@ class Coordinator:
 
     # reports -----------------------------------------------------------------------------------
     def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
+        """A worker's progress. A new process id for a worker counts one restart: however
+        many times its loop failed while Ray brought the actor back, one kill is one restart."""
         with self.lock:
             entry = self.workers.setdefault(worker, {"restarts": 0})
+            old_pid, new_pid = entry.get("pid"), stats.get("pid")
+            if old_pid is not None and new_pid is not None and new_pid != old_pid:
+                entry["restarts"] += 1
             entry.update(stats, alive=True, last_seen=time.time())
             entry["policy_lag"] = max(0, self.version - int(stats.get("policy_version", -1)))
 
     def worker_restarted(self, worker: int) -> None:
+        """The driver saw a worker's loop fail: shown as not alive until it reports again."""
         with self.lock:
-            entry = self.workers.setdefault(worker, {"restarts": 0})
-            entry["restarts"] += 1
-            entry["alive"] = False
+            self.workers.setdefault(worker, {"restarts": 0})["alive"] = False
+
+    def restart_total(self) -> int:
+        with self.lock:
+            return sum(int(w["restarts"]) for w in self.workers.values())
+
+    def reset_version(self) -> None:
+        """A rebuilt learner group restarts from a checkpoint's (older) policy version."""
+        with self.lock:
+            self.version, self.weights_ref = -1, []
 
     def report_learner(self, stats: dict[str, Any]) -> None:
+        """The learner side: `ranks` (one entry per rank), group rebuilds, quality reached."""
         with self.lock:
             self.learner.update(stats)
 
@@ -162,6 +213,11 @@ class Coordinator:
     def set_evaluation(self, table: list[dict[str, Any]]) -> None:
         with self.lock:
             self.evaluation = table
+
+    def set_rejected(self, by_reason: dict[str, int]) -> None:
+        """Rejected chunks per reason, over all replay shards (the status page's table)."""
+        with self.lock:
+            self.rejected = dict(by_reason)
 
     def status(self) -> dict[str, Any]:
         with self.lock:
@@ -181,4 +237,5 @@ class Coordinator:
                 "learner": dict(self.learner),
                 "rows": list(self.rows),
                 "evaluation": list(self.evaluation),
+                "rejected": dict(self.rejected),
             }

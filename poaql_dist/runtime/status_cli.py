@@ -15,6 +15,8 @@ import urllib.error
 import urllib.request
 from typing import Any
 
+from poaql_dist.errors import UserError
+
 DEFAULT_URL = "http://127.0.0.1:8266/"
 TIMEOUT_S = 5.0
 
@@ -56,8 +58,6 @@ def api_url(url: str) -> str:
 
 def fetch_status(url: str, timeout: float = TIMEOUT_S) -> dict[str, Any]:
     """GET <url>api/status; any failure is a one-line UserError."""
-    from poaql_dist.cli import UserError
-
     target = api_url(url)
     try:
         with urllib.request.urlopen(target, timeout=timeout) as response:
@@ -162,13 +162,40 @@ def format_status(status: dict[str, Any]) -> str:
         )
     else:
         lines.append("no workers reported (a serial run, or not started yet)")
+    learner = status.get("learner") or {}
+    ranks = learner.get("ranks") or []
+    if ranks:
+        lines.append(
+            f"learner ranks ({len(ranks)}, group rebuilds {fmt(learner.get('group_rebuilds', 0))}):"
+        )
+        lines += _table(
+            ["rank", "alive", "restarts", "updates", "updates/s", "skipped"],
+            [
+                [
+                    fmt(r.get("rank")),
+                    fmt(bool(r.get("alive"))),
+                    fmt(r.get("restarts", 0)),
+                    fmt(r.get("updates")),
+                    fmt(r.get("updates_per_s")),
+                    fmt(r.get("skipped", 0)),
+                ]
+                for r in ranks
+                if isinstance(r, dict)
+            ],
+        )
+    quality = learner.get("quality")
+    if isinstance(quality, dict):
+        lines.append(
+            f"time to quality: {fmt(quality.get('quality_minute'))} min, "
+            f"{fmt(quality.get('quality_env_steps'))} env steps ({quality.get('target', '')})"
+        )
+    else:
+        lines.append("time to quality: not reached yet")
     return "\n".join(lines)
 
 
 # ---- the command ----------------------------------------------------------------------------
 def cmd_status(args: argparse.Namespace) -> int:
-    from poaql_dist.cli import UserError
-
     watch: float | None = args.watch
     count: int | None = getattr(args, "count", None)
     if watch is not None and not (watch > 0 and math.isfinite(watch)):

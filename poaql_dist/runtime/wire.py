@@ -7,8 +7,11 @@ A message is a msgpack map:
      "alt": {...} | None}
 Arrays are raw little-endian bytes with their dtype string and shape. `decode_chunk` checks
 everything against the layout the config implies (names, dtypes, trailing shapes, a common
-sample count, byte lengths) and raises `WireError` on any mismatch, so a malformed, truncated
-or wrong-version message can be counted and dropped without touching the replay.
+sample count, byte lengths), then every value against what the env can produce
+(`validation.py`), and raises `WireError` on any defect, so a malformed, truncated, forged or
+wrong-version message can be counted and dropped without touching the replay. msgpack decodes
+under explicit size limits derived from the config, so a forged length cannot allocate more
+than the largest legal array.
 """
 
 from __future__ import annotations
@@ -23,12 +26,24 @@ from poaql_dist.config import Config
 from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.rollout import Chunk
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, unflatten
+from poaql_dist.runtime import validation
 
 SCHEMA_VERSION = 1
 
 
 class WireError(ValueError):
-    """A message that is not a valid chunk of this schema and config."""
+    """A message that is not a valid chunk of this schema and config.
+
+    reason: a short code from a fixed vocabulary (`size`, `msgpack`, `schema`, `layout`,
+    `meta`, `episodes`, `count`, or the name of a value rule of `validation.py`), for
+    per-reason counters; worker: the sender's id when its metadata could be read, else None.
+    """
+
+    def __init__(self, reason: str, detail: str = "", worker: int | None = None) -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+        self.worker = worker
 
 
 def _record_layout(cfg: Config, lead: tuple[int, ...]) -> list[tuple[str, str, tuple[int, ...]]]:
@@ -47,7 +62,7 @@ def _record_layout(cfg: Config, lead: tuple[int, ...]) -> list[tuple[str, str, t
 
 def expected_layout(cfg: Config, kind: str) -> list[tuple[str, str, tuple[int, ...]]]:
     """(name, dtype, trailing shape) of every flattened array of a sample kind."""
-    lead: tuple[int, ...] = (cfg.env.num_agents,) if cfg.train.method == "vdn" else ()
+    lead = cfg.train.descriptor.wire_lead(cfg.env.num_agents)
 
     def rec(prefix: str, lead_: tuple[int, ...]) -> list[tuple[str, str, tuple[int, ...]]]:
         return [(f"{prefix}.{n}", d, s) for n, d, s in _record_layout(cfg, lead_)]
@@ -101,61 +116,94 @@ def encode_chunk(chunk: Chunk) -> bytes:
     return msgpack.packb(message, use_bin_type=True)
 
 
-def _unpack_samples(cfg: Config, kind: str, body: Any) -> Any:
+def _unpack_samples(cfg: Config, kind: str, body: Any, most: int) -> Any:
     if body is None:
         return None
     if not isinstance(body, dict) or set(body) != {"count", "arrays"}:
-        raise WireError(f"{kind}: expected a map with count and arrays")
+        raise WireError("layout", f"{kind}: expected a map with count and arrays")
     count, arrays = body["count"], body["arrays"]
     layout = expected_layout(cfg, kind)
-    if not isinstance(count, int) or count < 0 or not isinstance(arrays, list):
-        raise WireError(f"{kind}: bad count or arrays")
+    if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+        raise WireError("layout", f"{kind}: bad count {count!r:.40}")
+    if not isinstance(arrays, list):
+        raise WireError("layout", f"{kind}: bad arrays")
+    if count > most:
+        raise WireError("count", f"{kind}: {count} samples, at most {most} in a chunk")
     if len(arrays) != len(layout):
-        raise WireError(f"{kind}: {len(arrays)} arrays, expected {len(layout)}")
+        raise WireError("layout", f"{kind}: {len(arrays)} arrays, expected {len(layout)}")
     out = []
     for item, (name, dtype, trailing) in zip(arrays, layout, strict=True):
         if not (isinstance(item, list) and len(item) == 4):
-            raise WireError(f"{kind}: malformed array entry")
+            raise WireError("layout", f"{kind}: malformed array entry")
         got_name, got_dtype, shape, data = item
         if got_name != name or got_dtype != dtype:
-            raise WireError(f"{kind}.{name}: got {got_name} {got_dtype}, expected {name} {dtype}")
-        if not isinstance(shape, list) or tuple(shape) != (count, *trailing):
-            raise WireError(f"{kind}.{name}: shape {shape}, expected {[count, *trailing]}")
+            raise WireError(
+                "layout", f"{kind}.{name}: got {got_name!r:.40} {got_dtype!r:.20}, "
+                f"expected {name} {dtype}"
+            )  # fmt: skip
+        if not isinstance(shape, list) or shape != [count, *trailing]:
+            raise WireError("layout", f"{kind}.{name}: shape {shape!r:.60}, "
+                                      f"expected {[count, *trailing]}")  # fmt: skip
         if not isinstance(data, bytes):
-            raise WireError(f"{kind}.{name}: data is not bytes")
+            raise WireError("layout", f"{kind}.{name}: data is not bytes")
         dt = np.dtype(dtype)
         if len(data) != dt.itemsize * int(np.prod(shape)):
-            raise WireError(f"{kind}.{name}: {len(data)} bytes for shape {shape} ({dtype})")
+            raise WireError(
+                "layout", f"{kind}.{name}: {len(data)} bytes for shape {shape} ({dtype})"
+            )
         out.append(np.frombuffer(data, dtype=dt).reshape(shape).copy())
     return unflatten(EgoSamples if kind == "ego" else AltSamples, out)
 
 
+def _unpack(lim: validation.Limits, payload: bytes) -> Any:
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise WireError("msgpack", f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) > lim.max_payload:
+        raise WireError("size", f"{len(payload):,} bytes, at most {lim.max_payload:,}")
+    try:
+        return msgpack.unpackb(payload, raw=False, **lim.unpack_limits())
+    except ValueError as exc:  # the size limits raise ValueError "... exceeds max_..."
+        if "exceeds max_" in str(exc):
+            raise WireError("size", str(exc)[:120]) from None
+        raise WireError("msgpack", f"not a msgpack message ({type(exc).__name__})") from None
+    except Exception as exc:  # msgpack raises several types for truncated or bad input
+        raise WireError("msgpack", f"not a msgpack message ({type(exc).__name__})") from None
+
+
 def decode_chunk(cfg: Config, payload: bytes) -> Chunk:
-    """Validate and decode one message; any defect raises WireError."""
-    try:
-        message = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:  # msgpack raises several types for truncated input
-        raise WireError(f"not a msgpack message ({type(exc).__name__})") from None
+    """Validate and decode one message; any defect raises WireError (with the sender's worker
+    id whenever the message got as far as a readable `meta.worker`)."""
+    lim = validation.limits_of(cfg)
+    message = _unpack(lim, payload)
     if not isinstance(message, dict):
-        raise WireError("not a map")
-    if message.get("schema") != SCHEMA_VERSION:
-        raise WireError(f"schema version {message.get('schema')!r}, expected {SCHEMA_VERSION}")
-    if message.get("kind") != "chunk" or not isinstance(message.get("meta"), dict):
-        raise WireError("not a chunk message")
-    meta = message["meta"]
+        raise WireError("layout", "not a map")
+    worker = validation.worker_of(message.get("meta"))
     try:
-        episodes = [EpisodeStats(**e) for e in meta["episodes"]]
-        chunk = Chunk(
-            ego=_unpack_samples(cfg, "ego", message.get("ego")),
-            alt=_unpack_samples(cfg, "alt", message.get("alt")),
-            env_steps=int(meta["env_steps"]),
-            episodes=episodes,
-            policy_version=int(meta["policy_version"]),
-            act_seconds=float(meta["act_seconds"]),
-            worker=int(meta["worker"]),
-        )
-    except WireError:
+        return _decode_message(cfg, lim, message)
+    except WireError as exc:
+        exc.worker = worker
         raise
-    except (KeyError, TypeError, ValueError) as exc:
-        raise WireError(f"bad chunk metadata ({exc})") from None
+    except validation.Rejected as exc:
+        raise WireError(exc.reason, exc.detail, worker) from None
+
+
+def _decode_message(cfg: Config, lim: validation.Limits, message: dict[str, Any]) -> Chunk:
+    schema = message.get("schema")
+    if type(schema) is not int or schema != SCHEMA_VERSION:  # True and 1.0 equal 1, too
+        raise WireError("schema", f"schema version {schema!r:.20}, expected {SCHEMA_VERSION}")
+    if message.get("kind") != "chunk" or not isinstance(message.get("meta"), dict):
+        raise WireError("layout", "not a chunk message")
+    meta = message["meta"]
+    validation.check_meta(lim, meta)
+    env_steps = meta["env_steps"]
+    chunk = Chunk(
+        ego=_unpack_samples(cfg, "ego", message.get("ego"), lim.max_samples("ego", env_steps)),
+        alt=_unpack_samples(cfg, "alt", message.get("alt"), lim.max_samples("alt", env_steps)),
+        env_steps=env_steps,
+        episodes=[EpisodeStats(**e) for e in meta["episodes"]],
+        policy_version=meta["policy_version"],
+        act_seconds=float(meta["act_seconds"]),
+        worker=meta["worker"],
+    )
+    validation.check_chunk(lim, chunk)
     return chunk

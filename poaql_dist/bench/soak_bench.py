@@ -1,0 +1,227 @@
+"""`poaql bench soak`: a long distributed training watched for memory growth, rejected
+chunks and restarts.
+
+The training (the local config by default, Ray workers and learner ranks as asked) runs in a
+thread; this thread samples the resident set size of the driver and of every process of the
+local Ray instance it started every `sample_s` seconds (psutil) and writes them to `rss.parquet` with a plot,
+`rss.png`. Growth is measured from the first sample at which every replay buffer is full
+(before that the replay's preallocated rings are still being touched, so RSS rises by design)
+to the last sample: for the total and for each process kept alive throughout.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import psutil
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from poaql_dist.config import load_config
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "local.yaml"
+
+
+@dataclass(frozen=True)
+class SoakResult:
+    minutes: float
+    workers: int
+    learners: int
+    samples: int
+    full_at_s: float | None
+    """Seconds into the run when the replay was first full (growth is measured from there)."""
+    rss_total_mb_at_full: float
+    rss_total_mb_last: float
+    rss_growth: float
+    """(last - at full) / at full, over all sampled processes; nan if never full."""
+    worst_process_growth: float
+    worst_process: str
+    rejected_chunks: float
+    worker_restarts: float
+    learner_restarts: float
+    skipped_updates: float
+    env_steps: int
+    updates: int
+    time_to_quality: dict[str, float] = field(default_factory=dict)
+    parquet: str = ""
+    plot: str = ""
+
+
+def _role(proc: psutil.Process) -> str | None:
+    """A short role name for a Ray or driver process, None for anything else."""
+    try:
+        if proc.pid == os.getpid():
+            return "driver"
+        name = proc.name()
+        cmd = " ".join(proc.cmdline()[:3])
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return None
+    if name.startswith("ray::"):
+        # e.g. _RolloutWorker.run; no leading "_" (matplotlib hides such legend labels)
+        return name[len("ray::") :].lstrip("_")
+    for daemon in ("raylet", "gcs_server", "dashboard", "log_monitor", "monitor.py"):
+        if daemon in cmd:
+            return daemon
+    return None
+
+
+def sample_rss(t: float) -> list[dict[str, Any]]:
+    """One row per process of this session: this driver and its descendants (the local Ray
+    instance it started: GCS, raylet, dashboard, every worker and actor). Other Ray
+    instances on the machine are not counted."""
+    rows = []
+    me = psutil.Process()
+    for proc in [me, *me.children(recursive=True)]:
+        role = _role(proc)
+        if role is None:
+            continue
+        try:
+            rss = proc.memory_info().rss
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+        rows.append({"t_s": t, "pid": proc.pid, "role": role, "rss_mb": rss / 2**20})
+    return rows
+
+
+def rss_growth(
+    rows: list[dict[str, Any]], full_at: float
+) -> tuple[float, float, float, float, str]:
+    """(total at full, total last, total growth, worst per-process growth, its process)."""
+    times = sorted({r["t_s"] for r in rows if r["t_s"] >= full_at})
+    if len(times) < 2:
+        return math.nan, math.nan, math.nan, math.nan, ""
+    first, last = times[0], times[-1]
+    at = {r["pid"]: r for r in rows if r["t_s"] == first}
+    end = {r["pid"]: r for r in rows if r["t_s"] == last}
+    total0 = sum(r["rss_mb"] for r in at.values())
+    total1 = sum(r["rss_mb"] for r in end.values())
+    worst, worst_name = -math.inf, ""
+    for pid in at.keys() & end.keys():  # processes alive from the start of the window to the end
+        g = (end[pid]["rss_mb"] - at[pid]["rss_mb"]) / max(at[pid]["rss_mb"], 1e-9)
+        if g > worst:
+            worst, worst_name = g, f"{at[pid]['role']} (pid {pid})"
+    if not worst_name:
+        worst = math.nan
+    return total0, total1, (total1 - total0) / total0, worst, worst_name
+
+
+def _plot(rows: list[dict[str, Any]], full_at: float | None, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_role: dict[str, dict[float, float]] = {}
+    for r in rows:
+        series = by_role.setdefault(r["role"], {})
+        series[r["t_s"]] = series.get(r["t_s"], 0.0) + r["rss_mb"]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    totals: dict[float, float] = {}
+    for role, series in sorted(by_role.items()):
+        ts = sorted(series)
+        ax.plot([t / 60 for t in ts], [series[t] for t in ts], label=role, lw=1)
+        for t in ts:
+            totals[t] = totals.get(t, 0.0) + series[t]
+    ts = sorted(totals)
+    ax.plot([t / 60 for t in ts], [totals[t] for t in ts], "k", lw=2, label="total")
+    if full_at is not None:
+        ax.axvline(full_at / 60, color="grey", ls="--", lw=1, label="replay full")
+    ax.set_xlabel("minutes")
+    ax.set_ylabel("RSS (MiB)")
+    ax.set_title("poaql bench soak: resident memory per process role")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_soak(
+    minutes: float,
+    workers: int,
+    learners: int,
+    out_dir: str | Path,
+    sample_s: float = 30.0,
+    config: str | Path = CONFIG,
+    overrides: tuple[str, ...] = (),
+    progress: Any = None,
+) -> SoakResult:
+    from poaql_dist.runtime.distributed import RayParts
+    from poaql_dist.runtime.driver import Trainer
+
+    out = Path(out_dir)
+    cfg = load_config(
+        config,
+        [
+            f"runtime.workers={workers}",
+            f"runtime.learners={learners}",
+            f"train.max_minutes={minutes}",
+            "train.total_env_steps=1000000000",
+            "runtime.dashboard_port=0",
+            f"name={out.name}",
+            *overrides,
+        ],
+    )
+    trainer = Trainer(cfg, out, parts_factory=RayParts)
+    failure: list[BaseException] = []
+
+    def train() -> None:
+        try:
+            trainer.run()
+        except BaseException as exc:  # reported by the caller after the samples are saved
+            failure.append(exc)
+
+    thread = threading.Thread(target=train, name="soak-training", daemon=True)
+    start = time.perf_counter()
+    thread.start()
+    rows: list[dict[str, Any]] = []
+    full_at: float | None = None
+    capacity = cfg.train.replay_capacity
+    while thread.is_alive():
+        t = time.perf_counter() - start
+        rows.extend(sample_rss(t))
+        last = trainer.metrics.rows[-1] if trainer.metrics.rows else {}
+        ego, alt = last.get("replay_ego") or 0, last.get("replay_alt") or 0
+        alt_needed = capacity if cfg.train.descriptor.altruistic else 0
+        if full_at is None and ego >= capacity and alt >= alt_needed:
+            full_at = t
+        if progress is not None:
+            total = sum(r["rss_mb"] for r in rows if r["t_s"] == t)
+            progress(f"soak {t / 60:5.1f} min: RSS {total:,.0f} MiB, replay {ego:,}/{alt:,}")
+        thread.join(timeout=sample_s)
+    # No sample after the training ended: Ray has shut down by then.
+    table = pa.Table.from_pylist(rows)
+    pq.write_table(table, out / "rss.parquet")
+    _plot(rows, full_at, out / "rss.png")
+    if failure:
+        raise failure[0]
+    total0, total1, growth, worst, worst_name = rss_growth(
+        rows, full_at if full_at is not None else math.inf
+    )
+    last = trainer.metrics.rows[-1] if trainer.metrics.rows else {}
+    return SoakResult(
+        minutes=minutes,
+        workers=workers,
+        learners=learners,
+        samples=len({r["t_s"] for r in rows}),
+        full_at_s=full_at,
+        rss_total_mb_at_full=total0,
+        rss_total_mb_last=total1,
+        rss_growth=growth,
+        worst_process_growth=worst,
+        worst_process=worst_name,
+        rejected_chunks=float(last.get("rejected_chunks") or 0.0),
+        worker_restarts=float(last.get("worker_restarts") or 0.0),
+        learner_restarts=float(last.get("learner_restarts") or 0.0),
+        skipped_updates=float(last.get("skipped_updates") or 0.0),
+        env_steps=trainer.counters.env_steps,
+        updates=trainer.counters.updates,
+        time_to_quality=dict(trainer.quality),
+        parquet=str(out / "rss.parquet"),
+        plot=str(out / "rss.png"),
+    )

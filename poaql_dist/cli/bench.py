@@ -1,0 +1,226 @@
+"""`poaql bench`: env, learner, replay, pipeline and soak benchmarks that print JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from poaql_dist.errors import UserError
+
+
+def _bench_env(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.env_bench import run
+
+    results = run(seconds=args.seconds or 1.0, repeats=args.repeats)
+    if not args.json:
+        for r in results:
+            print(
+                f"{r.size:>3}x{r.size:<3} d={r.density} N={r.agents:<3} B={r.batch:<2} "
+                f"{r.agent_steps_per_s:>12,.0f} agent-steps/s  "
+                f"{r.bytes_per_agent_obs:.0f} B/agent-obs"
+            )
+    print(json.dumps({"cases": [asdict(r) for r in results]}))
+    return 0
+
+
+def _int_list(text: str, flag: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UserError(f"{flag} expects a list like 1,2, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise UserError(f"{flag} expects non-negative counts, got {text!r}")
+    return values
+
+
+def _bench_learner(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.learning_bench import learner_bench
+
+    ranks = _int_list(args.learners, "--learners")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError("--device cuda: torch sees no CUDA device on this machine")
+    learners = learner_bench(
+        seconds=args.seconds or 2.0, repeats=args.repeats, learners=ranks, device=args.device
+    )
+    if not args.json:
+        for lr in learners:
+            print(
+                f"{lr.method:>6} x{lr.learners}: {lr.updates_per_s:8.1f} updates/s  "
+                f"{lr.samples_per_s:10,.0f} samples/s ({lr.speedup:.2f}x one rank; batch "
+                f"{lr.batch_per_rank} x {lr.buffers} buffer(s) per rank, {lr.device}/{lr.backend})"
+            )
+    print(json.dumps({"benchmark": "learner", "cases": [asdict(r) for r in learners]}))
+    return 0
+
+
+def _bench_replay(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.learning_bench import replay_bench
+
+    rb = replay_bench(seconds=args.seconds or 2.0, repeats=args.repeats)
+    if not args.json:
+        print(
+            f"inserts {rb.inserts_per_s:,.0f} samples/s (chunks of {rb.chunk_ego_samples:.0f} "
+            f"egoistic + {rb.chunk_alt_samples:.0f} altruistic), sampling "
+            f"{rb.sampled_batches_per_s:,.0f} batches/s (batch {rb.batch} per buffer), "
+            f"{rb.bytes_per_ego_sample} B/egoistic, {rb.bytes_per_alt_sample} B/altruistic sample"
+        )
+    print(json.dumps({"benchmark": "replay", **asdict(rb)}))
+    return 0
+
+
+def _bench_pipeline(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.pipeline_bench import overlap_limit, run_one
+
+    workers = _int_list(args.workers, "--workers")
+    learners = _int_list(args.learners, "--learners")
+    if 0 in learners:
+        raise UserError("--learners counts must be >= 1")
+    # Every (workers, learners) pair, except learner groups without Ray (workers=0).
+    settings = [(w, n) for n in learners for w in workers if w > 0 or n == 1]
+    seconds = args.seconds or 120.0
+    runs = []
+    for w, n in settings:
+        print(
+            f"pipeline: workers={w} learners={n} for {seconds:.0f} s ...",
+            file=sys.stderr,
+            flush=True,
+        )
+        runs.append(run_one(w, seconds, args.replay_ratio, learners=n, extra=tuple(args.set)))
+    serial = next((r for r in runs if r.workers == 0), None)
+    limit = overlap_limit(serial) if serial else float("nan")
+    if not args.json:
+        for r in runs:
+            speedup = r.env_steps_per_s / serial.env_steps_per_s if serial else float("nan")
+            print(
+                f"workers {r.workers} learners {r.learners}: {r.env_steps_per_s:7.1f} env-steps/s "
+                f"({speedup:.2f}x serial), {r.updates_per_s:5.1f} updates/s, replay ratio "
+                f"{r.replay_ratio:.2f}, learner idle {r.learner_idle:.2f}, lag {r.policy_lag:.1f}"
+            )
+        if serial:
+            print(
+                f"serial: act {serial.act_s_per_step * 1e3:.2f} ms + learn "
+                f"{serial.learn_s_per_step * 1e3:.2f} ms per env step; overlap limit L = {limit:.2f}"
+            )
+    print(json.dumps({"runs": [asdict(r) for r in runs], "overlap_limit": limit}))
+    return 0
+
+
+def _bench_soak(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.soak_bench import run_soak
+
+    workers = _int_list(args.workers, "--workers")
+    learners = _int_list(args.learners, "--learners")
+    if len(workers) != 1 or len(learners) != 1 or workers[0] < 1 or learners[0] < 1:
+        raise UserError("bench soak takes one --workers N >= 1 and one --learners N >= 1")
+    out = Path(args.out or f"runs/soak-w{workers[0]}-l{learners[0]}")
+    if out.exists():
+        raise UserError(f"{out} exists: choose another --out")
+    result = run_soak(
+        args.minutes,
+        workers[0],
+        learners[0],
+        out,
+        sample_s=args.sample_seconds,
+        overrides=tuple(args.set),
+        progress=None if args.json else lambda line: print(line, file=sys.stderr, flush=True),
+    )
+    if not args.json:
+        print(
+            f"RSS {result.rss_total_mb_at_full:,.0f} MiB when the replay was full -> "
+            f"{result.rss_total_mb_last:,.0f} MiB at the end ({result.rss_growth:+.1%}); worst "
+            f"process {result.worst_process} {result.worst_process_growth:+.1%}; rejected "
+            f"chunks {result.rejected_chunks:.0f}, restarts {result.worker_restarts:.0f} worker / "
+            f"{result.learner_restarts:.0f} learner; plot {result.plot}"
+        )
+    print(json.dumps({"benchmark": "soak", **asdict(result)}))
+    return 0
+
+
+_BENCHMARKS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "env": _bench_env,
+    "learner": _bench_learner,
+    "replay": _bench_replay,
+    "pipeline": _bench_pipeline,
+    "soak": _bench_soak,
+}
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.repeats < 1 or (args.seconds is not None and args.seconds <= 0):
+        raise UserError("--repeats must be >= 1 and --seconds > 0")
+    bench = _BENCHMARKS.get(args.what)
+    if bench is None:
+        raise UserError(f"unknown benchmark {args.what!r}")
+    return bench(args)
+
+
+def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `poaql bench` on the top-level subparsers."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "bench",
+        help="benchmarks that print JSON figures",
+        description="env: agent-steps/s of the batched env with greedy proposals, bans and "
+        "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
+        "learner: updates/s and samples/s at batch 64 per buffer on the local config, one "
+        "thread, for poaql and vdn. replay: samples/s through Replay.add of rollout chunks, "
+        "sampled batches/s, bytes per stored sample. pipeline: end-to-end training throughput "
+        "for each --workers x --learners setting (workers 0 = serial, one learner) at the same "
+        "replay ratio, with the serial run's seconds per env step spent acting and learning "
+        "and the overlap limit L they imply. learner and pipeline take --learners 1,2 (ranks "
+        "of the data-parallel learner group). soak: a --minutes training with --workers W "
+        "--learners L on Ray, sampling the RSS of the driver and every Ray process every "
+        "--sample-seconds (rss.parquet, rss.png) and reporting growth after the replay is full, "
+        "rejected chunks, restarts and time to quality.",
+    )
+    p.add_argument(
+        "what", choices=["env", "learner", "replay", "pipeline", "soak"], help="what to measure"
+    )
+    p.add_argument("--minutes", type=float, default=30.0, help="soak: training minutes (30)")
+    p.add_argument(
+        "--sample-seconds", type=float, default=30.0, help="soak: seconds between RSS samples (30)"
+    )
+    p.add_argument("--out", default=None, help="soak: run folder (runs/soak-w<W>-l<L>)")
+    p.add_argument("--workers", default="0,1,2", help="pipeline: worker counts, 0 = serial (0,1,2)")
+    p.add_argument(
+        "--learners",
+        default="1",
+        help="learner: group sizes to measure (1); pipeline: learner ranks per setting (1); "
+        "e.g. 1,2",
+    )
+    p.add_argument(
+        "--device", default="cpu", choices=["cpu", "cuda"], help="learner: where ranks run (cpu)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="pipeline: a config override for every setting, e.g. --set runtime.worker_nice=10",
+    )
+    p.add_argument(
+        "--replay-ratio", type=float, default=1.0, help="pipeline: replay ratio held (1.0)"
+    )
+    p.add_argument("--json", action="store_true", help="print only the JSON line")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="seconds per repeat (env 1.0, others 2.0)"
+    )
+    p.add_argument("--repeats", type=int, default=5, help="repeats; the median is reported (5)")
+    p.set_defaults(func=cmd_bench)
+    return p

@@ -1,0 +1,77 @@
+"""`poaql train`: a method, serially or with Ray rollout workers and learner ranks."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from poaql_dist.errors import UserError
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from poaql_dist.config import ConfigError, load_config
+    from poaql_dist.learning.learner import LearnerDiverged
+    from poaql_dist.runtime.checkpoint import CheckpointError
+
+    overrides = list(args.set)
+    if args.workers is not None:
+        overrides.append(f"runtime.workers={args.workers}")
+    if args.learners is not None:
+        overrides.append(f"runtime.learners={args.learners}")
+    if args.serial:
+        overrides.append("runtime.workers=0")
+    try:
+        if args.resume:
+            run_dir = Path(args.resume)
+            if not (run_dir / "config.yaml").is_file():
+                raise UserError(f"--resume {run_dir}: not a run directory (no config.yaml)")
+            cfg = load_config(run_dir / "config.yaml", overrides)
+        else:
+            if not args.config:
+                raise UserError("give --config FILE (or --resume RUN_DIR)")
+            cfg = load_config(args.config, overrides)
+            run_dir = Path(args.runs) / cfg.name
+        if cfg.runtime.workers > 0:
+            from poaql_dist.runtime.distributed import train_distributed
+
+            train_distributed(cfg, run_dir, resume=bool(args.resume))
+        else:
+            from poaql_dist.runtime.driver import train
+
+            train(cfg, run_dir, resume=bool(args.resume))
+    except (ConfigError, CheckpointError, LearnerDiverged) as exc:
+        raise UserError(str(exc)) from None
+    print(f"run directory: {run_dir}")
+    return 0
+
+
+def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register `poaql train` on the top-level subparsers."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "train",
+        help="train a method (serially, or with Ray rollout workers)",
+        description="Train POAQL or a compared method. Rollout, replay and learner run in this "
+        "process with --serial (or runtime.workers=0); with --workers N they run as Ray actors. "
+        "Writes runs/<name>/: config.yaml, metrics.parquet, checkpoints/, replay/.",
+    )
+    p.add_argument("--config", help="a YAML file of overrides (configs/*.yaml)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one field, e.g. --set train.lr=3e-4 (repeatable)",
+    )
+    p.add_argument("--serial", action="store_true", help="run everything in this process")
+    p.add_argument("--workers", type=int, default=None, help="Ray rollout workers (0 = serial)")
+    p.add_argument(
+        "--learners",
+        type=int,
+        default=None,
+        help="data-parallel learner ranks (runtime.learners; needs --workers >= 1)",
+    )
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest checkpoint")
+    p.add_argument("--runs", default="runs", help="parent of run directories (runs)")
+    p.set_defaults(func=cmd_train)
+    return p

@@ -1,0 +1,246 @@
+"""The loops that rollout workers and learner ranks run, as plain classes over small ports.
+
+A loop talks to the rest of the system only through a `ControlPort` (the coordinator: weights,
+exploration rate, stop flag, reports) and `ReplayPort`s (replay shards). `ray_actors.py` hands
+in ports backed by actor handles; tests hand in ports backed by in-process `Coordinator` and
+`ReplayServer` objects, so the backpressure, prefetch and stop logic is tested without Ray.
+
+A remote call returns a `Pending` whose `result()` blocks; a part that died (a replay shard
+Ray is restarting) raises `PartLost` there, and the loops carry on without it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.rollout import Rollout
+from poaql_dist.runtime.wire import encode_chunk
+
+
+class PartLost(RuntimeError):
+    """The part behind a port died (Ray restarts it); the call's result is lost."""
+
+
+class Pending(Protocol):
+    def result(self) -> Any: ...
+
+
+class ReplayPort(Protocol):
+    def add_encoded(self, payload: bytes) -> Pending: ...
+
+    def sample(self, batch: int) -> Pending: ...
+
+    def lag(self) -> float: ...
+
+
+class ControlPort(Protocol):
+    def latest(self) -> tuple[int, Any, float, bool]:
+        """(policy version, weights handle or None, epsilon, stopped)."""
+        ...
+
+    def fetch(self, handle: Any) -> dict[str, Any]:
+        """The weights behind a handle from `latest`."""
+        ...
+
+    def publish(self, version: int, weights: dict[str, Any]) -> None: ...
+
+    def report_worker(self, worker: int, stats: dict[str, Any]) -> None: ...
+
+
+@dataclass
+class Done:
+    """A `Pending` that is already resolved (in-process ports)."""
+
+    value: Any
+
+    def result(self) -> Any:
+        return self.value
+
+
+class RolloutLoop:
+    """Collect chunks and push them to the shards in turn, at most `max_inflight` pushes
+    outstanding (backpressure); adopt the newest weights between chunks; pause while the
+    learner is more than `max_lag` samples behind the replay ratio."""
+
+    POLL_S = 0.02  # lag polls while paused
+    STOP_EVERY = 25  # ... and a stop-flag check every 25 polls (half a second)
+
+    def __init__(
+        self,
+        rollout: Rollout,
+        control: ControlPort,
+        shards: Sequence[ReplayPort],
+        worker: int,
+        chunk_steps: int,
+        max_lag: float,
+        max_inflight: int = 2,
+        node: str = "",
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.rollout = rollout
+        self.control = control
+        self.shards = shards
+        self.worker = worker
+        self.chunk_steps = chunk_steps
+        self.max_lag = max_lag
+        self.max_inflight = max_inflight
+        self.node = node
+        self.sleep = sleep
+        self.env_steps = 0
+        self.pushes = 0
+        self.paused_polls = 0
+
+    def run(self) -> int:
+        """Until the coordinator says stop; returns the env steps collected."""
+        inflight: deque[tuple[ReplayPort, Pending]] = deque()
+        while True:
+            version, handle, epsilon, stopped = self.control.latest()
+            if stopped:
+                break
+            # `!=`, not `>`: a learner group rebuilt from a checkpoint publishes an older version.
+            if version != self.rollout.version and handle is not None:
+                self.rollout.set_weights(version, self.control.fetch(handle))
+            chunk = self.rollout.collect(self.chunk_steps, epsilon)
+            shard = self.shards[self.pushes % len(self.shards)]
+            inflight.append((shard, shard.add_encoded(encode_chunk(chunk))))
+            self.pushes += 1
+            self.env_steps += chunk.env_steps
+            self.control.report_worker(
+                self.worker,
+                {
+                    "env_steps": self.env_steps,
+                    "policy_version": self.rollout.version,
+                    "pid": os.getpid(),
+                    "node": self.node,
+                },
+            )
+            while len(inflight) >= self.max_inflight:
+                self._settle(*inflight.popleft())
+        for _, pending in inflight:
+            try:
+                pending.result()
+            except PartLost:
+                pass
+        return self.env_steps
+
+    def _settle(self, shard: ReplayPort, pending: Pending) -> None:
+        try:
+            lag = float(pending.result()["lag"])
+        except PartLost:
+            return  # the shard restarted: that chunk is lost, training goes on
+        polls = 0
+        while lag > self.max_lag:  # the learner draws too few: wait for it
+            self.sleep(self.POLL_S)
+            polls += 1
+            self.paused_polls += 1
+            if polls % self.STOP_EVERY == 0 and self.control.latest()[3]:
+                return
+            try:
+                lag = shard.lag()
+            except PartLost:
+                return
+
+
+class LearnerLoop:
+    """Update on batches from the shards (`prefetch` sample requests always in flight, taken
+    from the shards in turn) until the coordinator says stop.
+
+    With several ranks every update is a collective: a rank that sees the stop flag joins the
+    others' next collective with `Learner.leave`, so all ranks leave after the same update and
+    none waits on a collective forever. Rank 0 publishes weights every `sync_every` updates.
+    """
+
+    STOP_CHECK_S = 0.5
+    EMPTY_WAIT_S = 0.005  # a shard had no batch yet (learning_starts, or the ratio gate)
+
+    def __init__(
+        self,
+        learner: Learner,
+        control: ControlPort,
+        shards: Sequence[ReplayPort],
+        batch: int,
+        sync_every: int,
+        prefetch: int = 2,
+        on_update: Callable[[dict[str, float], float], None] | None = None,
+        lock: AbstractContextManager[Any] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.learner = learner
+        self.control = control
+        self.shards = shards
+        self.batch = batch
+        self.sync_every = sync_every
+        self.prefetch = prefetch
+        self.on_update = on_update
+        # Held during each update so that weights and state reads from other threads (the
+        # actor serves them concurrently) never see a half-stepped network.
+        self.lock = lock or nullcontext()
+        self.clock = clock
+        self.sleep = sleep
+        self.idle_s = 0.0
+        self.busy_s = 0.0
+        self.requests = 0
+
+    def publish(self) -> int:
+        version, weights = self.learner.weights()
+        self.control.publish(version, weights)
+        return version
+
+    def run(self) -> int:
+        """Returns the learner's update count when it stops."""
+        if self.learner.rank == 0:
+            self.publish()
+        pending: deque[Pending] = deque()
+        for _ in range(self.prefetch):
+            pending.append(self._request())
+        last_check = self.clock()
+        while True:
+            if self.clock() - last_check > self.STOP_CHECK_S:
+                last_check = self.clock()
+                if self.control.latest()[3]:
+                    with self.lock:
+                        self.learner.leave()
+                    break
+            wait_start = self.clock()
+            try:
+                batch = pending.popleft().result()
+            except PartLost:
+                batch = None
+                self.sleep(0.2)  # the shard is restarting
+            pending.append(self._request())
+            if batch is None:
+                self.sleep(self.EMPTY_WAIT_S)
+                self.idle_s += self.clock() - wait_start
+                continue
+            busy_start = self.clock()
+            self.idle_s += busy_start - wait_start
+            with self.lock:
+                metrics = self.learner.update(*batch)
+            if "stop" in metrics:
+                break
+            self.busy_s += self.clock() - busy_start
+            if self.on_update is not None:
+                self.on_update(metrics, float(self.batch))
+            if (
+                self.learner.rank == 0
+                and "skipped" not in metrics
+                and self.learner.updates % self.sync_every == 0
+            ):
+                self.publish()
+        return self.learner.updates
+
+    def _request(self) -> Pending:
+        shard = self.shards[self.requests % len(self.shards)]
+        self.requests += 1
+        try:
+            return shard.sample(self.batch)
+        except PartLost:
+            return Done(None)

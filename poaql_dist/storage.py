@@ -1,0 +1,122 @@
+"""Files that survive a kill: fsync of a file and a directory, and checkpoints, written
+atomically (fsynced temp file + rename), config inside, loaded weights-only.
+
+The bottom floor (with `errors`): policies load checkpoints from here, learning
+fsyncs its replay snapshots, the runtime saves and exports (`runtime/checkpoint.py`).
+
+A directory keeps the newest `keep` files `ckpt-<env_steps>.pt`; `load_latest` falls back to
+the previous one (with a warning) when the newest is corrupt or truncated.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def fsync_file(path: str | Path) -> None:
+    """Flush a written file's contents to disk before it is renamed into place."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_dir(path: str | Path) -> None:
+    """Flush a directory's entries (so a rename survives a power cut); platforms that cannot
+    open a directory skip it."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read."""
+
+
+def save_checkpoint(
+    directory: str | Path, env_steps: int, payload: dict[str, Any], keep: int = 3
+) -> Path:
+    """Write `ckpt-<env_steps>.pt` torn-write safe: into a temporary file, fsynced, renamed
+    over (atomic), the directory fsynced so the rename survives a power cut; a kill at any
+    moment leaves the previous checkpoints loadable. Then keep the newest `keep`."""
+    import torch  # here, not at import: the replay's fsync users need no torch
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    for stale in directory.glob(".ckpt-*.pt.tmp"):  # what a killed save left behind
+        stale.unlink(missing_ok=True)
+    path = directory / f"ckpt-{env_steps:012d}.pt"
+    tmp = directory / f".{path.name}.tmp"
+    with open(tmp, "wb") as f:
+        torch.save({"format_version": FORMAT_VERSION, **payload}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fsync_dir(directory)
+    for old in sorted(directory.glob("ckpt-*.pt"))[:-keep]:
+        old.unlink()
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if path.is_dir():
+        return load_latest(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    import torch
+
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for corrupt files
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt or truncated ({first[:120]})"
+        ) from None
+    if not isinstance(data, dict) or data.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path} is not a poaql-dist checkpoint (format {FORMAT_VERSION})"
+        )
+    return data
+
+
+def load_latest(directory: str | Path) -> dict[str, Any]:
+    """The newest readable checkpoint of a run's checkpoint directory (or of RUN_DIR)."""
+    directory = Path(directory)
+    if (directory / "checkpoints").is_dir():
+        directory = directory / "checkpoints"
+    candidates = sorted(directory.glob("ckpt-*.pt"), reverse=True)
+    if not candidates:
+        raise CheckpointError(f"no checkpoint in {directory}")
+    errors = []
+    for path in candidates:
+        try:
+            data = load_checkpoint(path)
+        except CheckpointError as exc:
+            errors.append(str(exc))
+            print(f"warning: {exc}; trying the previous checkpoint", file=sys.stderr)
+            continue
+        data["path"] = str(path)
+        return data
+    raise CheckpointError(f"no readable checkpoint in {directory}: {errors[0]}")
+
+
+def run_dir_of(path: str | Path) -> Path:
+    """The run folder behind a checkpoint path: a run folder, its checkpoints/, or a .pt file
+    in either (an exported checkpoint's folder is its own run folder)."""
+    folder = Path(path) if Path(path).is_dir() else Path(path).parent
+    return folder.parent if folder.name == "checkpoints" else folder

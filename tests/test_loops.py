@@ -1,0 +1,204 @@
+"""The rollout and learner loops without Ray: in-process ports over a real `ReplayServer`
+and `Coordinator`, fakes where a test needs to steer lag, stop or failures."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+import torch
+
+from poaql_dist.config import Config, load_config
+from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.rollout import Rollout
+from poaql_dist.runtime.loops import Done, LearnerLoop, PartLost, RolloutLoop
+from poaql_dist.runtime.services import Coordinator, ReplayServer
+
+torch.set_num_threads(1)
+
+TINY = [
+    "env.height=6",
+    "env.width=6",
+    "env.density=0.1",
+    "env.num_agents=3",
+    "model.feature_dim=16",
+    "model.conv_channels=4",
+    "model.gru_hidden=16",
+    "model.head_hidden=32",
+    "train.num_envs=2",
+    "train.chunk_steps=4",
+    "train.batch_size=16",
+    "train.replay_capacity=4000",
+    "train.learning_starts=32",
+]
+
+
+@pytest.fixture
+def cfg() -> Config:
+    return load_config(None, TINY)
+
+
+class LocalShard:
+    """A `ReplayPort` over an in-process `ReplayServer`; counts the calls it serves."""
+
+    def __init__(self, server: ReplayServer) -> None:
+        self.server = server
+        self.adds = 0
+        self.lag_calls = 0
+        self.samples = 0
+
+    def add_encoded(self, payload: bytes) -> Done:
+        self.adds += 1
+        return Done(self.server.add_encoded(payload))
+
+    def sample(self, batch: int) -> Done:
+        self.samples += 1
+        return Done(self.server.sample(batch))
+
+    def lag(self) -> float:
+        self.lag_calls += 1
+        return self.server.lag()
+
+
+class LocalControl:
+    """A `ControlPort` over an in-process `Coordinator` that raises the stop flag once
+    `stop_after` calls of `latest` have been answered (or when told)."""
+
+    def __init__(self, coordinator: Coordinator, stop_after: int = 10**9) -> None:
+        self.coordinator = coordinator
+        self.stop_after = stop_after
+        self.calls = 0
+        self.published: list[int] = []
+
+    def latest(self) -> tuple[int, Any, float, bool]:
+        self.calls += 1
+        if self.calls > self.stop_after:
+            self.coordinator.stop()
+        version, ref, epsilon, stopped = self.coordinator.latest()
+        return version, (ref[0] if ref else None), epsilon, stopped
+
+    def fetch(self, handle: Any) -> dict[str, Any]:
+        return handle
+
+    def publish(self, version: int, weights: dict[str, Any]) -> None:
+        self.published.append(version)
+        self.coordinator.publish(version, [weights])
+
+    def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
+        self.coordinator.report_worker(worker, stats)
+
+
+def test_rollout_loop_pushes_chunks_until_stop_and_reports(cfg: Config) -> None:
+    server = ReplayServer(cfg)
+    shards = [LocalShard(server), LocalShard(server)]
+    control = LocalControl(Coordinator(cfg), stop_after=6)
+    loop = RolloutLoop(Rollout(cfg), control, shards, worker=3, chunk_steps=4, max_lag=1e9)
+    env_steps = loop.run()
+    # 6 chunks of 4 steps x 2 envs, pushed to the shards in turn.
+    assert env_steps == 6 * 4 * 2 == server.drain()["env_steps"]
+    assert [s.adds for s in shards] == [3, 3]
+    worker = control.coordinator.status()["workers"][0]
+    assert worker["worker"] == 3 and worker["env_steps"] == 48
+
+
+def test_rollout_loop_pauses_while_the_learner_is_behind(cfg: Config) -> None:
+    server = ReplayServer(cfg)
+    shard = LocalShard(server)
+    control = LocalControl(Coordinator(cfg), stop_after=4)
+    naps: list[float] = []
+
+    def sleep(s: float) -> None:
+        naps.append(s)
+        if len(naps) == 7:  # the learner catches up after 7 polls
+            server.drawn = int(server.inserted * cfg.train.replay_ratio)
+
+    loop = RolloutLoop(
+        Rollout(cfg), control, [shard], 0, chunk_steps=4, max_lag=0.0, max_inflight=1, sleep=sleep
+    )
+    loop.run()
+    # The first chunk's reply showed lag > 0: paused until the catch-up, polling lag each time.
+    assert naps[:7] == [RolloutLoop.POLL_S] * 7
+    assert shard.lag_calls >= 7
+
+
+def test_rollout_loop_adopts_weights_also_of_an_older_version(cfg: Config) -> None:
+    """A learner group rebuilt from a checkpoint publishes an older version: adopt it."""
+    coordinator = Coordinator(cfg)
+    weights = Learner(cfg).weights()[1]
+    coordinator.publish(50, [weights])
+    control = LocalControl(coordinator, stop_after=2)
+    rollout = Rollout(cfg)
+    RolloutLoop(rollout, control, [LocalShard(ReplayServer(cfg))], 0, 4, 1e9).run()
+    assert rollout.version == 50
+    coordinator.reset_version()
+    coordinator.publish(20, [weights])
+    coordinator.stopped = False
+    RolloutLoop(
+        rollout, LocalControl(coordinator, 1), [LocalShard(ReplayServer(cfg))], 0, 4, 1e9
+    ).run()
+    assert rollout.version == 20
+
+
+class LostShard:
+    def add_encoded(self, payload: bytes):
+        return self
+
+    def result(self):
+        raise PartLost("gone")
+
+    def sample(self, batch: int):
+        raise PartLost("gone")
+
+    def lag(self) -> float:
+        raise PartLost("gone")
+
+
+def test_rollout_loop_survives_a_lost_shard(cfg: Config) -> None:
+    control = LocalControl(Coordinator(cfg), stop_after=3)
+    assert RolloutLoop(Rollout(cfg), control, [LostShard()], 0, 4, 0.0).run() == 3 * 4 * 2
+
+
+def _filled(cfg: Config, chunks: int = 6) -> ReplayServer:
+    server = ReplayServer(cfg)
+    rollout = Rollout(cfg)
+    for _ in range(chunks):
+        server.add_chunk(rollout.collect(cfg.train.chunk_steps, 0.8))
+    return server
+
+
+def test_learner_loop_updates_within_the_ratio_gate_and_publishes(cfg: Config) -> None:
+    server = _filled(cfg)
+    budget = int(server.inserted * cfg.train.replay_ratio) // cfg.train.batch_size
+    control = LocalControl(Coordinator(cfg))
+    ticks = iter(range(10**6))
+    loop = LearnerLoop(
+        Learner(cfg),
+        control,
+        [LocalShard(server)],
+        batch=cfg.train.batch_size,
+        sync_every=2,
+        clock=lambda: next(ticks) * 0.01,  # 10 ms per clock read: a stop check every ~50
+        sleep=lambda s: control.coordinator.stop(),  # it only naps once the gate is closed
+    )
+    updates = loop.run()
+    # Exactly the batches the gate admits (drawn <= ratio x inserted), then it stops.
+    assert updates == budget
+    assert server.drawn == budget * cfg.train.batch_size
+    assert control.published[0] == 0  # rank 0 publishes the initial weights ...
+    assert control.published[1:] == list(range(2, budget + 1, 2))  # ... then every 2 updates
+
+
+def test_learner_loop_skips_bad_updates_without_publishing(cfg: Config) -> None:
+    server = _filled(cfg)
+    server.replay.ego.storage[server.replay.ego.names.index("ret")][:] = float("nan")
+    control = LocalControl(Coordinator(cfg), stop_after=3)
+    learner = Learner(cfg)
+    seen: list[dict[str, float]] = []
+    loop = LearnerLoop(
+        learner, control, [LocalShard(server)], cfg.train.batch_size, 1,
+        on_update=lambda m, n: seen.append(m),
+        clock=iter(range(10**6)).__next__,
+    )  # fmt: skip
+    loop.run()
+    assert seen and all(m == {"skipped": 1.0} for m in seen)
+    assert learner.updates == 0 and control.published == [0]
