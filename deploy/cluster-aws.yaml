@@ -1,5 +1,6 @@
-# Ray cluster launcher config for AWS: a head node that holds the driver, the replay shards, the
-# learner and the coordinator, and CPU worker nodes for the rollout workers. From the repository
+# Ray cluster launcher config for AWS: a head node that holds the driver, the replay shards and
+# the coordinator, CPU worker nodes for the rollout workers and learner ranks, and (on demand) a
+# GPU node for GPU learner ranks. From the repository
 # root on your laptop (with AWS credentials, `pip install boto3`, and Ray 2.60 like the cluster):
 #
 #   ray get-auth-token --generate              # once: ~/.ray/auth_token, copied to every node
@@ -19,16 +20,22 @@
 #                      launcher makes its own group, which always admits SSH from 0.0.0.0/0.
 #   <REPO_URL>, <REV>  where to pip install poaql-dist from, and the commit to install
 #
-# Resources match what the actors ask for (configs/cluster.yaml: 64 workers x 1 CPU, 4 replay
-# shards x 0.5 CPU, learner 1 CPU; configs/cluster-gpu.yaml adds 1 GPU to the learner):
-#   ray.head.cpu   m6i.2xlarge, 8 vCPU, advertised as CPU 4: learner 1 + shards 2 + 1 spare;
-#                  the other cores stay free for the GCS, the dashboard and the driver.
-#   ray.head.gpu   g5.2xlarge, 8 vCPU + 1 A10G, advertised as CPU 4 + GPU 1: set
-#                  head_node_type to it for configs/cluster-gpu.yaml (see that file's note).
-#   ray.worker.cpu c6i.8xlarge, 32 vCPU, CPU 32: two of them hold the 64 rollout workers.
+# Resources match what the actors ask for (docs/scaling.md sizes the configs):
+#   configs/cluster.yaml      10 workers x 1 CPU + 52 learner ranks x 1 CPU (SPREAD) + 2 replay
+#                             shards x 0.5 CPU = 63 CPUs;
+#   configs/cluster-gpu.yaml  64 workers x 1 CPU + 4 replay shards x 0.5 CPU + 4 learner ranks
+#                             x (1 CPU + 1 GPU) = 70 CPUs, 4 GPUs.
+#   ray.head.cpu   m6i.2xlarge, 8 vCPU, advertised as CPU 4: the shards (1-2) + spare; the
+#                  other cores stay free for the GCS, the dashboard and the driver.
+#   ray.head.gpu   g5.2xlarge, 8 vCPU + 1 A10G, advertised as CPU 4 + GPU 1: a GPU head for a
+#                  one-rank GPU learner (set head_node_type to it and runtime.learners=1).
+#   ray.worker.cpu c6i.8xlarge, 32 vCPU, CPU 32: two of them (64 CPUs) hold either config's
+#                  CPU actors.
+#   ray.worker.gpu g5.12xlarge, 48 vCPU + 4 A10G, advertised as CPU 44 + GPU 4: launched by the
+#                  autoscaler when configs/cluster-gpu.yaml's placement group asks for 4 GPUs.
 
 cluster_name: poaql
-max_workers: 4
+max_workers: 5
 upscaling_speed: 1.0
 idle_timeout_minutes: 10
 
@@ -73,6 +80,18 @@ available_node_types:
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 60}
+
+  ray.worker.gpu:
+    resources: {CPU: 44, GPU: 4}
+    min_workers: 0
+    max_workers: 1
+    node_config:
+      InstanceType: g5.12xlarge
+      ImageId: <GPU_AMI>
+      SecurityGroupIds: [<SECURITY_GROUP_ID>]
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 150}
 
 head_node_type: ray.head.cpu
 

@@ -175,9 +175,13 @@ class Config:
     name: str = "run"
     """Run name: the run directory is runs/<name>/."""
     env: EnvConfig = field(default_factory=EnvConfig)
+    """The warehouse environment (`env.*` keys)."""
     model: ModelConfig = field(default_factory=ModelConfig)
+    """The network sizes (`model.*` keys)."""
     train: TrainConfig = field(default_factory=TrainConfig)
+    """The method and its learning settings (`train.*` keys)."""
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    """Where the parts run (`runtime.*` keys)."""
 
     def __post_init__(self) -> None:
         t = self.train

@@ -1,8 +1,11 @@
-"""Files that survive a kill: fsync of a file and a directory, and checkpoints, written
-atomically (fsynced temp file + rename), config inside, loaded weights-only.
+"""Files that survive a kill: fsync of a file and a directory, parquet tables and
+checkpoints written atomically (fsynced temp file + rename), checkpoints with their config
+inside, loaded weights-only.
 
 The bottom floor (with `errors`): policies load checkpoints from here, learning
-fsyncs its replay snapshots, the runtime saves and exports (`runtime/checkpoint.py`).
+fsyncs its replay snapshots, the runtime saves and exports (`runtime/checkpoint.py`), and
+every parquet file of the package (metrics, episodes, RSS samples) goes through
+`write_parquet`.
 
 A directory keeps the newest `keep` files `ckpt-<env_steps>.pt`; `load_latest` falls back to
 the previous one (with a warning) when the newest is corrupt or truncated.
@@ -38,6 +41,27 @@ def fsync_dir(path: str | Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def write_parquet(table: Any, path: str | Path, **options: Any) -> Path:
+    """Write a pyarrow table to `path` torn-write safe: into `.<name>.tmp` in the same
+    directory, fsynced, renamed over `path` (atomic), the directory fsynced so the rename
+    survives a power cut. A failure or a kill at any moment leaves the previous file at `path`
+    as it was (or none), and a failure removes the temporary file. `options` go to
+    `pyarrow.parquet.write_table` (`compression="zstd"`, ...)."""
+    import pyarrow.parquet as pq  # here, not at import: checkpoint readers need no pyarrow
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        pq.write_table(table, tmp, **options)
+        fsync_file(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+    return path
 
 
 FORMAT_VERSION = 1

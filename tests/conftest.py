@@ -41,13 +41,16 @@ def tiny_config(*extra: str) -> Config:
 IN_CI = os.environ.get("CI", "").strip().lower() == "true"
 
 
-def require(present: bool, reason: str) -> None:
-    """Skip the running test for `reason` unless `present`; under CI=true fail instead."""
+def require(present: bool, reason: str, waiver: str | None = None) -> None:
+    """Skip the running test for `reason` unless `present`; under CI=true fail instead, unless
+    the environment variable named `waiver` is 1: `.ci/run` sets POAQL_CI_WITHOUT_MOVINGAI=1,
+    and says so in its log, only where the MovingAI maps (data outside the repository, which CI
+    cannot install) are not on the machine."""
     if present:
         return
-    if IN_CI:
+    if IN_CI and not (waiver and os.environ.get(waiver) == "1"):
         pytest.fail(f"{reason} (CI=true: required, not skipped)", pytrace=False)
-    pytest.skip(reason)
+    pytest.skip(reason + (f" ({waiver}=1)" if waiver and os.environ.get(waiver) == "1" else ""))
 
 
 def pytest_configure(config: pytest.Config) -> None:

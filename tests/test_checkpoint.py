@@ -358,8 +358,22 @@ def test_export_keeps_only_what_evaluation_needs(run: dict[str, Any], tmp_path: 
     assert main(["export", str(run["dir"]), "--out", str(out)]) == 0
     files = sorted(p.name for p in out.iterdir())
     steps = run["counters"]["env_steps"]
-    assert files == sorted([f"ckpt-{steps:012d}.pt", "config.yaml", "metrics.parquet"])
+    assert files == sorted([f"ckpt-{steps:012d}.pt", "README.md", "config.yaml", "metrics.parquet"])
     full, slim = load_latest(run["dir"]), load_checkpoint(out)
+    # README.md from the counters and the metrics (tests/test_export_readme.py has the rest):
+    # the final checkpoint's numbers are the last metric row's.
+    readme = " ".join((out / "README.md").read_text().split())
+    last, c = pq.read_table(out / "metrics.parquet").to_pylist()[-1], full["counters"]
+    assert (last["env_steps"], last["updates"], last["episodes"]) == (
+        c["env_steps"],
+        c["updates"],
+        c["episodes"],
+    )
+    assert (
+        f"Training: {c['env_steps']:,} env steps, {c['updates']:,} updates, "
+        f"{c['episodes']:,} episodes in {last['wall_s'] / 60:.1f} minutes" in readme
+    ), readme
+    assert "Method `poaql` (POAQL)" in readme and "no `learning_curves.png`" in readme
     assert set(slim["learner"]) == {"online", "updates"}
     assert slim["counters"] == full["counters"] and slim["config"] == full["config"]
     for name, value in full["learner"]["online"].items():

@@ -168,17 +168,22 @@ def test_aws_cluster_yaml_passes_ray_validation_and_fits_the_actors() -> None:
     head = types[prepared["head_node_type"]]["resources"]
     cpu_cfg = load_config(REPO / "configs" / "cluster.yaml")
     gpu_cfg = load_config(REPO / "configs" / "cluster-gpu.yaml")
-    rt = cpu_cfg.runtime
-    head_needs = rt.learner_cpus + rt.replay_shards * rt.replay_cpus
-    assert head["CPU"] >= head_needs
-    worker = types["ray.worker.cpu"]
-    spare_on_head = head["CPU"] - head_needs
-    assert worker["min_workers"] * worker["resources"]["CPU"] + spare_on_head >= (
-        rt.workers * rt.worker_cpus
-    ), "the minimum cluster cannot hold configs/cluster.yaml's rollout workers"
+    worker, gpu_node = types["ray.worker.cpu"], types["ray.worker.gpu"]
+    min_cpus = worker["min_workers"] * worker["resources"]["CPU"]
+    for cfg in (cpu_cfg, gpu_cfg):
+        rt = cfg.runtime
+        head_needs = rt.replay_shards * rt.replay_cpus  # the shards are pinned to the head
+        assert head["CPU"] >= head_needs
+        on_gpu_node = rt.learners * rt.learner_cpus if rt.learner_num_gpus else 0.0
+        cpu_actors = rt.workers * rt.worker_cpus + rt.learners * rt.learner_cpus - on_gpu_node
+        assert min_cpus + head["CPU"] - head_needs >= cpu_actors, (
+            f"the minimum cluster cannot hold {cfg.name}'s workers and CPU learner ranks"
+        )
+        if rt.learner_num_gpus:  # the GPU ranks fit the GPU node the autoscaler adds
+            assert gpu_node["resources"]["GPU"] >= rt.learners * rt.learner_num_gpus
+            assert gpu_node["resources"]["CPU"] >= on_gpu_node and gpu_node["max_workers"] >= 1
     gpu_head = types["ray.head.gpu"]["resources"]
-    assert gpu_head["GPU"] >= gpu_cfg.runtime.learner_num_gpus
-    assert gpu_head["CPU"] >= head_needs
+    assert gpu_head["GPU"] >= 1 and gpu_head["CPU"] >= 2
     assert types["ray.head.gpu"]["max_workers"] == 0  # a head type only
     start = " ".join(prepared["head_start_ray_commands"])
     assert "--dashboard-host=127.0.0.1" in start and "RAY_AUTH_MODE=token" in start
@@ -225,10 +230,16 @@ def test_runtime_env_ships_the_package_and_not_the_venv(tmp_path: Path) -> None:
 def test_cluster_configs() -> None:
     cpu = load_config(REPO / "configs" / "cluster.yaml")
     gpu = load_config(REPO / "configs" / "cluster-gpu.yaml")
-    assert (cpu.runtime.workers, cpu.runtime.replay_shards) == (64, 4)
+    assert (cpu.runtime.workers, cpu.runtime.learners, cpu.runtime.replay_shards) == (10, 52, 2)
     assert cpu.runtime.learner_num_gpus == 0  # never hangs on a CPU-only cluster
-    assert gpu.runtime.learner_num_gpus == 1
+    assert gpu.runtime.learner_num_gpus == 1 and gpu.runtime.learners == 4
     assert gpu.runtime.workers == 64 and gpu.name == "cluster-gpu"
+    # The balance their comments state (docs/scaling.md): learner draws >= worker output at
+    # the replay ratio, with 7,577 egoistic samples/s per worker, 2,519 per CPU rank x 0.6,
+    # and the assumed 120 updates/s of a GPU rank at batch 1024.
+    rho = cpu.train.replay_ratio
+    assert cpu.runtime.learners * 0.6 * 2519 >= cpu.runtime.workers * 7577 * rho
+    assert gpu.runtime.learners * 120 * gpu.train.batch_size >= gpu.runtime.workers * 7577 * rho
     for cfg in (cpu, gpu):
         assert cfg.runtime.dashboard_host == "127.0.0.1"
         assert (cfg.env.height, cfg.env.num_agents) == (10, 10)  # the paper's training case
@@ -415,17 +426,36 @@ for headers in ({}, {"x-ray-authorization": f"Bearer {token}"}):
 # Test order matters: the last test takes the cluster down with `ray down`.
 @pytest.mark.cluster
 @pytest.mark.slow
-def test_the_job_api_needs_the_token_and_stays_on_loopback(
-    two_node_cluster: TwoNodeCluster,
-) -> None:
+def test_the_job_api_needs_the_token(two_node_cluster: TwoNodeCluster) -> None:
     c = two_node_cluster
     url = f"{c.dashboard_url}/api/jobs/"
     done = c.user([sys.executable, "-c", _HTTP, url, c.token], 60, log=False)
     assert done.stdout.split() == ["401", "200"], done.stdout + done.stderr
-    if c.mode != "loopback":  # from the other node, the head's dashboard port is not there
-        assert c._connect("node2", c.head_ip, c.dashboard_port) == "ConnectionRefusedError"
-    if c.mode == "launcher":  # nor from the laptop, but through the tunnel
-        assert c._connect("laptop", c.head_ip, c.dashboard_port) == "ConnectionRefusedError"
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_the_job_api_is_not_reachable_from_the_other_node(
+    two_node_cluster: TwoNodeCluster,
+) -> None:
+    """The head's dashboard binds its loopback: from node2, its port is not there. On one
+    shared loopback (no network namespaces) there is no other node to try it from."""
+    c = two_node_cluster
+    if c.mode == "loopback":
+        pytest.skip(f"isolation not checked: both nodes share this machine's loopback ({c.note})")
+    assert c._connect("node2", c.head_ip, c.dashboard_port) == "ConnectionRefusedError"
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_the_laptop_reaches_the_job_api_only_through_the_tunnel(
+    two_node_cluster: TwoNodeCluster,
+) -> None:
+    """From the laptop namespace the head's dashboard port is closed; `ray dashboard`'s SSH
+    tunnel (c.dashboard_url, which the token test used) is the way in."""
+    c = two_node_cluster
+    _needs_launcher(c)
+    assert c._connect("laptop", c.head_ip, c.dashboard_port) == "ConnectionRefusedError"
 
 
 @pytest.mark.cluster

@@ -23,7 +23,7 @@ from poaql_dist.config import Config, load_config
 from poaql_dist.runtime.browser import dump_dom, find_chromium
 from poaql_dist.runtime.dashboard import CHARTS, StatusServer
 from poaql_dist.runtime.services import Coordinator
-from poaql_dist.runtime.status_cli import add_status_parser, api_url, format_status
+from poaql_dist.runtime.status_cli import api_url, format_status
 from tests.conftest import TINY
 
 CHROMIUM = find_chromium()
@@ -589,23 +589,14 @@ def test_find_chromium(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
 
 # ---- poaql status -------------------------------------------------------------------------------
 def _status_cli(argv: list[str]) -> int:
-    """`poaql status ARGV` through the real CLI when it registers `status`, else a parser of its
-    own with the same error handling (exit 2 on UserError)."""
+    """`poaql status ARGV` through the real CLI, `main` with its error handling (exit 2 on a
+    user error). Fails when `poaql` does not register `status`."""
     from poaql_dist import cli
 
     parser = cli.build_parser()
     subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    if subs and "status" in subs[0].choices:
-        return cli.main(["status", *argv])
-    parser = argparse.ArgumentParser(prog="poaql")
-    add_status_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["status", *argv])
-    try:
-        rc: int = args.func(args)
-    except cli.UserError as exc:
-        print(f"poaql status: error: {exc}", file=sys.stderr)
-        return 2
-    return rc
+    assert subs and "status" in subs[0].choices, "`poaql status` is not wired into the CLI"
+    return cli.main(["status", *argv])
 
 
 def _fill(coordinator: Coordinator) -> None:

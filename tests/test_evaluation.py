@@ -236,7 +236,9 @@ def test_checkpoint_import_failure_is_a_user_error(monkeypatch: pytest.MonkeyPat
         _run("eval", "--checkpoint", "nothing.pt", "--cases", "train")
 
 
-@pytest.mark.requires(DATA.is_dir(), f"MovingAI data not present at {DATA}")
+@pytest.mark.requires(
+    DATA.is_dir(), f"MovingAI data not present at {DATA}", "POAQL_CI_WITHOUT_MOVINGAI"
+)
 def test_movingai_cases(tmp_path: Path) -> None:
     case = map_case(DATA / "empty-8-8.map", 4)
     assert (case.height, case.width, case.density) == (8, 8, 0.0)

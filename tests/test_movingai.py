@@ -30,7 +30,7 @@ KNOWN_MAPS = {
 
 @pytest.fixture
 def data() -> Path:
-    require(DATA.is_dir(), f"MovingAI data not found at {DATA}")
+    require(DATA.is_dir(), f"MovingAI data not found at {DATA}", "POAQL_CI_WITHOUT_MOVINGAI")
     return DATA
 
 

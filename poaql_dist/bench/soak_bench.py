@@ -21,9 +21,9 @@ from typing import Any
 
 import psutil
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from poaql_dist.config import load_config
+from poaql_dist.storage import write_parquet
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "local.yaml"
 
@@ -63,8 +63,9 @@ def _role(proc: psutil.Process) -> str | None:
     except (psutil.NoSuchProcess, psutil.AccessDenied):
         return None
     if name.startswith("ray::"):
-        # e.g. _RolloutWorker.run; no leading "_" (matplotlib hides such legend labels)
-        return name[len("ray::") :].lstrip("_")
+        # e.g. ray::_RolloutWorker.run -> RolloutWorker: the title names the running method,
+        # which changes from call to call; no leading "_" (matplotlib hides such labels)
+        return name[len("ray::") :].split(".")[0].lstrip("_")
     for daemon in ("raylet", "gcs_server", "dashboard", "log_monitor", "monitor.py"):
         if daemon in cmd:
             return daemon
@@ -196,7 +197,7 @@ def run_soak(
         thread.join(timeout=sample_s)
     # No sample after the training ended: Ray has shut down by then.
     table = pa.Table.from_pylist(rows)
-    pq.write_table(table, out / "rss.parquet")
+    write_parquet(table, out / "rss.parquet")
     _plot(rows, full_at, out / "rss.png")
     if failure:
         raise failure[0]

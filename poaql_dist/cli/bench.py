@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.cli.config_help import add_config_keys_help
 from poaql_dist.errors import UserError
 
 
@@ -173,7 +174,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register `poaql bench` on the top-level subparsers."""
-    p: argparse.ArgumentParser = subparsers.add_parser(
+    p: argparse.ArgumentParser = add_config_keys_help(
+        subparsers,
         "bench",
         help="benchmarks that print JSON figures",
         description="env: agent-steps/s of the batched env with greedy proposals, bans and "
@@ -212,7 +214,8 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="pipeline: a config override for every setting, e.g. --set runtime.worker_nice=10",
+        help="pipeline, soak: a config override (keys listed below) for every setting, e.g. "
+        "--set runtime.worker_nice=10",
     )
     p.add_argument(
         "--replay-ratio", type=float, default=1.0, help="pipeline: replay ratio held (1.0)"

@@ -21,7 +21,9 @@ def add_export_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="write a small evaluate-only copy of a trained checkpoint",
         description="Copy the online networks, resolved config and counters of a checkpoint "
         "(a .pt file, a checkpoints/ folder or a run folder: its newest readable checkpoint) "
-        "into OUT, with the run's config.yaml, metrics.parquet and learning_curves.png. The "
+        "into OUT, with the run's config.yaml, metrics.parquet and learning_curves.png and a "
+        "README.md written from the counters and metrics (env steps, updates, wall time, time "
+        "to quality, the last evaluation, the method's settings). The "
         "copy is a few MB instead of the run's checkpoint with target net and optimiser; "
         "`poaql eval --checkpoint OUT` and `poaql render --checkpoint OUT` take it, "
         "`--resume` does not.",

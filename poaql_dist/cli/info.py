@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from poaql_dist.cli.config_help import add_config_keys_help
 from poaql_dist.errors import UserError
 
 
@@ -41,13 +42,20 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def add_info_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register `poaql info` on the top-level subparsers."""
-    p: argparse.ArgumentParser = subparsers.add_parser(
+    p: argparse.ArgumentParser = add_config_keys_help(
+        subparsers,
         "info",
         help="print the configuration, network parameter counts and versions",
         description="Resolve a config (defaults, --config, --set) and print the env settings "
         "and the parameter counts of every method's networks.",
     )
     p.add_argument("--config", help="a YAML file of overrides")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config key (listed below; repeatable)",
+    )
     p.set_defaults(func=cmd_info)
     return p

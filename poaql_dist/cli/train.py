@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.cli.config_help import add_config_keys_help
 from poaql_dist.errors import UserError
 
 
@@ -48,7 +49,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register `poaql train` on the top-level subparsers."""
-    p: argparse.ArgumentParser = subparsers.add_parser(
+    p: argparse.ArgumentParser = add_config_keys_help(
+        subparsers,
         "train",
         help="train a method (serially, or with Ray rollout workers)",
         description="Train POAQL or a compared method. Rollout, replay and learner run in this "
@@ -61,7 +63,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override one field, e.g. --set train.lr=3e-4 (repeatable)",
+        help="override one config key (listed below), e.g. --set train.lr=3e-4 (repeatable)",
     )
     p.add_argument("--serial", action="store_true", help="run everything in this process")
     p.add_argument("--workers", type=int, default=None, help="Ray rollout workers (0 = serial)")

@@ -128,9 +128,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
             raise UserError(str(exc)) from None
         print(f"wrote {out}")
         return 0
-    import pyarrow.parquet as pq
-
     from poaql_dist.evaluation.runner import combine, write_report
+    from poaql_dist.storage import write_parquet
 
     try:
         table = combine(args.compare)
@@ -138,7 +137,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     out_dir = Path(args.out or "runs/compare")
     out_dir.mkdir(parents=True, exist_ok=True)
-    pq.write_table(table, out_dir / "episodes.parquet")
+    write_parquet(table, out_dir / "episodes.parquet")
     write_report(table, out_dir)
     print(f"wrote {out_dir}/criteria.png, summary.md, summary.json, episodes.parquet")
     return 0

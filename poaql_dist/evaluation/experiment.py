@@ -295,12 +295,12 @@ def run_eval_job(job: EvalJob) -> tuple[str, float]:
 
 def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from poaql_dist.env.config import EnvConfig
     from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
     from poaql_dist.policies.reference import Policy, make_policy
+    from poaql_dist.storage import write_parquet
 
     env = EnvConfig()  # the reference policies play under the default conflict settings
     policy: Policy
@@ -326,9 +326,7 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
         (job.out, pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)),
     ):
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".tmp")
-        pq.write_table(table, tmp)
-        tmp.replace(out)  # a crash never leaves a half-written case behind
+        write_parquet(table, out)  # atomic: a crash never leaves a half-written case behind
     complete = sum(r["complete_rate"] for r in rows) / len(rows)
     success = sum(r["success"] for r in rows) / len(rows)
     took = time.perf_counter() - start

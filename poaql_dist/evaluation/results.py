@@ -31,6 +31,7 @@ from poaql_dist.evaluation.experiment import (
 )
 from poaql_dist.evaluation.runner import read_episodes, summarize
 from poaql_dist.methods import IQL_TEAM, POAQL
+from poaql_dist.storage import write_parquet
 
 
 def _fmt(value: Any, spec: str) -> str:
@@ -407,7 +408,7 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         ]
     if episodes is not None:
         figures.mkdir(parents=True, exist_ok=True)
-        pq.write_table(episodes, figures / "episodes.parquet", compression="zstd")
+        write_parquet(episodes, figures / "episodes.parquet", compression="zstd")
     if notes:  # after the numbers: readers look at the tables first
         lines += ["## Notes", "", notes.strip(), ""]
     grid_rows = [r for (p, c), r in summary.items() if p in grid_policies]

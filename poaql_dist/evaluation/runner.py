@@ -36,6 +36,7 @@ from poaql_dist.evaluation.unfinished import (
     unfinished_rows,
 )
 from poaql_dist.policies.reference import Policy
+from poaql_dist.storage import write_parquet
 
 # Cells of PIBT's per-agent BFS maps (B x N x H x W int32) allowed in one chunk, ~128 MiB:
 # 100 episodes of the 100 x 100, 200-agent case at once would need 800 MB.
@@ -307,9 +308,9 @@ def evaluate(
             why = summarize_unfinished(case_left, len(case_rows), case.agents)
             print(f"  unfinished agents: {json.dumps(why)}", file=sys.stderr)
     table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
-    pq.write_table(table, out / "episodes.parquet")
+    write_parquet(table, out / "episodes.parquet")
     if diagnose:
-        pq.write_table(
+        write_parquet(
             pa.Table.from_pylist(left, schema=UNFINISHED_SCHEMA), out / "unfinished.parquet"
         )
     write_report(table, out)

@@ -1,9 +1,11 @@
 """Checkpoints of the runtime: the IO itself lives on the bottom floor (`poaql_dist.storage`,
-re-exported here); this module adds `export_policy`, a small evaluate-only copy of a run.
+re-exported here); this module adds `export_policy`, a small evaluate-only copy of a run with
+a README.md written from its counters and metrics (`runtime.export_readme`).
 """
 
 from __future__ import annotations
 
+import shlex
 import shutil
 from pathlib import Path
 
@@ -34,7 +36,13 @@ EXPORTED_RUN_FILES = ("config.yaml", "metrics.parquet", "learning_curves.png")
 def export_policy(source: str | Path, out_dir: str | Path) -> Path:
     """A small, evaluate-and-render-only copy of a checkpoint (file, checkpoints/ or run dir):
     the online networks, the resolved config and the counters; no target net, optimiser or
-    replay, so it cannot `--resume`. The run's metrics and curves are copied beside it."""
+    replay, so it cannot `--resume`. The run's config, metrics and curves are copied beside
+    it, and README.md says what it is, with the counters and the metrics' numbers."""
+    # Here, not at import: `poaql` imports CheckpointError from this module for every command.
+    import pyarrow.parquet as pq
+
+    from poaql_dist.runtime.export_readme import checkpoint_readme
+
     run_dir = run_dir_of(source)
     out = Path(out_dir)
     # Never write into the run itself (the slim copy would replace its newest checkpoint and
@@ -51,7 +59,12 @@ def export_policy(source: str | Path, out_dir: str | Path) -> Path:
         "counters": data["counters"],
     }
     path = save_checkpoint(out, int(data["counters"]["env_steps"]), slim, keep=1)
-    for name in EXPORTED_RUN_FILES:
-        if (run_dir / name).is_file():
-            shutil.copyfile(run_dir / name, out / name)
+    copied = [name for name in EXPORTED_RUN_FILES if (run_dir / name).is_file()]
+    for name in copied:
+        shutil.copyfile(run_dir / name, out / name)
+    metrics = out / "metrics.parquet"
+    rows = pq.read_table(metrics).to_pylist() if metrics.is_file() else None
+    command = shlex.join(["poaql", "export", str(source), "--out", str(out_dir)])
+    readme = checkpoint_readme(data, path, command, copied, rows)
+    (out / "README.md").write_text(readme)
     return path

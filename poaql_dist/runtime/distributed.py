@@ -60,6 +60,11 @@ class RayParts:
             if os.environ.get("RAY_ADDRESS"):
                 context = ray.init(address="auto", log_to_driver=True)
             else:
+                # Ray's GCS keeps the events of the last 100,000 tasks for its dashboard; a
+                # training makes millions of small calls, and in a 45-minute soak the GCS grew
+                # from 83 to 371 MB. 10,000 keeps the dashboard's task view useful. A user's
+                # own setting wins.
+                os.environ.setdefault("RAY_task_events_max_num_task_in_gcs", "10000")
                 context = ray.init(
                     num_cpus=cfg.runtime.workers + cfg.runtime.learners + 1,
                     include_dashboard=True,

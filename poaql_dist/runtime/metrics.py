@@ -1,15 +1,16 @@
-"""Training metrics as rows in `metrics.parquet` (pyarrow), rewritten on every flush so a
-crash loses at most the rows since the last flush."""
+"""Training metrics as rows in `metrics.parquet` (pyarrow), rewritten atomically on every
+flush (`storage.write_parquet`) so a crash loses at most the rows since the last flush."""
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from poaql_dist.storage import write_parquet
 
 
 class MetricsWriter:
@@ -31,6 +32,4 @@ class MetricsWriter:
         for row in self.rows:
             columns.update(dict.fromkeys(row))
         table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in self.rows])
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        pq.write_table(table, tmp)
-        os.replace(tmp, self.path)
+        write_parquet(table, self.path)
