@@ -243,6 +243,18 @@ PrintMotd no
 """
 
 
+def _tmp_tops() -> list[Path]:
+    """The top folders under /tmp that hold this checkout or its venv (none normally)."""
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    tops = set()
+    for path in (repo, Path(sys.prefix).resolve()):
+        if path.is_relative_to("/tmp") and len(path.parts) > 2:
+            tops.add(Path("/tmp") / path.parts[2])
+    return sorted(tops)
+
+
 class SshNode:
     """One cluster machine: an sshd in network namespace `netns`, bound to `ip`, in a PID and
     mount namespace of its own, where /tmp is `folder`/tmp and the user's home `folder`/home
@@ -281,7 +293,16 @@ class SshNode:
         Path("/run/sshd").mkdir(mode=0o755, exist_ok=True)  # sshd's privilege separation dir
         check = subprocess.run(["/usr/sbin/sshd", "-t", "-f", str(config)], capture_output=True)
         assert check.returncode == 0, check.stderr.decode()
-        boot = 'mount --bind "$1" /etc/passwd && mount --bind "$2" /tmp && exec /usr/sbin/sshd -D -e -f "$3"'
+        # The node gets its own /tmp; a checkout or venv that lives under this machine's /tmp
+        # (a CI clone in /tmp/...) stays visible at the same path inside it.
+        keep = ""
+        for top in _tmp_tops():
+            (tmp / top.name).mkdir(exist_ok=True)
+            keep += f'mount --bind "{top}" "$2/{top.name}" && '
+        boot = (
+            f'mount --bind "$1" /etc/passwd && {keep}mount --rbind "$2" /tmp && '
+            'exec /usr/sbin/sshd -D -e -f "$3"'
+        )
         cmd = ["ip", "netns", "exec", self.netns]
         # --kill-child: if unshare dies, so does the node's PID 1, and with it the whole node.
         cmd += ["unshare", "--pid", "--fork", "--kill-child", "--mount-proc", "--"]
