@@ -283,7 +283,7 @@ class RayParts:
 
     def replay_sizes(self) -> tuple[int, int]:
         stats = self.ray.get([s.stats.remote() for s in self.shards])
-        self.rejected = sum(s["rejected"] for s in stats)
+        # (rejections are counted every step by _restart_rejected_workers)
         return sum(s["ego"] for s in stats), sum(s["alt"] for s in stats)
 
     def extra_metrics(self) -> dict[str, float]:
