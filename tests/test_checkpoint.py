@@ -8,9 +8,6 @@ import itertools
 import json
 import os
 import shutil
-import signal
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +26,7 @@ from poaql_dist.runtime.checkpoint import (
     save_checkpoint,
 )
 from poaql_dist.runtime.driver import Trainer, epsilon_at
+from tests.crashing import run_killed
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
@@ -99,43 +97,6 @@ def test_a_failed_write_leaves_the_previous_checkpoints_intact(
 
 
 # ---- torn writes: SIGKILL during a save leaves the previous checkpoint loadable ---------------
-FS_CALLS = ("replace", "unlink", "fsync")
-
-
-def _run_killed(fn: Callable[[], None], at_call: int | None = None, after_s: float = 0.0) -> bool:
-    """Run `fn` in a forked child and SIGKILL it at its `at_call`-th file-system call (os.replace,
-    os.unlink, os.fsync), or `after_s` seconds in. True if it died (tests/test_replay.py has the
-    same helper for replay snapshots)."""
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into pytest
-        code = 0
-        try:
-            if at_call is not None:
-                calls = itertools.count()
-
-                def hook(real: Callable[..., Any]) -> Callable[..., Any]:
-                    def hooked(*args: Any, **kw: Any) -> Any:
-                        if next(calls) == at_call:
-                            os.kill(os.getpid(), signal.SIGKILL)
-                        return real(*args, **kw)
-
-                    return hooked
-
-                for name in FS_CALLS:
-                    setattr(os, name, hook(getattr(os, name)))
-            fn()
-        except BaseException:
-            code = 3
-        os._exit(code)
-    if at_call is None:
-        time.sleep(after_s)
-        os.kill(pid, signal.SIGKILL)
-    _, status = os.waitpid(pid, 0)
-    if os.WIFSIGNALED(status):
-        assert os.WTERMSIG(status) == signal.SIGKILL
-        return True
-    assert os.WEXITSTATUS(status) == 0, "the save raised in the child"
-    return False
 
 
 def _big(k: int) -> dict[str, Any]:
@@ -161,7 +122,7 @@ def test_a_kill_at_any_step_of_a_save_leaves_the_previous_checkpoint(tmp_path: P
     save_checkpoint(tmp_path, 300, _payload(300))
     outcomes = []
     for step in itertools.count():
-        died = _run_killed(lambda: save_checkpoint(tmp_path, 400, _payload(400)), at_call=step)
+        died = run_killed(lambda: save_checkpoint(tmp_path, 400, _payload(400)), at_call=step)
         newest = load_latest(tmp_path)["counters"]["env_steps"]
         steps = _all_loadable(tmp_path)
         assert newest in (300, 400) and steps[-1] == newest and len(steps) in (3, 4)
@@ -187,7 +148,7 @@ def test_a_kill_at_random_times_during_saves_leaves_loadable_checkpoints(tmp_pat
             for k in itertools.count(start):
                 save_checkpoint(tmp_path, k, _big(k))
 
-        assert _run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.15)))
+        assert run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.15)))
         steps = _all_loadable(tmp_path)
         assert steps and load_latest(tmp_path)["counters"]["env_steps"] == steps[-1]
         newest.append(steps[-1])

@@ -6,11 +6,7 @@ from __future__ import annotations
 import itertools
 import os
 import shutil
-import signal
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -31,6 +27,7 @@ from poaql_dist.learning.samples import (
     unflatten,
 )
 from tests.conftest import TINY
+from tests.crashing import run_killed
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
@@ -206,42 +203,6 @@ def test_concat_and_take_are_inverse(samples) -> None:
 
 
 # ---- torn writes: SIGKILL during a snapshot leaves a loadable one ------------------------------
-FS_CALLS = ("replace", "unlink", "fsync")
-
-
-def _run_killed(fn: Callable[[], None], at_call: int | None = None, after_s: float = 0.0) -> bool:
-    """Run `fn` in a forked child and SIGKILL it at its `at_call`-th file-system call (os.replace,
-    os.unlink, os.fsync: the steps of a save), or `after_s` seconds in. True if it died."""
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into pytest
-        code = 0
-        try:
-            if at_call is not None:
-                calls = itertools.count()
-
-                def hook(real: Callable[..., Any]) -> Callable[..., Any]:
-                    def hooked(*args: Any, **kw: Any) -> Any:
-                        if next(calls) == at_call:
-                            os.kill(os.getpid(), signal.SIGKILL)
-                        return real(*args, **kw)
-
-                    return hooked
-
-                for name in FS_CALLS:
-                    setattr(os, name, hook(getattr(os, name)))
-            fn()
-        except BaseException:
-            code = 3
-        os._exit(code)
-    if at_call is None:
-        time.sleep(after_s)
-        os.kill(pid, signal.SIGKILL)  # a child that already exited is a zombie: still fine
-    _, status = os.waitpid(pid, 0)
-    if os.WIFSIGNALED(status):
-        assert os.WTERMSIG(status) == signal.SIGKILL
-        return True
-    assert os.WEXITSTATUS(status) == 0, "the save raised in the child"
-    return False
 
 
 def _which(states: list[Replay], directory: Path) -> int:
@@ -264,7 +225,7 @@ def test_a_kill_at_any_step_of_a_snapshot_leaves_a_loadable_one(samples, tmp_pat
     old.save(directory)
     killed_at = []
     for step in itertools.count():
-        died = _run_killed(lambda: new.save(directory), at_call=step)
+        died = run_killed(lambda: new.save(directory), at_call=step)
         loaded = _which([old, new], directory)
         if not died:
             assert loaded == 1  # the save completed
@@ -293,7 +254,7 @@ def test_a_kill_at_random_times_during_snapshots_leaves_a_loadable_one(
     rng = np.random.default_rng(0)
     seen = set()
     for _ in range(12):
-        assert _run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.08)))
+        assert run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.08)))
         seen.add(_which(states, directory))  # one whole save, whichever
     assert len(seen) >= 2  # the kills fell into different saves
 
