@@ -18,11 +18,16 @@ from typing import Any
 import yaml
 
 from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.instance import InstanceError
+from poaql_dist.env.sources import resolve_env
 from poaql_dist.methods import METHOD_NAMES, POAQL, Method, method_of_name
 
 # The `train.method` strings, in the one order of poaql_dist.methods.METHODS.
 METHODS = METHOD_NAMES
 PLACEMENTS = ("PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD")
+# model.heuristic: the paper's Manhattan distance, or the BFS distance on the obstacle map.
+MANHATTAN, COST_TO_GO = "manhattan", "cost_to_go"
+HEURISTICS = (MANHATTAN, COST_TO_GO)
 
 # The paper's Table II row per method (training case: SoC, complete rate, success rate); the
 # default time-to-quality target. evaluation/cases.py keeps the full table of the paper.
@@ -51,6 +56,18 @@ class ModelConfig:
     """Hidden size of the GRU over view differences."""
     head_hidden: int = 128
     """Hidden size of the dueling value and advantage heads."""
+    heuristic: str = MANHATTAN
+    """What the networks add to their output and read as the goal: `manhattan` (the paper:
+    H_e(a) = -(1 + |pos + delta_a - goal|_1), H_a = -|pos_j - goal_j|_1) or `cost_to_go` (the
+    same with the BFS distance on the static obstacle map, agents ignored, and the goal input
+    extended by the direction of a shortest-path step and the BFS distance). Checkpoints
+    trained before this key existed are `manhattan`."""
+
+    def __post_init__(self) -> None:
+        if self.heuristic not in HEURISTICS:
+            raise ConfigError(
+                f"model.heuristic must be one of {', '.join(HEURISTICS)}, got {self.heuristic!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -392,7 +409,15 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     method = data.get("train", {}).get("method", TrainConfig.method)
     if method in METHODS and method_of_name(method).conflict_mode == "penalty":
         data = _merge({"env": {"conflict_mode": "penalty"}}, data)
-    return config_from_dict(data)
+    cfg = config_from_dict(data)
+    # env.map_file / env.instances: read the maps here, where the user's config is built, and
+    # set height x width to their canvas (a saved config is already resolved, so loading a
+    # checkpoint with config_from_dict needs no map file).
+    try:
+        env = resolve_env(cfg.env)
+    except InstanceError as exc:
+        raise ConfigError(str(exc)) from None
+    return cfg if env is cfg.env else dataclasses.replace(cfg, env=env)
 
 
 def save_config(cfg: Config, path: str | Path) -> None:

@@ -44,6 +44,7 @@ def obs_at(t: int, episode: int = 0) -> AgentObs:
         status=np.array([STATUS[t]], np.int8),
         position=np.array([[[0, tid], [1, tid]]], np.int16),
         valid=np.ones((1, 2, 6), bool),
+        goal_dist=np.full((1, 2, 5), 2, np.int16),
         neighbors=np.array([[[1 if sees[0] else -1], [0 if sees[1] else -1]]], np.int16),
     )
 

@@ -1,4 +1,4 @@
-"""Evaluation: fixed-seed cases, batched greedy rollouts against a hand-run loop, reports,
+"""Evaluation: fixed-seed cases, batched greedy rollouts against single-env ones, reports,
 plots and the `poaql eval` / `poaql plot` commands."""
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from poaql_dist.evaluation.cases import (
     train_case,
 )
 from poaql_dist.evaluation.cli import add_eval_parser, add_plot_parser
+from poaql_dist.evaluation.play import play
 from poaql_dist.evaluation.plots import plot_criteria, plot_learning_curves
 from poaql_dist.evaluation.runner import combine, evaluate, evaluate_case, summarize
 from poaql_dist.policies.reference import make_policy
@@ -104,14 +105,9 @@ def test_evaluate_case_matches_a_hand_run_loop() -> None:
     config = EnvConfig(height=6, width=6, density=0.1, num_agents=4)
     policy = make_policy("greedy")
     for row, inst, seed in zip(rows, instances, seeds, strict=True):
+        # One env per episode (the runner batches them); play is checked in test_play.py.
         env = WarehouseEnv(config, 1, fixed_source([inst]), autoreset=False)
-        obs = env.reset(seed=[seed])
-        stats = []
-        while not env.done.all():
-            res = env.step(*policy.act(env, obs))
-            obs = res.obs
-            stats += res.episodes
-        (s,) = stats
+        (s,) = play(env, policy, [seed]).episodes
         assert (row["soc"], row["complete_rate"], row["success"]) == (
             s.soc,
             s.complete_rate,

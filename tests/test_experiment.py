@@ -187,6 +187,13 @@ def test_eval_jobs_and_report_agree_with_the_runner(tmp_path: Path) -> None:
         "greedy",
         "pibt",
     }
+    # Beside episodes.parquet, the other tables' inputs (tests/test_results_md.py).
+    undone_rows = pq.read_table(tmp_path / "art" / "unfinished.parquet").to_pylist()
+    assert [(r["policy"], r["carried_over"]) for r in undone_rows] == [
+        ("greedy", None),
+        ("pibt", None),
+    ]
+    assert pq.read_table(tmp_path / "art" / "training.parquet").num_rows == 0  # no training
     greedy = summary[("greedy", case.name)]
     gap = greedy["soc"] / pibt["soc"]
     assert f"x{gap:.2f}PIBT" in text and not math.isnan(gap)
@@ -252,6 +259,7 @@ def test_train_stage_trains_to_the_budget_then_skips(tmp_path: Path) -> None:
 def test_report_only_invocations_are_listed_but_not_logged(tmp_path: Path) -> None:
     common = ["experiment", "paper", "--root", str(tmp_path / "exp"), "--no-maps"]
     out = ["--results", str(tmp_path / "R.md"), "--artifacts", str(tmp_path / "art")]
+    out.append("--allow-dirty")  # this checkout may have uncommitted changes (test_results_md)
     assert main([*common, "--stage", "eval", "--only", "nobody", "--methods", ""]) == 0
     log = (tmp_path / "exp" / "commands.txt").read_text()
     assert log.count("poaql experiment paper") == 1 and "--only nobody" in log
@@ -262,8 +270,8 @@ def test_report_only_invocations_are_listed_but_not_logged(tmp_path: Path) -> No
     assert text.count("(this report)") == 1 and "--only nobody" in text
 
 
-def test_goal_checks_count_a_rate_of_exactly_the_threshold_as_met(tmp_path: Path) -> None:
-    from poaql_dist.evaluation.results import goal_lines
+def test_goal_checks_count_a_rate_of_exactly_the_threshold_as_met() -> None:
+    from poaql_dist.evaluation.goals import goal_lines
 
     # 3,960 of 4,000 tasks complete is the goal's 0.99; the mean of the per-episode rates
     # (here 60 episodes of 40/40 and 40 of 39/40, as one 40x40 evaluation had) is 0.98999...
@@ -273,9 +281,34 @@ def test_goal_checks_count_a_rate_of_exactly_the_threshold_as_met(tmp_path: Path
     big = {"soc": 1514.1, "complete_rate": mean, "success_rate": 0.69, "episodes": 100}
     train = {"soc": 137.2, "complete_rate": 0.98, "success_rate": 0.84, "episodes": 100}
     summary = {("poaql", "10x10-d0.2-n10"): train, ("poaql", "40x40-d0.2-n40"): big}
-    lines = goal_lines(Plan(root=tmp_path, methods=("poaql",)), summary)
+    lines = goal_lines(summary)
     assert any("Table II" in line and "**met**" in line for line in lines)
     assert any("complete rate >= 0.99 on 40x40-d0.2-n40: **met** (0.990" in line for line in lines)
     summary[("poaql", "40x40-d0.2-n40")] = {**big, "complete_rate": 3959 / 4000}
-    lines = goal_lines(Plan(root=tmp_path, methods=("poaql",)), summary)
+    lines = goal_lines(summary)
     assert any("40x40-d0.2-n40: **NOT met**" in line for line in lines)
+
+
+def test_goal_thresholds_are_the_papers_figures(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The goal checks type no number: they read the paper's figures (cases.PAPER_FIGURES)."""
+    from poaql_dist.evaluation import cases
+    from poaql_dist.evaluation.goals import goal_lines
+
+    figures = dict(cases.PAPER_FIGURES)
+    figures[(10, 0.2, 10, "POAQL")] = (150.0, 0.9, 0.5)
+    figures[(40, 0.2, 40, "POAQL")] = (1511.0, 0.95, 0.64)
+    del figures[(100, 0.2, 100, "POAQL")]
+    monkeypatch.setattr(cases, "PAPER_FIGURES", figures)
+    train = {"soc": 140.0, "complete_rate": 0.91, "success_rate": 0.6, "episodes": 100}
+    big = {"soc": 1600.0, "complete_rate": 0.96, "success_rate": 0.1, "episodes": 100}
+    summary = {
+        ("poaql", "10x10-d0.2-n10"): train,
+        ("poaql", "40x40-d0.2-n40"): big,
+        ("poaql", "100x100-d0.2-n100"): big,
+    }
+    lines = goal_lines(summary)
+    assert "(SoC <= 150, complete >= 0.9, success >= 0.5): **met**" in lines[0]
+    assert [line for line in lines if "complete rate >=" in line] == [
+        "- POAQL complete rate >= 0.95 on 40x40-d0.2-n40: **met** (0.9600 over 100 episodes; "
+        "success 0.10 (paper 0.64))"
+    ]

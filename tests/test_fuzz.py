@@ -61,6 +61,7 @@ OUT_OF_RANGE: dict[str, list[int]] = {
     "valid": [2, 3, 255],
     "observed": [2, 128, 255],
     "obstacle_history": [-1],
+    "goal_dist": [-2, H * H + 1, 1000, 32767, -32768],
 }
 # Floats no return or discount can hold (in-range ones, 1e-30 say, are the in-range case).
 SPECIAL_FLOATS = [np.nan, -np.nan, np.inf, -np.inf, 1e30, -1e30, 3.4e38, -3.4e38, 7.0, -1e6]
@@ -164,7 +165,7 @@ def one_inconsistent_value(
         "view": (0, 4), "status": (0, 2), "action": (0, 5), "next_action": (0, 5),
         "action_history": (-1, 5), "goal_offset": (-(H - 1), H - 1), "position": (0, H - 1),
         "relative": (-R, R), "next_relative": (-(H - 1), H - 1), "valid": (0, 1),
-        "observed": (0, 1), "obstacle_history": (0, 255),
+        "observed": (0, 1), "obstacle_history": (0, 255), "goal_dist": (-1, H * H),
     }[name]  # fmt: skip
 
     def fn(a: np.ndarray) -> None:

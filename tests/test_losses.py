@@ -57,6 +57,7 @@ def record(ids: list, status: list) -> AgentRecord:
         status=np.asarray(status, np.int8),
         position=np.stack([ids_a, np.zeros_like(ids_a)], axis=-1),
         valid=np.ones((*lead, 6), bool),
+        goal_dist=np.zeros((*lead, 5), np.int16),
     )
 
 

@@ -16,11 +16,12 @@ import pytest
 import torch
 
 from poaql_dist.config import Config, load_config
-from poaql_dist.learning.replay import Replay
+from poaql_dist.errors import UserError
+from poaql_dist.learning.replay import Replay, SnapshotLayoutError
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import flatten
 from poaql_dist.runtime.services import Coordinator, ReplayServer
-from poaql_dist.runtime.wire import encode_chunk
+from poaql_dist.runtime.wire import SCHEMA_VERSION, encode_chunk
 from tests.conftest import TINY
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
@@ -122,7 +123,8 @@ def _malformed(cfg: Config, chunk: Chunk) -> dict[str, bytes]:
         edit(message)
         return msgpack.packb(message, use_bin_type=True)
 
-    out["wrong schema"] = edited(lambda m: m.update(schema=2))
+    out["wrong schema"] = edited(lambda m: m.update(schema=SCHEMA_VERSION + 1))
+    out["schema 1"] = edited(lambda m: m.update(schema=1))  # before goal_dist
     out["missing worker"] = edited(lambda m: m["meta"].pop("worker"))
     out["wrong dtype"] = edited(lambda m: m["ego"]["arrays"][0].__setitem__(1, "|i1"))
     out["extra array"] = edited(
@@ -297,6 +299,37 @@ def test_snapshot_restores_sizes(cfg: Config, chunks: list[Chunk], tmp_path: Pat
     # A restored shard goes on taking chunks.
     assert restored.add_encoded(encode_chunk(chunks[0]))["accepted"]
     assert restored.stats()["inserted"] == s0["inserted"] + _n(chunks[0])
+
+
+def _drop_goal_dist(replay: Replay) -> None:
+    """Make `replay` hold what a version before goal_dist stored: records without it."""
+    for buf in (replay.ego, replay.alt):
+        keep = [k for k, n in enumerate(buf.names) if not n.endswith(".goal_dist")]
+        assert len(keep) == len(buf.names) - 2  # obs.goal_dist and next_obs.goal_dist
+        buf.names = [buf.names[k] for k in keep]
+        buf.storage = [buf.storage[k] for k in keep]
+
+
+def test_a_snapshot_without_goal_dist_fails_on_resume_with_one_line(
+    cfg: Config, chunks: list[Chunk], tmp_path: Path
+) -> None:
+    server = ReplayServer(cfg)
+    for c in chunks:
+        server.add_encoded(encode_chunk(c))
+    _drop_goal_dist(server.replay)
+    snap = tmp_path / "replay"
+    server.snapshot(str(snap))
+    with pytest.raises(SnapshotLayoutError) as info:
+        ReplayServer(cfg, 0, str(snap))
+    message = str(info.value)
+    assert isinstance(info.value, UserError) and isinstance(info.value, ValueError)
+    assert "\n" not in message and len(message) < 400, message  # one line for `poaql train`
+    assert str(snap) in message and "EgoSamples lacks obs.goal_dist, next_obs.goal_dist" in message
+    # Not a torn write: an older pair beside it is not loaded in its place.
+    (snap / "ego.arrow").rename(snap / "ego.prev.arrow")
+    (snap / "alt.arrow").rename(snap / "alt.prev.arrow")
+    with pytest.raises(SnapshotLayoutError, match="goal_dist"):
+        Replay(100).load(snap)
 
 
 def test_no_snapshot_means_a_fresh_shard(cfg: Config, tmp_path: Path) -> None:

@@ -1,7 +1,8 @@
 """Value-level chunk validation (runtime/validation.py, called by wire.decode_chunk): real
 chunks of every method are accepted; each kind of value no env can produce (a code out of
-range, a NaN return, a valid mask that disagrees with the view, a goal that moves, forged
-metadata, forged msgpack lengths) is a `WireError` with its reason code."""
+range, a NaN return, a valid mask that disagrees with the view, goal distances that disagree
+with the goal or each other, a goal that moves, forged metadata, forged msgpack lengths) is a
+`WireError` with its reason code."""
 
 from __future__ import annotations
 
@@ -88,6 +89,7 @@ VARIANTS = [
     ("poaql", ["env.max_steps=4", "env.max_neighbors=1", "env.num_agents=5"]),
     ("poaql", ["env.fov=3", "train.gamma=0.9", "env.loading_steps=1"]),
     ("poaql", ["env.height=5", "env.width=9", "env.fov=7", "train.bootstrap=greedy"]),
+    ("poaql", ["env.height=8", "env.width=8", "env.density=0.3"]),  # detours: BFS > Manhattan
 ]
 
 
@@ -165,6 +167,10 @@ RANGE_CASES = [
     ("ego", "next_obs.position", _set((0, 1), -1), "position"),
     ("alt", "obs.position", _set((0, 0), 6), "position"),
     ("ego", "obs.valid", _set_byte((0, 4), 2), "valid"),
+    ("ego", "obs.goal_dist", _set((0, 0), -2), "goal_dist"),  # -1 is the only negative
+    ("alt", "next_obs.goal_dist", _set((-1, 4), 37), "goal_dist"),  # > 6 x 6 cells
+    ("ego", "next_obs.goal_dist", _set((0, 2), 32767), "goal_dist"),
+    ("alt", "obs.goal_dist", _set((0, 1), -32768), "goal_dist"),
     ("alt", "observed", _set_byte(0, 7), "observed"),
     ("ego", "action", _set(0, 6), "action"),
     ("alt", "action", _set(0, -1), "action"),
@@ -254,6 +260,79 @@ def test_the_goal_is_on_the_map(poaql) -> None:
     s = _first(pos[:, 0] <= 4)  # an offset of -(row + 1) is in range but points off the map
     edited = _edit(chunk, "ego", "obs.goal_offset", _set((s, 0), -(int(pos[s, 0]) + 1)))
     assert _reason(cfg, encode_chunk(edited)) == "goal"
+
+
+# ---- goal distances ------------------------------------------------------------------------------
+def test_real_goal_distances_exercise_every_rule(poaql) -> None:
+    """The clean chunk has what the rules tell apart: blocked neighbours (-1), agents on their
+    goal (0) and off it, neighbours one step nearer and one step farther."""
+    cfg, chunk = poaql
+    for samples in (chunk.ego, chunk.alt):
+        for rec in (samples.obs, samples.next_obs):
+            d = rec.goal_dist
+            assert d.dtype == np.int16 and d.shape[1:] == (5,)
+            on_goal = (rec.goal_offset == 0).all(-1)
+            assert ((d[:, 4] == 0) == on_goal).all() and (d[:, 4] >= 0).all()
+            assert (d[:, 4] >= np.abs(rec.goal_offset.astype(int)).sum(-1)).all()
+            near = d[:, :4].astype(int)
+            assert ((near == -1) | (np.abs(near - d[:, 4:].astype(int)) == 1)).all()
+    d = np.concatenate([chunk.ego.obs.goal_dist, chunk.alt.obs.goal_dist]).astype(int)
+    assert (d[:, :4] == -1).any() and (d[:, 4] == 0).any() and (d[:, 4] > 0).any()
+    assert (d[:, :4] == d[:, 4:] - 1).any() and (d[:, :4] == d[:, 4:] + 1).any()
+    validation.check_chunk(validation.limits_of(cfg), chunk)
+
+
+def test_the_agent_stands_on_a_free_cell(poaql) -> None:
+    cfg, chunk = poaql
+    for kind, name in (("ego", "obs.goal_dist"), ("alt", "next_obs.goal_dist")):
+        edited = _edit(chunk, kind, name, _set((0, 4), -1))
+        assert _reason(cfg, encode_chunk(edited)) == "goal_dist_cell"
+
+
+def test_the_distance_is_0_exactly_on_the_goal(poaql) -> None:
+    cfg, chunk = poaql
+    rec = chunk.ego.next_obs
+    on_goal = (rec.goal_offset == 0).all(-1)
+    away = _first(~on_goal)
+    edited = _edit(chunk, "ego", "next_obs.goal_dist", _set((away, 4), 0))
+    assert _reason(cfg, encode_chunk(edited)) == "goal_dist_zero"
+    alt_on_goal = (chunk.alt.next_obs.goal_offset == 0).all(-1)
+    recs = [("ego", "next_obs", on_goal), ("alt", "next_obs", alt_on_goal)]
+    kind, part, mask = next((k, p, m) for k, p, m in recs if m.any())
+    edited = _edit(chunk, kind, f"{part}.goal_dist", _set((_first(mask), 4), 1))
+    assert _reason(cfg, encode_chunk(edited)) == "goal_dist_zero"
+
+
+def test_no_path_is_shorter_than_manhattan(poaql) -> None:
+    """Every distance of the record one step from the goal (as if a shortcut existed): the
+    neighbours stay one step apart, only Manhattan catches it."""
+    cfg, chunk = poaql
+    rec = chunk.alt.obs
+    manhattan = np.abs(rec.goal_offset.astype(int)).sum(-1)
+    s = _first(manhattan >= 2)
+    shift = int(rec.goal_dist[s, 4]) - 1
+
+    def fn(a: np.ndarray) -> None:
+        a[s] = np.where(a[s] >= 0, a[s] - shift, -1)
+
+    edited = _edit(chunk, "alt", "obs.goal_dist", fn)
+    assert _reason(cfg, encode_chunk(edited)) == "goal_dist_manhattan"
+
+
+def test_a_neighbour_is_one_step_nearer_or_farther(poaql) -> None:
+    cfg, chunk = poaql
+    d = chunk.ego.obs.goal_dist
+    s, k = (int(i) for i in np.argwhere(d[:, :4] >= 0)[0])
+    for value in (int(d[s, 4]), int(d[s, 4]) + 3):  # the same distance, or three steps more
+        edited = _edit(chunk, "ego", "obs.goal_dist", _set((s, k), value))
+        assert _reason(cfg, encode_chunk(edited)) == "goal_dist_step"
+    # VDN's joint samples: the rule sees every agent of the [S, N] record.
+    vdn = _cfg("vdn")
+    vchunk = _chunks(vdn, 1)[0]
+    dv = vchunk.ego.next_obs.goal_dist  # [S, N, 5]: the joint layout flattens agents
+    s, n, k = (int(i) for i in np.argwhere(dv[..., :4] >= 0)[-1])
+    edited = _edit(vchunk, "ego", "next_obs.goal_dist", _set((s, n, k), int(dv[s, n, 4]) + 2))
+    assert _reason(vdn, encode_chunk(edited)) == "goal_dist_step"
 
 
 def test_obs_and_next_obs_are_one_agent(poaql) -> None:
@@ -446,7 +525,7 @@ def test_a_forged_array_length_inside_a_real_message_is_rejected(poaql) -> None:
     assert payload[header_at] in (0xC5, 0xC6)
     forged = payload[:header_at] + b"\xc6\x7f\xff\xff\xff" + payload[at:]
     assert _reason(cfg, forged) == "msgpack"  # 2 GiB announced, the payload ends first
-    key = b"\xa6arrays\xdc"  # the egoistic list of 18 arrays (array 16)
+    key = b"\xa6arrays\xdc"  # the egoistic list of 20 arrays (array 16)
     at = payload.index(key) + len(key)
     forged = payload[:at] + b"\xff\xff" + payload[at + 2 :]  # a list of 65,535
     assert _reason(cfg, forged) == "size"

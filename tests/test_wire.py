@@ -1,6 +1,7 @@
 """The chunk wire format: real rollout chunks round-trip bit for bit, and every kind of defect
 (garbage, truncation, another schema version, missing fields, wrong dtypes or shapes, short
-data, extra arrays) is a `WireError`, never a crash or a silently wrong chunk."""
+data, extra arrays) is a `WireError`, never a crash or a silently wrong chunk. Schema 2 added the
+agent records' `goal_dist`; a stored sample stays under 1 KiB."""
 
 from __future__ import annotations
 
@@ -14,8 +15,9 @@ import pytest
 import torch
 
 from poaql_dist.config import Config, load_config
+from poaql_dist.learning.replay import RingBuffer
 from poaql_dist.learning.rollout import Chunk, Rollout
-from poaql_dist.learning.samples import flatten
+from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten
 from poaql_dist.runtime.wire import (
     SCHEMA_VERSION,
     WireError,
@@ -105,6 +107,14 @@ def test_round_trip_is_bit_exact(chunks, method: str) -> None:
     back = decode_chunk(cfg, encode_chunk(chunk))
     _assert_same_chunk(chunk, back)
     assert back.worker != 0 and back.policy_version > 0  # the fixture set real values
+    for samples, got in ((chunk.ego, back.ego), (chunk.alt, back.alt)):
+        if samples is None:
+            continue
+        for part in ("obs", "next_obs"):  # schema 2: the goal distances travel too
+            sent, received = getattr(samples, part).goal_dist, getattr(got, part).goal_dist
+            assert received.dtype == np.int16 and received.shape[-1] == 5
+            assert np.array_equal(sent, received)
+            assert (received[..., 4] >= 0).all()  # real values, not zeros or padding
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -162,6 +172,30 @@ def test_bytes_per_sample_on_the_wire(chunks) -> None:
     print("\nwire bytes per sample (6x6, 3 agents, fov 9, history 10):\n" + "\n".join(lines))
 
 
+def _layout_bytes(cfg: Config, kind: str) -> int:
+    return sum(np.dtype(d).itemsize * int(np.prod(s)) for _, d, s in expected_layout(cfg, kind))
+
+
+def test_a_stored_sample_of_the_default_config_fits_in_1_kib(chunks) -> None:
+    """The replay stores exactly the wire arrays: with goal_dist (2 records x 10 B) a sample of
+    the default config (fov 9, history 10) is 484 B egoistic, 493 B altruistic."""
+    default = load_config(None)
+    ego, alt = _layout_bytes(default, "ego"), _layout_bytes(default, "alt")
+    print(f"\nstored bytes per sample ({default.train.method}, fov {default.env.fov}, history "
+          f"{default.env.history}): {ego} B egoistic, {alt} B altruistic")  # fmt: skip
+    assert ego <= 1024 and alt <= 1024
+    # goal_dist is in the layout, 10 bytes per record, twice per sample.
+    names = [n for n, _, _ in expected_layout(default, "ego")]
+    assert "obs.goal_dist" in names and "next_obs.goal_dist" in names
+    # The layout's bytes are what a replay buffer really allocates per sample (TINY keeps the
+    # default fov and history, so its samples are the default's size).
+    cfg, chunk = chunks["poaql"]
+    for kind, samples, t in (("ego", chunk.ego, EgoSamples), ("alt", chunk.alt, AltSamples)):
+        buf = RingBuffer(8, t)
+        buf.add(samples)
+        assert buf.bytes_per_sample == _layout_bytes(cfg, kind) == (ego if kind == "ego" else alt)
+
+
 # ---- rejections -------------------------------------------------------------------------------
 def test_random_bytes_are_rejected(chunks) -> None:
     cfg, _ = chunks["poaql"]
@@ -194,7 +228,8 @@ def test_truncated_messages_are_rejected(chunks, method: str) -> None:
 
 def test_wrong_schema_version_is_rejected(chunks) -> None:
     cfg, chunk = chunks["poaql"]
-    for version in (0, SCHEMA_VERSION + 1, "1", None, 1.5):
+    assert SCHEMA_VERSION == 2  # 2 added the records' goal_dist
+    for version in (0, 1, SCHEMA_VERSION + 1, "2", None, 1.5, 2.0, True):
         message = _message(encode_chunk(chunk))
         message["schema"] = version
         with pytest.raises(WireError, match="schema"):
@@ -207,6 +242,32 @@ def test_wrong_schema_version_is_rejected(chunks) -> None:
     message["kind"] = "weights"
     with pytest.raises(WireError):
         decode_chunk(cfg, _pack(message))
+
+
+def _version_1(message: dict[str, Any]) -> dict[str, Any]:
+    """A message as schema 1 wrote it: no goal_dist arrays."""
+    old = copy.deepcopy(message)
+    for kind in ("ego", "alt"):
+        if old.get(kind):
+            arrays = old[kind]["arrays"]
+            old[kind]["arrays"] = [a for a in arrays if not a[0].endswith(".goal_dist")]
+    old["schema"] = 1
+    return old
+
+
+def test_a_version_1_message_is_rejected_as_schema(chunks) -> None:
+    cfg, chunk = chunks["poaql"]
+    message = _message(encode_chunk(chunk))
+    old = _version_1(message)
+    assert len(old["ego"]["arrays"]) == len(message["ego"]["arrays"]) - 2
+    with pytest.raises(WireError) as info:
+        decode_chunk(cfg, _pack(old))
+    assert info.value.reason == "schema" and "expected 2" in str(info.value)
+    # Relabelled as version 2, the old layout still fails: its arrays are one record field short.
+    old["schema"] = SCHEMA_VERSION
+    with pytest.raises(WireError) as info:
+        decode_chunk(cfg, _pack(old))
+    assert info.value.reason == "layout" and "arrays" in str(info.value)
 
 
 @pytest.mark.parametrize(
@@ -262,6 +323,8 @@ def _array(message: dict[str, Any], kind: str, name: str) -> list[Any]:
         ("ego", "action", "|u1", 1),  # same size, other signedness
         ("alt", "relative", "<i4", 4),
         ("alt", "observed", "|u1", 1),
+        ("ego", "obs.goal_dist", "<u2", 2),  # same size, other signedness
+        ("alt", "next_obs.goal_dist", ">i2", 2),  # same size, other byte order
         ("ego", "ret", "float32", 4),  # not a dtype string of the schema
     ],
 )
@@ -310,7 +373,9 @@ def test_a_chunk_of_another_config_is_rejected(chunks) -> None:
 )
 def test_a_wrong_shape_is_rejected(chunks, shape_of) -> None:
     cfg, chunk = chunks["poaql"]
-    for kind, name in (("ego", "obs.obstacle_history"), ("alt", "relative"), ("ego", "ret")):
+    cases = (("ego", "obs.obstacle_history"), ("alt", "relative"), ("ego", "ret"),
+             ("ego", "next_obs.goal_dist"))  # fmt: skip
+    for kind, name in cases:
         message = _message(encode_chunk(chunk))
         item = _array(message, kind, name)
         item[2] = shape_of(item[2])

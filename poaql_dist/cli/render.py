@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from poaql_dist.errors import UserError
@@ -11,7 +10,6 @@ from poaql_dist.errors import UserError
 if TYPE_CHECKING:
     from poaql_dist.env.batched import WarehouseEnv
     from poaql_dist.env.config import EnvConfig
-    from poaql_dist.policies.reference import Policy
 
 
 def _env_args(p: argparse.ArgumentParser) -> None:
@@ -64,33 +62,23 @@ def _instance_env(args: argparse.Namespace, conflicts: EnvConfig | None = None) 
 
 
 def cmd_render(args: argparse.Namespace) -> int:
+    from poaql_dist.env.config import EnvConfig
+    from poaql_dist.evaluation.play import policy_from
     from poaql_dist.render import render_rollout
 
-    policy: Policy
-    conflicts: EnvConfig | None = None
-    if args.checkpoint:
-        from poaql_dist.policies.learned import load_policy_and_env
-        from poaql_dist.runtime.checkpoint import CheckpointError
-
-        try:
-            policy, conflicts = load_policy_and_env(args.checkpoint)  # under its own settings
-        except CheckpointError as exc:
-            raise UserError(str(exc)) from None
-        label = f"checkpoint {Path(args.checkpoint).name}"
-    else:
-        from poaql_dist.policies.reference import make_policy
-
-        try:
-            policy = make_policy(args.policy, seed=args.seed)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-        label = args.policy
+    # A checkpoint (which wins over --policy) plays under its own conflict settings.
+    chosen = policy_from(
+        None if args.checkpoint else args.policy, args.checkpoint or None, seed=args.seed
+    )
+    conflicts = EnvConfig(conflict_mode=chosen.conflict_mode, penalty_rule=chosen.penalty_rule)
     try:
         env = _instance_env(args, conflicts)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     try:
-        out = render_rollout(env, policy.act, args.out, label, args.seed, args.max_frames)
+        out = render_rollout(
+            env, chosen.policy.act, args.out, chosen.label, args.seed, args.max_frames
+        )
     except ValueError as exc:
         raise UserError(str(exc)) from None
     print(f"wrote {out}")

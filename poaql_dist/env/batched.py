@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -10,13 +10,14 @@ import numpy as np
 
 from poaql_dist.env import kernels
 from poaql_dist.env.config import EnvConfig
-from poaql_dist.env.distances import lower_bound
+from poaql_dist.env.distances import distance_maps, lower_bound
 from poaql_dist.env.instance import Instance, InstanceError
-from poaql_dist.env.instances import random_instance
-from poaql_dist.env.rules import IDLE, NUM_ACTIONS
+from poaql_dist.env.rules import ACTION_DELTAS, IDLE, NUM_ACTIONS
 
-# Draws the instance of env `index` for its next episode from that env's generator.
-InstanceSource = Callable[[int, np.random.Generator], Instance]
+# InstanceSource (draws env `index`'s next instance from its generator) and random_source live
+# in env/sources.py beside the map-file and mix sources; both are re-exported from here.
+from poaql_dist.env.sources import InstanceSource, source_for
+from poaql_dist.env.sources import random_source as random_source
 
 
 class AgentObs(NamedTuple):
@@ -34,6 +35,10 @@ class AgentObs(NamedTuple):
     status: int8 [B, N] rules.MOVING / LOADING / IDLE.
     position: int16 [B, N, 2] (row, col); pair relative positions derive from it.
     valid: bool [B, N, 6] valid-action masks.
+    goal_dist: int16 [B, N, 5] shortest-path (BFS, obstacles only, agents ignored) distance
+        to the agent's own goal from the cell each of up, down, left, right leads to, and from
+        its own cell (index 4 = stop); -1 where that cell is an obstacle or off the map. The
+        cost-to-go heuristic reads it; 10 bytes per agent.
     neighbors: int16 [B, N, K] indices of the agents inside the field of view (-1 padded).
     """
 
@@ -44,6 +49,7 @@ class AgentObs(NamedTuple):
     status: np.ndarray
     position: np.ndarray
     valid: np.ndarray
+    goal_dist: np.ndarray
     neighbors: np.ndarray
 
     def bytes_per_agent(self) -> float:
@@ -95,15 +101,6 @@ class StepResult(NamedTuple):
     conflict_passes: np.ndarray
 
 
-def random_source(config: EnvConfig) -> InstanceSource:
-    """A new random instance each episode (the training case)."""
-
-    def draw(index: int, rng: np.random.Generator) -> Instance:
-        return random_instance(config.height, config.width, config.density, config.num_agents, rng)
-
-    return draw
-
-
 def fixed_source(instances: Sequence[Instance]) -> InstanceSource:
     """Env b always plays instances[b] (evaluation on fixed instances)."""
 
@@ -132,7 +129,8 @@ class WarehouseEnv:
             raise ValueError(f"batch must be >= 1, got {batch}")
         self.config = config
         self.batch = batch
-        self.source = source or random_source(config)
+        # Random grids, or env.map_file / env.instances on the (resolved) canvas.
+        self.source = source or source_for(config)
         self.autoreset = autoreset
         b, n, h, w = batch, config.num_agents, config.height, config.width
         self._mode = kernels.conflict_mode_code(config.conflict_mode, config.penalty_rule)
@@ -153,6 +151,9 @@ class WarehouseEnv:
         self._obst_hist = np.zeros((b, n, p + 1, (f * f + 7) // 8), dtype=np.uint8)
         self._act_hist = np.full((b, n, p), -1, dtype=np.int8)
         self._valid = np.zeros((b, n, NUM_ACTIONS), dtype=np.bool_)
+        # BFS distance maps from each agent's goal, flat per env, computed once per episode.
+        self._goal_maps = np.full((b, n, h * w), -1, dtype=np.int16)
+        self._cell_deltas = ACTION_DELTAS[:5]  # up, down, left, right, stay
         self._neighbors = np.full((b, n, max(config.neighbor_slots, 0)), -1, dtype=np.int16)
         self._num_neighbors = np.zeros((b, n), dtype=np.int64)
         self._grid_scratch = np.full((h, w), -1, dtype=np.int64)
@@ -204,6 +205,8 @@ class WarehouseEnv:
         self.cost[b] = 0
         self.active[b] = True
         self.lower_bounds[b] = lower_bound(inst.obstacles, inst.starts, inst.goals)
+        maps = distance_maps(inst.obstacles, inst.goals).reshape(cfg.num_agents, -1)
+        self._goal_maps[b] = np.minimum(maps, np.iinfo(np.int16).max)
         self.rng_state[b] = np.uint64(self.generators[b].integers(0, 2**63))
         self._act_hist[b] = -1
 
@@ -234,8 +237,19 @@ class WarehouseEnv:
             status=self.status.copy(),
             position=self.pos.astype(np.int16),
             valid=self._valid.copy(),
+            goal_dist=self._goal_distances(),
             neighbors=self._neighbors.copy(),
         )
+
+    def _goal_distances(self) -> np.ndarray:
+        """int16 [B, N, 5]: each agent's goal distance from its 4 neighbour cells and its own."""
+        h, w = self.config.height, self.config.width
+        cells = self.pos[:, :, None, :] + self._cell_deltas  # [B, N, 5, 2]
+        r, c = cells[..., 0], cells[..., 1]
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        flat = np.where(inside, r * w + c, 0)
+        out = np.take_along_axis(self._goal_maps, flat, axis=2)
+        return np.where(inside, out, np.int16(-1)).astype(np.int16)
 
     def valid_actions(self) -> np.ndarray:
         """bool [B, N, 6] valid-action masks of the current state (a read-only view)."""

@@ -2,12 +2,122 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from poaql_dist.env.rules import CONFLICT_MODES
 
 # Readings of the penalty rule for several movers into one free cell (docs/env.md).
 PENALTY_RULES = ("all_stop", "one_mover")
+
+# The keys of one `env.instances` entry.
+SOURCE_KEYS = ("weight", "map_file", "size", "density")
+
+
+@dataclass(frozen=True)
+class SourceSpec:
+    """One entry of `env.instances`, checked and normalised (poaql_dist/env/sources.py draws
+    from it): a MovingAI map file, or random square grids whose side and density are drawn
+    uniformly from the (inclusive) ranges each episode."""
+
+    weight: float = 1.0
+    """Relative frequency of this source (> 0)."""
+    map_file: str | None = None
+    """A `.map` file (`movingai:NAME` = the benchmark folder); None for a random source."""
+    size: tuple[int, int] | None = None
+    """Random source: range of the square side (an integer side is drawn uniformly)."""
+    density: tuple[float, float] | None = None
+    """Random source: range of the obstacle density; None uses `env.density`."""
+
+
+def _number(value: Any) -> float | None:
+    """A real number (YAML 1.1 reads `1e-9` as a string: accepted), else None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return None
+    return None
+
+
+def _range(value: Any) -> tuple[Any, Any] | None:
+    """(low, high) of a scalar or a two-element list, else None."""
+    if isinstance(value, list | tuple):
+        return (value[0], value[1]) if len(value) == 2 else None
+    return (value, value)
+
+
+def parse_source(entry: Any, where: str, num_agents: int) -> SourceSpec:
+    """Check one `env.instances` entry (a mapping, or a `SourceSpec`) and normalise it.
+
+    Raises a one-line ValueError naming the entry (`where`) for unknown keys, a bad weight,
+    a map file together with size/density, neither of them, bad ranges, or a random grid
+    whose smallest size has fewer cells than the agents need (it could never hold them).
+    """
+    if isinstance(entry, SourceSpec):
+        entry = dataclasses.asdict(entry)
+    if not isinstance(entry, Mapping):
+        raise ValueError(
+            f"{where}: expected a mapping like {{weight: 1, map_file: a.map}} or "
+            f"{{weight: 1, size: [10, 20], density: [0.1, 0.3]}}, got {entry!r}"
+        )
+    unknown = [str(k) for k in entry if k not in SOURCE_KEYS]
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} (valid: {', '.join(SOURCE_KEYS)})")
+    raw_weight = entry.get("weight", 1.0)
+    weight = _number(raw_weight)
+    if weight is None or not 0.0 < weight < math.inf:  # NaN fails too
+        raise ValueError(f"{where}.weight must be a number > 0, got {raw_weight!r}")
+    map_file, size, density = (entry.get(k) for k in ("map_file", "size", "density"))
+    if map_file is not None:
+        if size is not None or density is not None:
+            raise ValueError(
+                f"{where}: map_file cannot be combined with size or density (one source each)"
+            )
+        if not isinstance(map_file, str) or not map_file:
+            raise ValueError(f"{where}.map_file must be a file name, got {map_file!r}")
+        return SourceSpec(weight=weight, map_file=map_file)
+    if size is None:
+        raise ValueError(f"{where}: give map_file (a .map file) or size (a random grid)")
+    sides = _range(size)
+    if (
+        sides is None
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in sides)
+        or not 1 <= sides[0] <= sides[1]
+    ):
+        raise ValueError(
+            f"{where}.size must be a side >= 1 or a range [low, high] of sides with "
+            f"1 <= low <= high, got {size!r}"
+        )
+    lo_side, hi_side = int(sides[0]), int(sides[1])
+    from poaql_dist.env.instances import cells_needed  # here: it imports numba, this module not
+
+    need = cells_needed(num_agents)
+    if lo_side * lo_side < need:
+        agents = "1 agent needs" if num_agents == 1 else f"{num_agents} agents need"
+        raise ValueError(
+            f"{where}: a {lo_side}x{lo_side} grid (the smallest of size {size!r}) has "
+            f"{lo_side * lo_side} cells, fewer than the {need} that {agents}"
+        )
+    densities: tuple[float, float] | None = None
+    if density is not None:
+        pair = _range(density)
+        nums = (_number(pair[0]), _number(pair[1])) if pair is not None else (None, None)
+        lo, hi = nums
+        if lo is None or hi is None or not 0.0 <= lo <= hi < 1.0:
+            raise ValueError(
+                f"{where}.density must be a number or a range [low, high] with "
+                f"0 <= low <= high < 1, got {density!r}"
+            )
+        densities = (lo, hi)
+    return SourceSpec(weight=weight, size=(lo_side, hi_side), density=densities)
 
 
 @dataclass(frozen=True)
@@ -41,6 +151,17 @@ class EnvConfig:
     that stays stop the movers under both. Ignored under `bans`."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
+    map_file: str = ""
+    """A MovingAI `.map` file to train on (`movingai:NAME` = the benchmark maps folder, other
+    relative paths from the current directory); each episode draws env.num_agents random starts
+    and goals in its largest free component. height/width become the map's (docs/env.md)."""
+    instances: tuple[SourceSpec, ...] | None = None
+    """A weighted mix of sources, a list of mappings, one drawn per episode from the env's
+    generator: `[{weight: 2, size: [10, 20], density: [0.1, 0.3]}, {weight: 1, map_file: a.map}]`
+    (weight defaults to 1; random square grids take size and density, uniform in the ranges, a
+    scalar allowed, density defaulting to env.density; or a map file as in env.map_file).
+    height/width become the largest source's, smaller instances are padded with obstacles,
+    every source has env.num_agents agents. None: random grids of height x width."""
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -67,6 +188,26 @@ class EnvConfig:
             )
         if self.max_neighbors < 0:
             raise ValueError(f"env.max_neighbors must be >= 0, got {self.max_neighbors}")
+        if not isinstance(self.map_file, str):
+            raise ValueError(f"env.map_file must be a file name, got {self.map_file!r}")
+        if self.instances is not None:
+            if self.map_file:
+                raise ValueError(
+                    "env.map_file and env.instances are both set: give one (a map file in a "
+                    "mix is an entry {map_file: ...} of env.instances)"
+                )
+            entries: Any = self.instances
+            if not isinstance(entries, list | tuple) or not entries:
+                raise ValueError(
+                    f"env.instances must be a non-empty list of sources, got {entries!r}"
+                )
+            specs = tuple(
+                parse_source(e, f"env.instances[{i}]", self.num_agents)
+                for i, e in enumerate(entries)
+            )
+            # Normalised in place (frozen: hence object.__setattr__) so that YAML lists of
+            # mappings, saved configs and SourceSpec tuples all end as one hashable value.
+            object.__setattr__(self, "instances", specs)
 
     @property
     def horizon(self) -> int:

@@ -97,6 +97,39 @@ def scen_case(scen_file: str | Path, agents: int | None = None) -> EvalCase:
     return EvalCase(name, inst.height, inst.width, density, n, None, str(scen_file))
 
 
+# The real maps of the issue (`poaql experiment paper`), with 16, 32 and 64 agents each.
+REAL_MAPS = ("random-32-32-20.map", "room-32-32-4.map", "maze-32-32-2.map")
+REAL_MAP_AGENTS = (16, 32, 64)
+BEYOND_MAPS = ("den312d.map",)
+"""Real maps evaluated (at REAL_MAP_AGENTS) only for the policies beyond the paper (`--beyond`)
+and the policies they are compared with (plan.BEYOND_COMPARISON): too costly for the rest. The
+paper's real-map table leaves them out; the beyond-the-paper section shows them."""
+
+
+def map_stem(map_file: str | Path) -> str:
+    """The map's name without folder and suffix: `den312d` for `.../den312d.map`."""
+    return Path(map_file).stem
+
+
+def is_beyond_map(map_file: str | Path | None) -> bool:
+    """Whether a case's map file (None for a random map) is one of BEYOND_MAPS."""
+    return map_file is not None and Path(map_file).name in BEYOND_MAPS
+
+
+def table3_cases() -> list[EvalCase]:
+    """The paper's Table III: density 0.2 and one agent per map width, sizes 10, 40, 100."""
+    return [random_case(s, s, 0.2, s) for s in PAPER_SIZES]
+
+
+# Names in the paper's tables: a method's paper label, any other policy's own name.
+_PAPER_NAME = {m.name: m.paper_label for m in METHODS}
+
+
+def paper_name(policy: str) -> str:
+    """The policy's name in the paper's tables (and in RESULTS.md): `POAQL` for `poaql`."""
+    return _PAPER_NAME.get(policy, policy)
+
+
 def paper_key(case: EvalCase) -> tuple[int, float, int] | None:
     """(size, density, agents) when the case is one of the paper's random square cases."""
     if case.map_file or case.scen_file or case.height != case.width:
@@ -114,6 +147,14 @@ def paper_figures_for(row: dict[str, Any]) -> dict[str, tuple[float, float, floa
     if key is None:
         return {}
     return {m: v for (s, d, n, m), v in PAPER_FIGURES.items() if (s, d, n) == key}
+
+
+def paper_figure(case: EvalCase, policy: str) -> tuple[float, float, float] | None:
+    """The paper's (SoC, complete, success) of a method (by name or paper label) on the case,
+    None where the paper does not report it. The goal checks (goals.py) read their
+    thresholds from here."""
+    key = paper_key(case)
+    return None if key is None else PAPER_FIGURES.get((*key, paper_name(policy)))
 
 
 def _file_id(path: str | None) -> int:

@@ -15,7 +15,6 @@ from poaql_dist.errors import UserError
 
 if TYPE_CHECKING:
     from poaql_dist.evaluation.cases import EvalCase
-    from poaql_dist.policies.reference import Policy
 
 
 def _cases(args: argparse.Namespace) -> list[EvalCase]:
@@ -54,33 +53,6 @@ def _cases(args: argparse.Namespace) -> list[EvalCase]:
         raise UserError(str(exc)) from None
 
 
-def _policy(args: argparse.Namespace) -> tuple[Policy, str, str, str]:
-    """(policy, its name in the tables, the conflict mode and penalty rule to evaluate it
-    under): a checkpoint's own unless --conflict-mode says otherwise; bans for the references."""
-    if args.checkpoint:
-        try:
-            from poaql_dist.policies.learned import load_policy_and_env
-        except ImportError as exc:
-            raise UserError(f"--checkpoint: cannot import the learned policies: {exc}") from None
-        name = args.name or Path(args.checkpoint).stem or "learned"
-        learned, env = load_policy_and_env(args.checkpoint)
-        return learned, name, args.conflict_mode or env.conflict_mode, env.penalty_rule
-    from poaql_dist.env.config import EnvConfig
-    from poaql_dist.policies.reference import make_policy
-
-    try:
-        policy = make_policy(args.policy, seed=args.seed)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    default = EnvConfig()
-    return (
-        policy,
-        args.name or args.policy,
-        args.conflict_mode or default.conflict_mode,
-        default.penalty_rule,
-    )
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
     """Run the evaluation protocol and print the summary table."""
     if args.episodes < 1:
@@ -88,20 +60,28 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.batch is not None and args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")
     cases = _cases(args)
-    policy, name, conflict_mode, penalty_rule = _policy(args)
+    from poaql_dist.evaluation.play import policy_from
     from poaql_dist.evaluation.runner import evaluate, summarize, summary_markdown
 
-    out = Path(args.out or f"runs/eval-{name}")
+    # A checkpoint under its own conflict settings unless --conflict-mode says otherwise.
+    chosen = policy_from(
+        args.policy,
+        args.checkpoint,
+        name=args.name,
+        seed=args.seed,
+        conflict_mode=args.conflict_mode,
+    )
+    out = Path(args.out or f"runs/eval-{chosen.name}")
     table = evaluate(
-        policy,
-        name,
+        chosen.policy,
+        chosen.name,
         cases,
         args.episodes,
         out,
         batch=args.batch,
         base_seed=args.seed,
-        conflict_mode=conflict_mode,
-        penalty_rule=penalty_rule,
+        conflict_mode=chosen.conflict_mode,
+        penalty_rule=chosen.penalty_rule,
         diagnose=args.diagnose,
     )
     print(summary_markdown(summarize(table)))

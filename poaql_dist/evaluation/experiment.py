@@ -10,6 +10,8 @@ that it can be stopped at any point and run again to continue where it stopped:
 - eval: one job per (policy, case), each written atomically to eval/<policy>/<case>.parquet;
   jobs whose file exists are skipped. Jobs run in `parallel` spawned processes.
 - report: RESULTS.md and its figures from whatever eval files exist (results.py).
+- carry-over (only when asked for): seed the folder from the committed report's files
+  (carry.py), so that the report can be regenerated where the runs behind it are gone.
 
 Subprocesses rather than in-process training keep one method's crash from taking the others
 down and give each its own log (logs/train-<method>.log).
@@ -24,87 +26,38 @@ import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
 from poaql_dist.evaluation.cases import (
-    PAPER_SIZES,
+    BEYOND_MAPS,
+    REAL_MAP_AGENTS,
+    REAL_MAPS,
     EvalCase,
     map_case,
     paper_cases,
-    random_case,
+    table3_cases,
     train_case,
 )
-from poaql_dist.methods import METHOD_NAMES, POAQL
+from poaql_dist.evaluation.plan import BEYOND_COMPARISON, FULL_MINUTES, METHODS, REFERENCES, Plan
 from poaql_dist.methods import METHODS as ALL_METHODS
 
-METHODS = METHOD_NAMES  # trained in this order (poaql_dist/methods.py)
+__all__ = [
+    "FULL_MINUTES",
+    "METHODS",
+    "PAPER_NAME",
+    "REAL_MAPS",
+    "REAL_MAP_AGENTS",
+    "REFERENCES",
+    "EvalJob",
+    "Plan",
+]
 # Names in the paper's tables.
 PAPER_NAME = {m.name: m.paper_label for m in ALL_METHODS}
-REFERENCES = ("greedy", "pibt")
-FULL_MINUTES = 120.0  # budget 1.0: the issue's "within 2 hours of training"
-# The real maps of the issue, with 16, 32 and 64 agents each.
-REAL_MAPS = ("random-32-32-20.map", "room-32-32-4.map", "maze-32-32-2.map")
-REAL_MAP_AGENTS = (16, 32, 64)
 # A run counts as trained once its metrics reach this share of the budget: the trainer checks
 # the clock between chunks, so it stops a little after the budget, never much before.
 _DONE_SHARE = 0.99
-
-
-def table3_cases() -> list[EvalCase]:
-    """The paper's Table III: density 0.2 and one agent per map width, sizes 10, 40, 100."""
-    return [random_case(s, s, 0.2, s) for s in PAPER_SIZES]
-
-
-@dataclass(frozen=True)
-class Plan:
-    """What one `poaql experiment paper` invocation trains and evaluates."""
-
-    root: Path = Path("runs/paper")
-    """Folder of the experiment: train/, eval/, logs/ (git-ignored working state)."""
-    results: Path = Path("RESULTS.md")
-    """The report written by the report stage."""
-    artifacts: Path = Path("docs/results")
-    """What the report links to, meant to be committed with it: the Fig. 4 PNGs and
-    episodes.parquet (every evaluated episode, so each number in the report can be checked)."""
-    budget: float = 1.0
-    """Training wall-clock per method, as a share of 120 minutes."""
-    methods: tuple[str, ...] = METHODS
-    """Methods to train (configs/paper/<method>.yaml)."""
-    configs: Path = Path("configs/paper")
-    """Folder of the training recipes."""
-    workers: int = 0
-    """Rollout workers per training (0 = serial; >0 runs Ray inside each training)."""
-    parallel: int = 1
-    """Trainings, and evaluation processes, run at once."""
-    episodes: int = 100
-    """Fixed instances per case."""
-    episodes_100: int = 100
-    """Fixed instances per 100 x 100 case (the costliest: up to 200 agents for 1000 steps),
-    except Table III's 100 x 100 / 100-agent case, whose goal is measured on `episodes`."""
-    episodes_maps: int = 100
-    """Fixed instances per real-map case."""
-    generalize: tuple[str, ...] = (POAQL.name, "greedy", "pibt")
-    """Policies evaluated on all 27 cases (and the real maps); every policy gets the training
-    case and the Table III cases."""
-    extra: tuple[tuple[str, str], ...] = ()
-    """Further (name, checkpoint) policies, e.g. a longer-trained committed checkpoint."""
-    maps_dir: Path | None = None
-    """Folder of the MovingAI maps; None skips the real-map cases."""
-    stages: tuple[str, ...] = ("train", "eval", "report")
-    only: tuple[str, ...] = ()
-    """Evaluate only these policies (all when empty), e.g. to split the eval stage over
-    several processes or machines that share the experiment folder."""
-    env: dict[str, str] = field(default_factory=dict)
-    """Extra environment variables of the subprocesses."""
-
-    @property
-    def minutes(self) -> float:
-        return self.budget * FULL_MINUTES
-
-    def run_dir(self, method: str) -> Path:
-        return self.root / "train" / method
 
 
 # --------------------------------------------------------------------------------- training
@@ -206,6 +159,21 @@ class EvalJob:
         return 3 if self.case.map_file else 2
 
 
+def _map_cases(plan: Plan, names: Sequence[str]) -> list[EvalCase]:
+    """The cases of these maps in plan.maps_dir at REAL_MAP_AGENTS; a missing map is skipped
+    with a message, all of them without a maps folder."""
+    cases: list[EvalCase] = []
+    if plan.maps_dir is None:
+        return cases
+    for name in names:
+        path = plan.maps_dir / name
+        if path.is_file():
+            cases += [map_case(path, n) for n in REAL_MAP_AGENTS]
+        else:
+            print(f"eval: {path} not found; its cases are skipped", file=sys.stderr)
+    return cases
+
+
 def _checkpoints(plan: Plan) -> dict[str, str]:
     # Only finished runs: a run still training (or stopped early) would be evaluated on a
     # checkpoint that the next `train` stage replaces, and its results would not be redone.
@@ -215,34 +183,39 @@ def _checkpoints(plan: Plan) -> dict[str, str]:
 
 def eval_jobs(plan: Plan) -> list[EvalJob]:
     """Every (policy, case) of the plan by tier, costliest first within a tier, skipping those
-    already written."""
+    already written: the training case and Table III for every policy, the 27 cases and the
+    real maps for the --generalize and --beyond policies, and den312d (BEYOND_MAPS) for the
+    --beyond policies and, when there are any, the BEYOND_COMPARISON policies in --generalize."""
     checkpoints = _checkpoints(plan)
     policies = [*checkpoints, *REFERENCES]
     grid = paper_cases()
     table3 = table3_cases()
-    maps: list[EvalCase] = []
-    if plan.maps_dir is not None:
-        for name in REAL_MAPS:
-            path = plan.maps_dir / name
-            if path.is_file():
-                maps += [map_case(path, n) for n in REAL_MAP_AGENTS]
-            else:
-                print(f"eval: {path} not found; its cases are skipped", file=sys.stderr)
+    maps = _map_cases(plan, REAL_MAPS)
+    # den312d only where there is a policy beyond the paper to evaluate on it.
+    beyond_maps = _map_cases(plan, BEYOND_MAPS) if plan.beyond else []
     jobs: list[EvalJob] = []
     for policy in policies:
         cases = [train_case(), *table3]
-        if policy in plan.generalize:
+        if policy in plan.generalize or policy in plan.beyond:
             cases += grid + maps
+        if policy in plan.beyond or (policy in BEYOND_COMPARISON and policy in plan.generalize):
+            cases += beyond_maps  # the beyond policies and what they are compared with
         for case in dict.fromkeys(cases):  # one job per case, first-seen order
             if case.map_file:
                 episodes = plan.episodes_maps
             elif case.height == 100 and case not in table3:
                 episodes = plan.episodes_100  # Table III's 100 x 100 case is a goal: full count
+            elif case.height == 100:
+                episodes = plan.episodes_table3_100 or plan.episodes
             else:
                 episodes = plan.episodes
             out = plan.root / "eval" / policy / f"{case.name}.parquet"
             jobs.append(EvalJob(policy, case, episodes, checkpoints.get(policy), out))
-    todo = [j for j in jobs if not j.out.is_file() and (not plan.only or j.policy in plan.only)]
+    from poaql_dist.evaluation.carry import written
+
+    # A carried-over file counts as written unless its policy has a run here (carry.py).
+    todo = [j for j in jobs if not written(plan, j.out, j.policy)]
+    todo = [j for j in todo if not plan.only or j.policy in plan.only]
     return sorted(todo, key=lambda j: (j.tier, -j.cost))
 
 
@@ -283,7 +256,10 @@ def run_eval_job(job: EvalJob) -> tuple[str, float]:
     start = time.perf_counter()
     job.out.parent.mkdir(parents=True, exist_ok=True)
     lock = job.out.with_suffix(".lock")
-    if job.out.is_file():
+    from poaql_dist.evaluation.carry import carried_note
+
+    # A carried-over file is there to be replaced: eval_jobs lists it only when it is stale.
+    if job.out.is_file() and carried_note(job.out) is None:
         return f"{job.policy} {job.case.name}: already written", 0.0
     if not _take(lock):
         return f"{job.policy} {job.case.name}: taken by another process", 0.0
@@ -296,28 +272,25 @@ def run_eval_job(job: EvalJob) -> tuple[str, float]:
 def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     import pyarrow as pa
 
-    from poaql_dist.env.config import EnvConfig
+    from poaql_dist.evaluation.play import policy_from
     from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
-    from poaql_dist.policies.reference import Policy, make_policy
     from poaql_dist.storage import write_parquet
 
-    env = EnvConfig()  # the reference policies play under the default conflict settings
-    policy: Policy
-    if job.checkpoint is not None:
-        from poaql_dist.policies.learned import load_policy_and_env
-
-        policy, env = load_policy_and_env(job.checkpoint)  # a checkpoint under its own
-    else:
-        policy = make_policy(job.policy)
+    # A reference policy under the default conflict settings, a checkpoint under its own.
+    chosen = (
+        policy_from(job.policy)
+        if job.checkpoint is None
+        else policy_from(checkpoint=job.checkpoint, name=job.policy)
+    )
     left: list[dict] = []
     rows = evaluate_case(
-        policy,
+        chosen.policy,
         job.case,
         job.episodes,
-        policy_name=job.policy,
-        conflict_mode=env.conflict_mode,
-        penalty_rule=env.penalty_rule,
+        policy_name=chosen.name,
+        conflict_mode=chosen.conflict_mode,
+        penalty_rule=chosen.penalty_rule,
         unfinished=left,
     )
     # The unfinished agents first: the episode file's existence means the job is done.

@@ -12,6 +12,8 @@ from typing import Any
 from poaql_dist.errors import UserError
 
 STAGES = ("train", "eval", "report")
+# Run only when asked for (--stage carry-over), before the others.
+CARRY_OVER = "carry-over"
 
 
 def _names(value: str, allowed: tuple[str, ...] | None, what: str) -> tuple[str, ...]:
@@ -31,6 +33,8 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
     for flag in ("parallel", "episodes", "episodes_100", "episodes_maps"):
         if getattr(args, flag) < 1:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 1")
+    if args.episodes_table3_100 < 0:
+        raise UserError("--episodes-table3-100 must be >= 0")
     if args.workers < 0:
         raise UserError("--workers must be >= 0")
     extra = []
@@ -43,13 +47,15 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
         if name in METHODS or name in ("greedy", "pibt", "random"):
             raise UserError(f"--extra: name {name!r} is taken by a method or planner")
         extra.append((name, path))
+    names = tuple(n for n, _ in extra)
+    beyond = _names(args.beyond, names, "--beyond (names of --extra checkpoints)")
     from poaql_dist.env.movingai import benchmark_maps_dir
 
     maps = None if args.no_maps else Path(args.maps) if args.maps else benchmark_maps_dir()
     if maps is not None and not maps.is_dir():
         print(f"experiment: {maps} not found; the real-map cases are skipped", file=sys.stderr)
         maps = None
-    stages = tuple(args.stage) if args.stage else STAGES
+    stages = tuple(s for s in (CARRY_OVER, *STAGES) if s in args.stage) if args.stage else STAGES
     return Plan(
         root=Path(args.root),
         results=Path(args.results),
@@ -61,28 +67,47 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
         parallel=args.parallel,
         episodes=args.episodes,
         episodes_100=args.episodes_100,
+        episodes_table3_100=args.episodes_table3_100,
         episodes_maps=args.episodes_maps,
         generalize=_names(args.generalize, None, "--generalize"),
         extra=tuple(extra),
+        beyond=beyond,
         maps_dir=maps,
         stages=stages,
         only=_names(args.only, None, "--only") if args.only else (),
     )
 
 
-def _record(plan: Any, argv: list[str]) -> list[str]:
-    """Append this invocation to root/commands.txt and return every recorded command.
+def _record(plan: Any, argv: list[str], note: str = "") -> list[str]:
+    """Append this invocation (after a comment line with the time and `note`) to
+    root/commands.txt and return every recorded command.
 
     A report-only invocation produces no results, so it is not logged; it is listed last."""
     plan.root.mkdir(parents=True, exist_ok=True)
     log = plan.root / "commands.txt"
-    line = [f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC", f"poaql {shlex.join(argv)}"]
+    stamp = f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
+    line = [stamp + (f": {note}" if note else ""), f"poaql {shlex.join(argv)}"]
     if plan.stages == ("report",):
         before = log.read_text().splitlines() if log.is_file() else []
         return [*before, line[0] + " (this report)", line[1]]
     with log.open("a") as f:
         f.write("\n".join(line) + "\n")
     return log.read_text().splitlines()
+
+
+def _refuse_dirty(plan: Any) -> None:
+    """A report names the revision it was made at: refuse a git tree with uncommitted changes
+    outside the report's own outputs (results.outputs)."""
+    from poaql_dist.evaluation.provenance import dirty_paths
+    from poaql_dist.evaluation.results import outputs
+
+    dirty = dirty_paths(exclude=outputs(plan))
+    if dirty:
+        raise UserError(
+            f"the report needs a clean git tree, and {len(dirty)} paths have uncommitted "
+            f"changes (first: {dirty[0]}); commit them, or give --allow-dirty (the report "
+            "then says 'with uncommitted changes')"
+        )
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -95,7 +120,22 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     for method in plan.methods:
         if not (plan.configs / f"{method}.yaml").is_file():
             raise UserError(f"{plan.configs}/{method}.yaml: no such recipe")
-    commands = _record(plan, args.argv)
+    if "report" in plan.stages:
+        missing = [n for n in args.notes if not Path(n).is_file()]
+        if missing:
+            raise UserError(f"--notes: {missing[0]}: no such file")
+        if not args.allow_dirty:
+            _refuse_dirty(plan)  # before hours of training, not after
+    note = ""
+    if CARRY_OVER in plan.stages:
+        from poaql_dist.evaluation.carry import carry_over, report_command
+
+        carried = carry_over(plan)
+        note = "carried over " + ("; ".join(carried) if carried else "nothing")
+        print(f"carry-over: {note}", file=sys.stderr)
+        if plan.results.is_file() and (cmd := report_command(plan.results.read_text())):
+            print(f"carry-over: {plan.results} was written by: {cmd}", file=sys.stderr)
+    commands = _record(plan, args.argv, note)
     status = 0
     if "train" in plan.stages:
         codes = train_all(plan)
@@ -104,12 +144,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if "eval" in plan.stages and eval_all(plan):
         status = 1
     if "report" in plan.stages:
-        missing = [n for n in args.notes if not Path(n).is_file()]
-        if missing:
-            raise UserError(f"--notes: {missing[0]}: no such file")
         notes = "\n\n".join(Path(n).read_text().strip() for n in args.notes)
         out = write_results(plan, commands, notes)
-        print(f"wrote {out}, {plan.artifacts}/fig4-*.png and {plan.artifacts}/episodes.parquet")
+        print(
+            f"wrote {out}, {plan.artifacts}/fig4-*.png and {plan.artifacts}/episodes.parquet, "
+            "training.parquet, unfinished.parquet"
+        )
     return status
 
 
@@ -151,6 +191,15 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="NAME=CHECKPOINT",
         help="also evaluate a checkpoint under NAME (repeatable)",
     )
+    p.add_argument(
+        "--beyond",
+        default="",
+        metavar="NAMES",
+        help="--extra checkpoints that go beyond the paper, e.g. poaql-ctg (POAQL with the "
+        "cost-to-go heuristic): evaluated as --generalize policies and on den312d (also "
+        "poaql-w2, greedy and pibt where they are --generalize policies), and reported in a "
+        "section of their own after the paper's tables",
+    )
     p.add_argument("--workers", type=int, default=0, help="Ray rollout workers per training (0)")
     p.add_argument("--parallel", type=int, default=1, help="trainings / eval processes at once")
     p.add_argument("--episodes", type=int, default=100, help="instances per case (100)")
@@ -159,6 +208,12 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         type=int,
         default=100,
         help="per 100x100 case (100) but Table III's 100x100/100, which gets --episodes",
+    )
+    p.add_argument(
+        "--episodes-table3-100",
+        type=int,
+        default=0,
+        help="for Table III's 100x100 / 100-agent case (0: --episodes)",
     )
     p.add_argument("--episodes-maps", type=int, default=100, help="per real-map case (100)")
     p.add_argument(
@@ -173,7 +228,8 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--artifacts",
         default="docs/results",
-        help="folder of the report's figures and episodes.parquet (docs/results)",
+        help="folder of the report's figures and its tables' inputs: episodes.parquet, "
+        "training.parquet, unfinished.parquet (docs/results)",
     )
     p.add_argument("--configs", default="configs/paper", help="recipes folder (configs/paper)")
     p.add_argument(
@@ -191,8 +247,18 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--stage",
         action="append",
-        choices=STAGES,
-        help="run only this stage (repeatable; default: train, eval, report)",
+        choices=(CARRY_OVER, *STAGES),
+        help="run only this stage (repeatable; default: train, eval, report). carry-over "
+        "(never by default, run first) seeds --root from the committed report: the eval files "
+        "from ARTIFACTS/episodes.parquet, the training and why-undone rows from "
+        "ARTIFACTS/training.parquet and unfinished.parquet, or from the tables of --results "
+        "where those do not exist yet; a method trained in --root replaces its carried rows",
+    )
+    p.add_argument(
+        "--allow-dirty",
+        action="store_true",
+        help="let the report stage run from a git tree with uncommitted changes (outside the "
+        "report's outputs); its header then says 'with uncommitted changes'",
     )
     p.set_defaults(func=cmd_experiment)
     return p

@@ -29,6 +29,7 @@ from poaql_dist.evaluation.cases import (
     episode_seeds,
     paper_figures_for,
 )
+from poaql_dist.evaluation.play import play
 from poaql_dist.evaluation.unfinished import (
     UNFINISHED_SCHEMA,
     PositionTrail,
@@ -83,20 +84,9 @@ def _run_chunk(
     ended env and, with `trail_window`, the agents' last positions (unfinished.py)."""
     env = WarehouseEnv(config, len(instances), fixed_source(instances), autoreset=False)
     trail = PositionTrail(env.batch, config.num_agents, trail_window) if trail_window else None
-    obs = env.reset(seed=seeds)
-    stats: list[EpisodeStats] = []
-    env_steps = 0
-    start = time.perf_counter()
-    while not env.done.all():
-        was_active = env.active.copy()
-        env_steps += int(was_active.sum())
-        res = env.step(*policy.act(env, obs))
-        if trail is not None:
-            trail.record(env, was_active)
-        obs = res.obs
-        stats.extend(res.episodes)
-    wall = time.perf_counter() - start
-    return sorted(stats, key=lambda s: s.env_index), wall / max(env_steps, 1), env, trail
+    played = play(env, policy, seeds, None if trail is None else trail.record)
+    stats = sorted(played.episodes, key=lambda s: s.env_index)
+    return stats, played.wall_s / max(played.env_steps, 1), env, trail
 
 
 def evaluate_case(

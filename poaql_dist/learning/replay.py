@@ -1,7 +1,9 @@
 """Two uniform ring buffers (egoistic, altruistic) of compact samples, with pyarrow snapshots.
 
 Storage is preallocated on the first insert from the sample's own shapes and dtypes, so memory
-is exactly capacity x bytes-per-sample and never grows.
+is exactly capacity x bytes-per-sample and never grows. A snapshot records its arrays' names,
+shapes and dtypes; one whose arrays are not those of today's sample type (written before
+`goal_dist` joined the agent records, say) is refused on load with a `SnapshotLayoutError`.
 """
 
 from __future__ import annotations
@@ -17,8 +19,21 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
+from poaql_dist.errors import UserError
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, size, unflatten
+from poaql_dist.policies.features import AgentRecord
 from poaql_dist.storage import fsync_dir, fsync_file
+
+
+class SnapshotLayoutError(UserError, ValueError):
+    """A snapshot whose arrays are not those of the current sample layout (an older version
+    of the code wrote it): nothing to resume from; a one-line user error."""
+
+
+def array_names(kind: type) -> list[str]:
+    """The flattened array names of a sample type (`flatten`'s, without a sample at hand)."""
+    most = len(kind._fields) * len(AgentRecord._fields)  # type: ignore[attr-defined]
+    return [name for name, _ in flatten(unflatten(kind, [np.empty(0)] * most))]
 
 
 class RingBuffer:
@@ -90,7 +105,19 @@ class RingBuffer:
         meta = json.loads(table.schema.metadata[b"poaql"])
         if meta["kind"] != self.kind.__name__:
             raise ValueError(f"snapshot holds {meta['kind']}, expected {self.kind.__name__}")
-        self.names = list(meta["shapes"])
+        names, expected = list(meta["shapes"]), array_names(self.kind)
+        if names != expected:
+            missing = [n for n in expected if n not in names]
+            extra = [n for n in names if n not in expected]
+            parts = [f"{word} {', '.join(ns)}" for word, ns in
+                     (("lacks", missing), ("has unknown", extra)) if ns]  # fmt: skip
+            what = "; ".join(parts) or "holds its arrays in another order"
+            raise SnapshotLayoutError(
+                f"{self.kind.__name__} {what}: another version's sample layout, which this "
+                "one cannot resume (move the run's replay/ folder away to resume the "
+                "checkpoint with an empty replay)"
+            )
+        self.names = names
         self.storage = []
         for name in self.names:
             shape, dtype = tuple(meta["shapes"][name]), np.dtype(meta["dtypes"][name])
@@ -221,7 +248,10 @@ class Replay:
             for buf, table in ((ego, tables[0]), (alt, tables[1])):
                 meta = json.loads(table.schema.metadata[b"poaql"])
                 if meta["size"]:
-                    buf.load_arrow(table)
+                    try:
+                        buf.load_arrow(table)
+                    except SnapshotLayoutError as exc:  # not a torn write: no fallback
+                        raise SnapshotLayoutError(f"replay snapshot {directory}: {exc}") from None
             self.ego, self.alt = ego, alt
             if k:
                 print(f"warning: replay snapshot {directory}: {errors[0]}; loaded the previous "

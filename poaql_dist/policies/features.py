@@ -11,6 +11,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from poaql_dist.config import COST_TO_GO, MANHATTAN
 from poaql_dist.env.batched import AgentObs
 from poaql_dist.env.rules import CELL_VALUES, MOVING, NUM_ACTIONS, NUM_STATUSES
 
@@ -19,7 +20,8 @@ class AgentRecord(NamedTuple):
     """One agent's compact observation (AgentObs minus the neighbour list), any leading shape.
 
     view uint8 [..., F, F]; obstacle_history uint8 [..., P+1, NB]; action_history int8 [..., P];
-    goal_offset int16 [..., 2]; status int8 [...]; position int16 [..., 2]; valid bool [..., 6].
+    goal_offset int16 [..., 2]; status int8 [...]; position int16 [..., 2]; valid bool [..., 6];
+    goal_dist int16 [..., 5] BFS goal distances from the 4 neighbour cells and the own cell.
     """
 
     view: np.ndarray
@@ -29,10 +31,11 @@ class AgentRecord(NamedTuple):
     status: np.ndarray
     position: np.ndarray
     valid: np.ndarray
+    goal_dist: np.ndarray
 
     @staticmethod
     def of(obs: AgentObs) -> AgentRecord:
-        return AgentRecord(*obs[:7])
+        return AgentRecord(*obs[:8])
 
     def select(self, *idx: np.ndarray | slice | int) -> AgentRecord:
         """`a[idx]` for every field (named `select`: a NamedTuple's `index` is tuple.index)."""
@@ -47,8 +50,9 @@ class Inputs(NamedTuple):
     """Float network inputs for S agents (torch).
 
     view [S, 1, F, F]; diffs [S, P, F*F] oldest first; actions [S, 6] discounted sum;
-    goal [S, 3] = (unit vector, distance / F); status [S, 3] one-hot; moving [S] bool;
-    goal_offset [S, 2] float; valid [S, 6] bool.
+    goal [S, G] (`goal_features`); status [S, 3] one-hot; moving [S] bool;
+    goal_offset [S, 2] float; valid [S, 6] bool; h_ego [S, 6] the egoistic heuristic H_e;
+    h_self [S, 1] = -d(pos, goal), the altruistic heuristic H_a of this agent as j.
     """
 
     view: torch.Tensor
@@ -59,6 +63,14 @@ class Inputs(NamedTuple):
     moving: torch.Tensor
     goal_offset: torch.Tensor
     valid: torch.Tensor
+    h_ego: torch.Tensor
+    h_self: torch.Tensor
+
+
+def goal_features(heuristic: str) -> int:
+    """G, the width of the goal input: (unit vector, straight distance / F) for `manhattan`;
+    `cost_to_go` adds the mean direction of the shortest-path steps and the BFS distance / F."""
+    return 3 if heuristic == MANHATTAN else 6
 
 
 _CELL_VALUES = torch.from_numpy(CELL_VALUES)
@@ -81,8 +93,10 @@ def decode(
     action_discount: float,
     device: torch.device | str = "cpu",
     need_history: bool = True,
+    heuristic: str = MANHATTAN,
 ) -> Inputs:
-    """AgentRecord with one leading axis [S] -> Inputs."""
+    """AgentRecord with one leading axis [S] -> Inputs, with `heuristic`'s H_e, H_a and goal
+    features (`manhattan`: the paper's, from goal_offset; `cost_to_go`: from goal_dist)."""
     view_codes = to_tensor(rec.view, device).long()
     view = _CELL_VALUES.to(device)[view_codes].unsqueeze(1)
     s = view.shape[0]
@@ -105,6 +119,16 @@ def decode(
     norm = off.norm(dim=-1, keepdim=True)
     unit = torch.where(norm > 0, off / norm.clamp(min=1e-6), torch.zeros_like(off))
     goal = torch.cat([unit, norm.clamp(max=float(fov)) / fov], dim=-1)
+    if heuristic == MANHATTAN:
+        h_ego = heuristic_egoistic(off)
+        h_self = -off.abs().sum(-1, keepdim=True)
+    elif heuristic == COST_TO_GO:
+        dist = to_tensor(rec.goal_dist, device).float()
+        h_ego, h_self, step = cost_to_go(dist)
+        here = h_self.neg().clamp(max=float(fov)) / fov
+        goal = torch.cat([goal, step, here], dim=-1)
+    else:
+        raise ValueError(f"unknown heuristic {heuristic!r}")
     status_idx = to_tensor(rec.status, device).long()
     status = torch.nn.functional.one_hot(status_idx, NUM_STATUSES).float()
     return Inputs(
@@ -116,6 +140,8 @@ def decode(
         moving=status_idx == MOVING,
         goal_offset=off,
         valid=to_tensor(rec.valid, device).bool(),
+        h_ego=h_ego,
+        h_self=h_self,
     )
 
 
@@ -134,3 +160,22 @@ def heuristic_egoistic(goal_offset: torch.Tensor) -> torch.Tensor:
 def heuristic_altruistic(goal_offset_j: torch.Tensor) -> torch.Tensor:
     """H_a = -manhattan(pos_j, goal_j) for every action of i: [S, 6]."""
     return (-goal_offset_j.abs().sum(-1, keepdim=True)).expand(-1, NUM_ACTIONS)
+
+
+def cost_to_go(goal_dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cost-to-go heuristic from goal_dist [S, 5] (BFS distances of the up, down, left,
+    right neighbour cells and of the own cell, -1 = blocked).
+
+    Returns H_e [S, 6] = -(1 + d(pos + delta_a, goal)) for moves and stop, 0 for load; the
+    own value -d(pos, goal) [S, 1] (H_a when this agent is j); and the mean direction of the
+    shortest-path steps [S, 2] (unit length; zero on the goal). A blocked neighbour gets
+    d(pos) + 1: its action is invalid and masked, but its value stays finite and below stop's.
+    """
+    here = goal_dist[:, 4:5]
+    nbr = torch.where(goal_dist[:, :4] < 0, here + 1.0, goal_dist[:, :4])
+    h_ego = torch.cat([-(1.0 + nbr), -(1.0 + here), torch.zeros_like(here)], dim=-1)
+    on_path = (nbr == here - 1.0).float()  # neighbours one step closer (none on the goal)
+    step = on_path @ _DELTAS[:4].to(goal_dist.device)
+    length = step.norm(dim=-1, keepdim=True)
+    step = torch.where(length > 0, step / length.clamp(min=1e-6), torch.zeros_like(step))
+    return h_ego, -here, step

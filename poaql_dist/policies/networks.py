@@ -1,7 +1,8 @@
 """Egoistic and altruistic Q-networks (paper Fig. 2, SPEC section 5).
 
-Both end in a dueling head plus a Manhattan heuristic, so the network learns only the residual
-from the exact single-agent optimum. The zeros of SPEC section 5 (Q_e = 0 unless i is moving,
+Both end in a dueling head plus a heuristic (model.heuristic: the paper's Manhattan distance or
+the BFS cost-to-go, computed in features.decode), so the network learns only the residual
+from the single-agent optimum. The zeros of SPEC section 5 (Q_e = 0 unless i is moving,
 Q_a = 0 unless j is moving) are applied by the callers as masks, never learned.
 """
 
@@ -13,7 +14,7 @@ from torch import nn
 from poaql_dist.config import ModelConfig
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.rules import NUM_ACTIONS, NUM_STATUSES
-from poaql_dist.policies.features import Inputs, heuristic_altruistic, heuristic_egoistic
+from poaql_dist.policies.features import Inputs, goal_features
 
 
 class ResidualViewEncoder(nn.Module):
@@ -63,7 +64,7 @@ class EgoisticNet(nn.Module):
         self.gru = nn.GRU(env.fov * env.fov, model.gru_hidden, batch_first=True)
         self.history = nn.Linear(model.gru_hidden, d)
         self.actions = nn.Linear(NUM_ACTIONS, d)
-        self.goal = nn.Linear(3, d)
+        self.goal = nn.Linear(goal_features(model.heuristic), d)
         self.status = nn.Linear(NUM_STATUSES, d) if with_status else None
         self.head = DuelingHead(d * (5 if with_status else 4), model.head_hidden)
 
@@ -77,7 +78,7 @@ class EgoisticNet(nn.Module):
         ]
         if self.status is not None:
             parts.append(torch.relu(self.status(x.status)))
-        return self.head(torch.cat(parts, -1)) + heuristic_egoistic(x.goal_offset)
+        return self.head(torch.cat(parts, -1)) + x.h_ego
 
 
 class AltruisticNet(nn.Module):
@@ -92,7 +93,7 @@ class AltruisticNet(nn.Module):
         super().__init__()
         d = model.feature_dim
         self.view = ResidualViewEncoder(env.fov, model.conv_channels, d)
-        self.goal = nn.Linear(3, d)
+        self.goal = nn.Linear(goal_features(model.heuristic), d)
         self.status = nn.Linear(NUM_STATUSES, d)
         self.relative = nn.Linear(2, d)
         self.head = DuelingHead(4 * d, model.head_hidden)
@@ -109,14 +110,15 @@ class AltruisticNet(nn.Module):
         )
 
     def pair_values(
-        self, features_j: torch.Tensor, relative: torch.Tensor, goal_offset_j: torch.Tensor
+        self, features_j: torch.Tensor, relative: torch.Tensor, h_self_j: torch.Tensor
     ) -> torch.Tensor:
-        """features_j [P, 3d], relative [P, 2] = (pos_j - pos_i) / radius -> Q_a [P, 6]."""
+        """features_j [P, 3d], relative [P, 2] = (pos_j - pos_i) / radius, h_self_j [P, 1]
+        = -d(pos_j, goal_j) -> Q_a [P, 6] (H_a is the same for every action of i)."""
         x = torch.cat([features_j, torch.relu(self.relative(relative))], -1)
-        return self.head(x) + heuristic_altruistic(goal_offset_j)
+        return self.head(x) + h_self_j
 
     def forward(self, x: Inputs, relative: torch.Tensor) -> torch.Tensor:
-        return self.pair_values(self.agent_features(x), relative, x.goal_offset)
+        return self.pair_values(self.agent_features(x), relative, x.h_self)
 
 
 def parameter_count(module: nn.Module) -> int:

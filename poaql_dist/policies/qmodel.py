@@ -29,6 +29,7 @@ class QModel(nn.Module):
         self.altruistic = cfg.train.descriptor.altruistic
         self.fov = cfg.env.fov
         self.radius = cfg.env.radius
+        self.heuristic = cfg.model.heuristic
         self.ego = EgoisticNet(cfg.env, cfg.model, with_status=not self.altruistic)
         self.alt = AltruisticNet(cfg.env, cfg.model) if self.altruistic else None
 
@@ -39,7 +40,9 @@ class QModel(nn.Module):
 
     def inputs(self, rec: AgentRecord, device: torch.device | str | None = None) -> Inputs:
         """Decoded network inputs, on the model's device unless told otherwise."""
-        return decode(rec, self.fov, ACTION_HISTORY_DISCOUNT, device or self.device)
+        return decode(
+            rec, self.fov, ACTION_HISTORY_DISCOUNT, device or self.device, heuristic=self.heuristic
+        )
 
     def parameter_counts(self) -> dict[str, int]:
         counts = {"egoistic": parameter_count(self.ego)}
@@ -65,7 +68,7 @@ class QModel(nn.Module):
             rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius).to(dev)
             features = self.alt.agent_features(x)
             j_t = torch.from_numpy(j_idx).to(dev)
-            qa = self.alt.pair_values(features[j_t], rel, x.goal_offset[j_t])
+            qa = self.alt.pair_values(features[j_t], rel, x.h_self[j_t])
             qa = qa * x.moving[j_t].unsqueeze(-1)
             q = q.index_add(0, torch.from_numpy(i_idx).to(dev), qa)
         return q.reshape(b, n, -1)

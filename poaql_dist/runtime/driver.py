@@ -139,8 +139,17 @@ class SerialParts:
 
 
 def _eval_instances(cfg: Config):
+    """The fixed instances of the periodic evaluation: the training case's random grids, or,
+    for a run on map files or a mix (env.map_file / env.instances), draws of its own sources
+    (so a mixed run is judged on the mix it trains on)."""
     from poaql_dist.evaluation.cases import EvalCase, case_instances
 
+    if cfg.env.map_file or cfg.env.instances:
+        from poaql_dist.env.sources import source_for
+
+        draw = source_for(cfg.env)
+        n = cfg.train.eval_episodes
+        return [draw(i, np.random.default_rng(10_000 + i)) for i in range(n)]
     case = EvalCase(
         name="train",
         height=cfg.env.height,
@@ -154,6 +163,7 @@ def _eval_instances(cfg: Config):
 def greedy_evaluation(cfg: Config, weights: dict[str, np.ndarray], instances) -> dict[str, float]:
     """Greedy episodes of the given weights on fixed instances of the training case."""
     from poaql_dist.env.batched import WarehouseEnv, fixed_source
+    from poaql_dist.evaluation.play import play
     from poaql_dist.learning.learner import load_weights
     from poaql_dist.policies.qmodel import LearnedPolicy, QModel
 
@@ -163,13 +173,7 @@ def greedy_evaluation(cfg: Config, weights: dict[str, np.ndarray], instances) ->
     env = WarehouseEnv(
         cfg.env, batch=len(instances), source=fixed_source(instances), autoreset=False
     )
-    policy = LearnedPolicy(model, epsilon=0.0)
-    obs = env.reset(seed=0)
-    episodes = []
-    while not env.done.all():
-        res = env.step(*policy.act(env, obs))
-        episodes.extend(res.episodes)
-        obs = res.obs
+    episodes = play(env, LearnedPolicy(model, epsilon=0.0), seed=0).episodes
     soc = float(np.mean([e.soc for e in episodes]))
     return {
         "eval_soc": soc,

@@ -8,7 +8,8 @@ Tables drive it, so that a new field is one line:
 - `FIELD_RULES`: one range rule per array (record fields by their own name, `view`, `status`,
   ..., wherever they sit: `obs.view`, `next_obs.view`);
 - `RECORD_RULES` and `SAMPLE_RULES`: rules across fields (a valid mask that agrees with the
-  view and the status, a goal that stays put between t and t+n, an action valid where taken);
+  view and the status, goal distances that agree with the goal offset and with each other, a
+  goal that stays put between t and t+n, an action valid where taken);
 - `META_RULES` and `EPISODE_RULES`: the chunk's metadata and episode statistics.
 
 Range rules run first, so the cross-field rules may index with codes and positions. Every
@@ -161,10 +162,11 @@ def _limits(cfg: Config) -> Limits:
     n = e.num_agents
     # Largest array: one record field of the largest sample count (the view or the history).
     nb = (e.fov * e.fov + 7) // 8
-    record_bytes = max(e.fov * e.fov, (e.history + 1) * nb, 6, 4, e.history)
+    record_bytes = max(e.fov * e.fov, (e.history + 1) * nb, 6, 4, e.history, 10)
     # All arrays of one sample: two records (view, history, actions, goal, status, position,
-    # valid) and the scalars (actions, return, discount; a pair's relatives and flag).
-    record = e.fov * e.fov + (e.history + 1) * nb + e.history + 4 + 1 + 4 + 6
+    # valid, goal distances) and the scalars (actions, return, discount; a pair's relatives
+    # and flag).
+    record = e.fov * e.fov + (e.history + 1) * nb + e.history + 4 + 1 + 4 + 6 + 10
     ego_sample = (n if spec.joint else 1) * (2 * record + 2) + 8
     alt_sample = 2 * record + 2 + 8 + 4 + 4 + 1
     windows = max_env_steps + t.num_envs * t.n_step
@@ -261,6 +263,12 @@ def _position(name: str, a: np.ndarray, lim: Limits) -> None:
     _in_range(name, a[..., 1], 0, lim.width - 1, "column off the map")
 
 
+def _goal_dist(name: str, a: np.ndarray, lim: Limits) -> None:
+    # A BFS distance on the map is below height x width; -1 marks an obstacle or off the map.
+    cells = lim.height * lim.width
+    _in_range(name, a, -1, cells, f"goal distance outside [-1, {cells}]")
+
+
 def _ret(name: str, a: np.ndarray, lim: Limits) -> None:
     if not np.isfinite(a).all():
         _fail("ret", name, ~np.isfinite(a), a, "not finite")
@@ -293,6 +301,7 @@ FIELD_RULES: dict[str, Rule] = {
     "status": _codes(0, NUM_STATUSES - 1, "status code"),
     "position": _position,
     "valid": _booleans,
+    "goal_dist": _goal_dist,
     # sample fields
     "action": _codes(0, NUM_ACTIONS - 1, "action code"),
     "next_action": _codes(0, NUM_ACTIONS - 1, "action code"),
@@ -402,6 +411,44 @@ def _valid_mask(name: str, rec: AgentRecord, lim: Limits) -> None:
           "mask disagrees with the view and status")  # fmt: skip
 
 
+# goal_dist: BFS distances (static obstacles only) from the cells up, down, left, right and the
+# own cell (index 4, `OWN`); -1 where the cell is an obstacle or off the map.
+OWN = 4
+
+
+def _goal_dist_cell(name: str, rec: AgentRecord, lim: Limits) -> None:
+    """The agent stands on a free cell from which its goal is reachable."""
+    own = rec.goal_dist[:, OWN]
+    _fail("goal_dist_cell", f"{name}.goal_dist", own < 0, rec.goal_dist,
+          "own cell has no goal distance (an obstacle, or the goal unreachable)")  # fmt: skip
+
+
+def _goal_dist_zero(name: str, rec: AgentRecord, lim: Limits) -> None:
+    """Distance 0 exactly on the goal."""
+    bad = (rec.goal_dist[:, OWN] == 0) != _zero_pair(rec.goal_offset)
+    _fail("goal_dist_zero", f"{name}.goal_dist", bad, rec.goal_dist,
+          "own-cell distance is 0 exactly when the goal offset is (0, 0)")  # fmt: skip
+
+
+def _goal_dist_manhattan(name: str, rec: AgentRecord, lim: Limits) -> None:
+    """No path is shorter than the Manhattan distance."""
+    off = rec.goal_offset.astype(np.int32)
+    manhattan = np.abs(off[:, 0]) + np.abs(off[:, 1])
+    bad = rec.goal_dist[:, OWN] < manhattan
+    _fail("goal_dist_manhattan", f"{name}.goal_dist", bad, rec.goal_dist,
+          "own-cell distance below the Manhattan distance to the goal")  # fmt: skip
+
+
+def _goal_dist_step(name: str, rec: AgentRecord, lim: Limits) -> None:
+    """On a 4-connected grid with reversible moves, a free neighbour (reachable, since the
+    own cell is) is exactly one step nearer or farther: |d_k - d_own| == 1, or -1 if blocked."""
+    d = rec.goal_dist.astype(np.int32)
+    near = d[:, :OWN]
+    bad = (near != -1) & (np.abs(near - d[:, OWN : OWN + 1]) != 1)
+    _fail("goal_dist_step", f"{name}.goal_dist", bad, rec.goal_dist,
+          "a neighbour's distance is neither -1 nor one step from the own cell's")  # fmt: skip
+
+
 RECORD_RULES: dict[str, RecordRule] = {
     "view_centre": _view_centre,
     "view_edge": _view_edge,
@@ -409,6 +456,12 @@ RECORD_RULES: dict[str, RecordRule] = {
     "action_history": _action_history,
     "goal": _goal,
     "valid_mask": _valid_mask,
+    # In this order: a forged own-cell distance often breaks the later rules too; the most
+    # specific reason comes first.
+    "goal_dist_cell": _goal_dist_cell,
+    "goal_dist_zero": _goal_dist_zero,
+    "goal_dist_manhattan": _goal_dist_manhattan,
+    "goal_dist_step": _goal_dist_step,
 }
 
 

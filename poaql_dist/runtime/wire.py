@@ -1,7 +1,7 @@
 """The versioned msgpack format in which rollout chunks travel to the replay.
 
 A message is a msgpack map:
-    {"schema": 1, "kind": "chunk",
+    {"schema": 2, "kind": "chunk",
      "meta": {"env_steps", "policy_version", "worker", "act_seconds", "episodes": [...]},
      "ego": {"count": S, "arrays": [[name, dtype, shape, bytes], ...]} | None,
      "alt": {...} | None}
@@ -12,6 +12,12 @@ sample count, byte lengths), then every value against what the env can produce
 wrong-version message can be counted and dropped without touching the replay. msgpack decodes
 under explicit size limits derived from the config, so a forged length cannot allocate more
 than the largest legal array.
+
+Schema versions (a message of any other version is rejected with reason `schema`):
+    1: the first layout (agent records of view, obstacle and action history, goal offset,
+       status, position, valid mask);
+    2: every agent record also carries `goal_dist` (int16 [..., 5]), the BFS distances to the
+       agent's goal from its 4 neighbour cells and its own (`env.batched.AgentObs`).
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from poaql_dist.learning.rollout import Chunk
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, unflatten
 from poaql_dist.runtime import validation
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class WireError(ValueError):
@@ -57,6 +63,7 @@ def _record_layout(cfg: Config, lead: tuple[int, ...]) -> list[tuple[str, str, t
         ("status", "|i1", lead),
         ("position", "<i2", (*lead, 2)),
         ("valid", "|b1", (*lead, 6)),
+        ("goal_dist", "<i2", (*lead, 5)),
     ]
 
 
@@ -189,7 +196,7 @@ def decode_chunk(cfg: Config, payload: bytes) -> Chunk:
 
 def _decode_message(cfg: Config, lim: validation.Limits, message: dict[str, Any]) -> Chunk:
     schema = message.get("schema")
-    if type(schema) is not int or schema != SCHEMA_VERSION:  # True and 1.0 equal 1, too
+    if type(schema) is not int or schema != SCHEMA_VERSION:  # 2.0 equals 2 (True, 1)
         raise WireError("schema", f"schema version {schema!r:.20}, expected {SCHEMA_VERSION}")
     if message.get("kind") != "chunk" or not isinstance(message.get("meta"), dict):
         raise WireError("layout", "not a chunk message")

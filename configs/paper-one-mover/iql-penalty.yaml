@@ -1,0 +1,5 @@
+# iql-penalty under the one-mover vertex rule (docs/env.md: PRIMAL/DHC's reading): in a vertex
+# conflict among movers only, one mover drawn by the env's generator goes, the others are
+# stopped and penalised. Everything else as ../paper/iql-penalty.yaml.
+base: ../paper/iql-penalty.yaml
+env: {penalty_rule: one_mover}
