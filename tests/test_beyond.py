@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from poaql_dist.cli import main
+from poaql_dist.cli.experiment import add_experiment_parser, plan_from_args
 from poaql_dist.errors import UserError
 from poaql_dist.evaluation import carry, tables
 from poaql_dist.evaluation.cases import (
@@ -25,7 +26,6 @@ from poaql_dist.evaluation.cases import (
     train_case,
 )
 from poaql_dist.evaluation.experiment import Plan, eval_jobs
-from poaql_dist.evaluation.experiment_cli import add_experiment_parser, plan_from_args
 from poaql_dist.evaluation.goals import BEYOND_GOALS, beyond_goal_lines
 from poaql_dist.evaluation.results import write_results
 from poaql_dist.evaluation.runner import EPISODE_SCHEMA, summarize

@@ -47,3 +47,31 @@ def test_committed_checkpoint_renders(checkpoint: Path, tmp_path: Path) -> None:
     argv = ["render", "--checkpoint", str(checkpoint), "--size", "10", "--density", "0.2"]
     assert main([*argv, "--agents", "10", "--seed", "0", "--out", str(out)]) == 0
     assert Image.open(out).size[0] > 100
+
+
+CTG = ROOT / "poaql-ctg"
+
+
+@pytest.mark.skipif(not CTG.is_dir(), reason="checkpoints/poaql-ctg is not committed")
+def test_the_cost_to_go_checkpoint_finds_detours_in_a_maze() -> None:
+    """checkpoints/poaql-ctg (model.heuristic = cost_to_go) on a real maze, where the
+    Manhattan-trained checkpoint and greedy get stuck behind walls. At commit time on these 5
+    instances of maze-32-32-2 with 16 agents: see the checkpoint's README / RESULTS.md."""
+    from poaql_dist.env.movingai import benchmark_maps_dir
+    from poaql_dist.evaluation.cases import map_case
+    from poaql_dist.policies.learned import load_model
+    from tests.conftest import require
+
+    maze = benchmark_maps_dir() / "maze-32-32-2.map"
+    require(maze.is_file(), f"{maze} (MovingAI data) is absent", waiver="POAQL_CI_WITHOUT_MOVINGAI")
+    model, cfg = load_model(CTG)
+    assert cfg.model.heuristic == "cost_to_go" and model.ego.goal.in_features == 6
+    case = map_case(maze, 16)
+    ctg = evaluate_case(load_policy(CTG), case, 5)
+    w2 = evaluate_case(load_policy(ROOT / "poaql-10x10-w2"), case, 5)
+
+    def mean(rows, key):
+        return float(np.mean([r[key] for r in rows]))
+
+    assert mean(ctg, "complete_rate") >= 0.9
+    assert mean(ctg, "complete_rate") > mean(w2, "complete_rate")

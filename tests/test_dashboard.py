@@ -23,7 +23,7 @@ from poaql_dist.config import Config, load_config
 from poaql_dist.runtime.browser import dump_dom, find_chromium
 from poaql_dist.runtime.dashboard import CHARTS, StatusServer
 from poaql_dist.runtime.services import Coordinator
-from poaql_dist.runtime.status_cli import api_url, format_status
+from poaql_dist.runtime.status_client import api_url, format_status
 from tests.conftest import TINY
 
 CHROMIUM = find_chromium()

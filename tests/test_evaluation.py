@@ -16,6 +16,8 @@ import pytest
 from PIL import Image
 
 from poaql_dist.cli import UserError
+from poaql_dist.cli.eval import add_eval_parser
+from poaql_dist.cli.plot import add_plot_parser
 from poaql_dist.env.batched import WarehouseEnv, fixed_source
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.movingai import benchmark_maps_dir
@@ -30,7 +32,6 @@ from poaql_dist.evaluation.cases import (
     scen_case,
     train_case,
 )
-from poaql_dist.evaluation.cli import add_eval_parser, add_plot_parser
 from poaql_dist.evaluation.play import play
 from poaql_dist.evaluation.plots import plot_criteria, plot_learning_curves
 from poaql_dist.evaluation.runner import combine, evaluate, evaluate_case, summarize

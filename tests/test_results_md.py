@@ -17,11 +17,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from poaql_dist.cli import main
+from poaql_dist.cli.experiment import add_experiment_parser, plan_from_args
 from poaql_dist.errors import UserError
 from poaql_dist.evaluation import carry, tables
 from poaql_dist.evaluation.cases import table3_cases, train_case
 from poaql_dist.evaluation.experiment import EvalJob, Plan, eval_jobs, run_eval_job
-from poaql_dist.evaluation.experiment_cli import add_experiment_parser, plan_from_args
 from poaql_dist.evaluation.results import (
     load_summary,
     report_policies,

@@ -10,8 +10,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from poaql_dist.cli.eval import add_eval_parser
 from poaql_dist.env.config import EnvConfig
-from poaql_dist.evaluation.cli import add_eval_parser
 from poaql_dist.evaluation.runner import _run_chunk
 from poaql_dist.evaluation.unfinished import (
     PositionTrail,

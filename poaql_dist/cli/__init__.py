@@ -14,14 +14,15 @@ import sys
 from collections.abc import Callable, Sequence
 
 from poaql_dist.cli.bench import add_bench_parser
+from poaql_dist.cli.eval import add_eval_parser
+from poaql_dist.cli.experiment import add_experiment_parser
 from poaql_dist.cli.export import add_export_parser
 from poaql_dist.cli.info import add_info_parser
+from poaql_dist.cli.plot import add_plot_parser
 from poaql_dist.cli.render import add_render_parser
+from poaql_dist.cli.status import add_status_parser
 from poaql_dist.cli.train import add_train_parser
 from poaql_dist.errors import UserError
-from poaql_dist.evaluation.cli import add_eval_parser, add_plot_parser
-from poaql_dist.evaluation.experiment_cli import add_experiment_parser
-from poaql_dist.runtime.status_cli import add_status_parser
 
 __all__ = ["UserError", "apply_thread_defaults", "build_parser", "main"]
 

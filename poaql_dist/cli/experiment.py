@@ -1,4 +1,5 @@
-"""`poaql experiment paper`: the shell side of evaluation/experiment.py and results.py."""
+"""`poaql experiment paper`: the shell side of evaluation/experiment.py and results.py (the
+arguments read into a `Plan`, the invocation recorded in commands.txt, the stages run)."""
 
 from __future__ import annotations
 
