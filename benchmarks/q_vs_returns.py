@@ -4,8 +4,9 @@
 
 For each checkpoint: plays `--episodes` greedy episodes of its own training case (its env
 config, conflict mode and penalty rule) on instances it never trained on (seeds from `--seed`),
-and at every step of every moving agent records Q_e(o, a) of the proposed action (the value the
-egoistic target trains: the agent's own return, SPEC section 6), the heuristic H_e(a) inside it,
+and at every step of every moving agent records Q_e(o, a) of the action the replay would store
+(proposed under `penalty`, executed under `bans`), the value the egoistic target trains (the
+agent's own return, SPEC section 6), the heuristic H_e(a) inside it,
 and the agent's realised own return from that step to the episode's end (gamma = 1, as trained).
 Prints one JSON line per checkpoint:
 
@@ -30,6 +31,7 @@ import pyarrow.parquet as pq
 import torch
 
 from poaql_dist.env.batched import WarehouseEnv
+from poaql_dist.learning.methods import emitter_spec
 from poaql_dist.policies.features import AgentRecord
 from poaql_dist.policies.learned import load_model
 from poaql_dist.policies.qmodel import LearnedPolicy
@@ -39,6 +41,7 @@ def play(path: str, episodes: int, seed: int) -> dict:
     model, cfg = load_model(path)
     env = WarehouseEnv(cfg.env, batch=episodes, autoreset=False)
     policy = LearnedPolicy(model, epsilon=0.0)
+    spec = emitter_spec(cfg)
     obs = env.reset(seed=seed)
     q_rows, h_rows, rew_rows, moving_rows = [], [], [], []
     truncated = np.zeros(episodes, dtype=bool)
@@ -48,11 +51,13 @@ def play(path: str, episodes: int, seed: int) -> dict:
             proposed, ranking = policy.act(env, obs)
             x = model.inputs(AgentRecord.of(obs).reshape_flat(2))
             q_all = model.ego(x)
-            a = torch.from_numpy(proposed.reshape(-1).astype(np.int64))[:, None]
+            res = env.step(proposed, ranking)
+            # The action the replay stores: proposed under penalty, executed under bans.
+            learned = proposed if spec.learn_proposed else res.actions
+            a = torch.from_numpy(learned.reshape(-1).astype(np.int64))[:, None]
             q_rows.append(q_all.gather(1, a)[:, 0].numpy().reshape(proposed.shape))
             h_rows.append(x.h_ego.gather(1, a)[:, 0].numpy().reshape(proposed.shape))
             moving_rows.append(x.moving.numpy().reshape(proposed.shape) & active[:, None])
-            res = env.step(proposed, ranking)
             rew_rows.append(np.where(active[:, None], res.rewards, 0.0))
             truncated |= res.truncated
             obs = res.obs

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import shlex
 import shutil
 import subprocess
@@ -17,11 +18,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from poaql_dist.cli import main
-from poaql_dist.cli.experiment import add_experiment_parser, plan_from_args
+from poaql_dist.cli.experiment import add_experiment_parser
 from poaql_dist.errors import UserError
 from poaql_dist.evaluation import carry, tables
-from poaql_dist.evaluation.cases import table3_cases, train_case
-from poaql_dist.evaluation.experiment import EvalJob, Plan, eval_jobs, run_eval_job
+from poaql_dist.evaluation.cases import paper_name, table3_cases, train_case
+from poaql_dist.evaluation.experiment import METHODS, EvalJob, Plan, eval_jobs, run_eval_job
 from poaql_dist.evaluation.results import (
     load_summary,
     report_policies,
@@ -29,7 +30,7 @@ from poaql_dist.evaluation.results import (
     write_results,
 )
 from poaql_dist.evaluation.runner import read_episodes, summarize
-from poaql_dist.methods import METHOD_NAMES
+from poaql_dist.runtime.checkpoint import run_dir_of
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "RESULTS.md"
@@ -44,23 +45,60 @@ TABLES = (
     "generalization",
     "real maps",
     "goals",
+    "beyond",
 )
 TRAINING = carry.TRAINING_HEADING
 # The tables whose inputs are not in episodes.parquet, and the file that holds them.
 OWN_FILE = {"training": "training.parquet", "unfinished": "unfinished.parquet"}
 
 
-def _committed_plan(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Plan, list[str]]:
+def _names(value: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+def _committed_plan(tmp_path: Path) -> tuple[Plan, list[str], argparse.Namespace]:
     """The plan of the command that wrote the committed RESULTS.md ("(this report)"), with an
-    empty experiment folder; and that command's arguments."""
-    monkeypatch.chdir(REPO)  # its --extra checkpoints and --notes are relative paths
+    empty experiment folder; that command's arguments, and them parsed.
+
+    The command is read with the experiment CLI's own parser, and the fields the tables need
+    are built from it directly, not by plan_from_args: that checks that every --extra
+    checkpoint exists, and the runs behind a report's extras need not be on this machine
+    (rendering needs only their names)."""
     command = carry.report_command(RESULTS.read_text())
     assert command is not None, "RESULTS.md names no '(this report)' command"
     argv = shlex.split(command)[1:]  # without `poaql`
     parser = argparse.ArgumentParser(prog="poaql")
     add_experiment_parser(parser.add_subparsers())
-    plan = plan_from_args(parser.parse_args(argv))
-    return dataclasses.replace(plan, root=tmp_path / "paper"), argv
+    args = parser.parse_args(argv)
+    extra = []
+    for item in args.extra:
+        name, _, path = item.partition("=")
+        extra.append((name, path))
+    plan = Plan(
+        root=tmp_path / "paper",
+        results=Path(args.results),
+        artifacts=Path(args.artifacts),
+        methods=METHODS if args.methods == "all" else _names(args.methods),
+        generalize=_names(args.generalize),
+        extra=tuple(extra),
+        beyond=_names(args.beyond),
+    )
+    return plan, argv, args
+
+
+def _committed_rows() -> tuple[list[dict], dict]:
+    """The committed training and why-undone rows: from docs/results/ where committed, else
+    as RESULTS.md prints them."""
+    text = RESULTS.read_text()
+    if (ARTIFACTS / "training.parquet").is_file():
+        training = pq.read_table(ARTIFACTS / "training.parquet").to_pylist()
+    else:
+        training = carry.parse_training(text)
+    if (ARTIFACTS / "unfinished.parquet").is_file():
+        rows = pq.read_table(ARTIFACTS / "unfinished.parquet").to_pylist()
+    else:
+        rows = carry.parse_unfinished(text)
+    return training, {(r["policy"], r["case"]): r for r in rows}
 
 
 def _block_at(lines: list[str], block: list[str]) -> list[str]:
@@ -78,21 +116,27 @@ def committed_summary() -> dict:
 
 @pytest.mark.parametrize("name", TABLES)
 def test_every_table_of_results_md_is_rebuilt_from_docs_results(
-    name: str, committed_summary: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    name: str, committed_summary: dict, tmp_path: Path
 ) -> None:
     """The committed report against the committed inputs: the refactored report changes no
     figure. A table whose input file is not committed yet is skipped, only that one."""
     if name in OWN_FILE and not (ARTIFACTS / OWN_FILE[name]).is_file():
         pytest.skip(f"docs/results/{OWN_FILE[name]} is not committed yet")
-    plan, _ = _committed_plan(tmp_path, monkeypatch)
+    lines = RESULTS.read_text().splitlines()
+    if name == "beyond" and tables.BEYOND_HEADING not in lines:
+        pytest.skip("RESULTS.md has no beyond-the-paper section (made without --beyond)")
+    plan, _, args = _committed_plan(tmp_path)
     training, undone = [], {}
     if (ARTIFACTS / "training.parquet").is_file():
         training = pq.read_table(ARTIFACTS / "training.parquet").to_pylist()
     if (ARTIFACTS / "unfinished.parquet").is_file():
         rows = pq.read_table(ARTIFACTS / "unfinished.parquet").to_pylist()
         undone = {(r["policy"], r["case"]): r for r in rows}
-    present = {p for p, _ in committed_summary} | {t["method"] for t in training}
     extras = [n for n, _ in plan.extra]
+    # training.parquet also keeps carried rows of policies the report does not show.
+    training = [t for t in training if t["method"] in (*plan.methods, *extras)]
+    present = {p for p, _ in committed_summary} | {t["method"] for t in training}
+    report = Path(args.results).parent  # the report's links are relative to its folder
     blocks = dict(
         tables.table_blocks(
             committed_summary,
@@ -101,11 +145,13 @@ def test_every_table_of_results_md_is_rebuilt_from_docs_results(
             report_policies(plan, present),
             plan.generalize,
             extras,
-            "docs/results",
+            os.path.relpath(args.artifacts, report),
+            beyond=plan.beyond,
+            links=os.path.relpath(".", report),
         )
     )
     assert name in blocks, f"the inputs give no {name!r} table"
-    assert _block_at(RESULTS.read_text().splitlines(), blocks[name]) == blocks[name]
+    assert _block_at(lines, blocks[name]) == blocks[name]
 
 
 @pytest.mark.slow
@@ -115,7 +161,13 @@ def test_results_md_is_regenerated_from_the_committed_files(
     """Where runs/paper is gone: --stage carry-over seeds an empty experiment folder from the
     committed RESULTS.md and docs/results/, and the report stage, run with the committed
     report's own flags, writes every table again as committed, and the same episodes."""
-    _, argv = _committed_plan(tmp_path, monkeypatch)
+    plan, argv, _ = _committed_plan(tmp_path)
+    monkeypatch.chdir(REPO)  # its --extra checkpoints and --notes are relative paths
+    missing = [f"{n}={p}" for n, p in plan.extra if not Path(p).exists()]
+    if missing:
+        pytest.skip(f"the report's --extra checkpoints are not here: {', '.join(missing)}")
+    committed_training, committed_undone = _committed_rows()
+    evals = len(committed_summary)  # (policy, case) pairs of episodes.parquet
     art = tmp_path / "docs" / "results"  # as far from the report as the committed one
     art.mkdir(parents=True)
     shutil.copy(RESULTS, tmp_path / "RESULTS.md")
@@ -128,7 +180,7 @@ def test_results_md_is_regenerated_from_the_committed_files(
     assert main([*stages, *where, "--stage", "carry-over"]) == 0
     log = (tmp_path / "paper" / "commands.txt").read_text()
     assert carry.HISTORY_MARK in log and "--stage carry-over" in log
-    assert "carried over 258 of 258 (policy, case) evaluations from" in log
+    assert f"carried over {evals} of {evals} (policy, case) evaluations from" in log
     # Training and why-undone rows from docs/results/ where committed, else from RESULTS.md.
     for name, what in (("training.parquet", "training rows"), ("unfinished.parquet", "why-")):
         source = art / name if (art / name).is_file() else tmp_path / "RESULTS.md"
@@ -137,7 +189,8 @@ def test_results_md_is_regenerated_from_the_committed_files(
 
     new = (tmp_path / "RESULTS.md").read_text().splitlines()
     old = RESULTS.read_text().splitlines()
-    # Every table, from the training table to the goal checks, as committed.
+    # Every table, from the training table to the goal checks (and the beyond-the-paper
+    # section where the report has one), as committed.
     tables_of = [(x.index(TRAINING), x.index("## Notes")) for x in (old, new)]
     (a, b), (c, d) = tables_of
     assert new[c:d] == old[a:b]
@@ -147,21 +200,25 @@ def test_results_md_is_regenerated_from_the_committed_files(
     got = new[new.index("```", new.index("## Commands")) + 1 :]
     assert got[0].startswith("# carried over from ") and got[0].endswith(carry.HISTORY_MARK)
     assert got[1 : 1 + len(history)] == history
-    assert ": carried over 258 of 258 (policy, case) evaluations" in got[1 + len(history)]
+    assert f": carried over {evals} of {evals} (policy, case) evaluations" in got[1 + len(history)]
     assert got[2 + len(history)].endswith("--stage carry-over")
     assert got[3 + len(history)].endswith("(this report)")
+    # The extras' rows come from their checkpoints' metrics, not carried over; the methods'
+    # (no run of their own in the new folder) are carried over.
+    fresh = {n for n, p in plan.extra if (run_dir_of(p) / "metrics.parquet").is_file()}
+    shown = [t["method"] for t in committed_training if t["method"] in plan.methods]
     carried = [line for line in new[: new.index("## Commands")] if "**Carried over:**" in line]
-    assert len(carried) == 1 and "the training rows of POAQL, IQL-team, VDN" in carried[0]
+    names = ", ".join(paper_name(m) for m in shown if m not in fresh)
+    assert len(carried) == 1 and f"the training rows of {names} from" in carried[0]
     assert not any(line.startswith("**Incomplete:**") for line in new)
-    # The regenerated inputs: the same episodes, and the training and why-undone rows.
+    # The regenerated inputs: the same episodes, and every training and why-undone row.
     assert pq.read_table(art / "episodes.parquet").equals(read_episodes([EPISODES]))
     training = pq.read_table(art / "training.parquet").to_pylist()
-    assert [t["method"] for t in training] == [*METHOD_NAMES, "poaql-60min", "poaql-w2"]
-    # The extras' rows come from their committed checkpoints' metrics, not carried over.
-    fresh = {t["method"] for t in training if t["carried_over"] is None}
-    assert fresh == {"poaql-60min", "poaql-w2"}
+    assert [t["method"] for t in training] == [t["method"] for t in committed_training]
+    assert {t["method"] for t in training if t["carried_over"] is None} == fresh
     undone = pq.read_table(art / "unfinished.parquet").to_pylist()
-    assert len(undone) == 19 and all(r["carried_over"] for r in undone)
+    assert {(r["policy"], r["case"]) for r in undone} == set(committed_undone)
+    assert len(undone) == len(committed_undone) and all(r["carried_over"] for r in undone)
 
 
 def _tiny_report(root: Path) -> tuple[Plan, Path]:
@@ -214,11 +271,15 @@ def test_a_method_trained_anew_replaces_its_carried_rows(tmp_path: Path) -> None
 
     # POAQL is trained anew (a checkpoint in train/poaql): its carried rows no longer count,
     # the eval stage lists its jobs again, and its training row is the run's own.
+    # Its metrics alone (no checkpoint yet) do not make it fresh: no row of it is replaced.
     run = plan.run_dir("poaql")
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "checkpoints" / "ckpt-000000001000.pt").write_bytes(b"")
+    run.mkdir(parents=True)
     row = {"env_steps": 5000, "updates": 500, "wall_s": 7200.0, "eval_complete_rate": None}
     pq.write_table(pa.Table.from_pylist([row]), run / "metrics.parquet")
+    assert training_rows(plan)[0]["carried_over"] is not None
+    assert ("poaql", case) in load_summary(plan)
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "ckpt-000000001000.pt").write_bytes(b"")
     assert set(load_summary(plan)) == {("greedy", case), ("pibt", case)}
     rows = {t["method"]: t for t in training_rows(plan)}
     assert rows["poaql"]["env_steps"] == 5000 and rows["poaql"]["carried_over"] is None
@@ -242,19 +303,44 @@ def test_a_method_trained_anew_replaces_its_carried_rows(tmp_path: Path) -> None
     assert carry.written(plan, greedy, "greedy")
 
 
+def test_carried_rows_of_policies_left_out_stay_in_the_artifacts(tmp_path: Path) -> None:
+    """A report whose plan leaves out a carried policy (here poaql: its training row and its
+    why-undone row) shows none of its rows, yet keeps them in training.parquet and unfinished.parquet, so a
+    later carry-over restores them."""
+    old, _ = _tiny_report(tmp_path)
+    plan = dataclasses.replace(old, root=tmp_path / "new", methods=("vdn",))
+    carry.carry_over(plan)
+    write_results(plan, ["carry"])
+    text = plan.results.read_text()
+    assert "| VDN |" in text and "| POAQL |" not in text
+    training = pq.read_table(plan.artifacts / "training.parquet").to_pylist()
+    assert [t["method"] for t in training] == ["vdn", "poaql"]
+    assert all(t["carried_over"] for t in training)
+    undone = pq.read_table(plan.artifacts / "unfinished.parquet").to_pylist()
+    assert len(undone) == 3 and all(r["carried_over"] for r in undone)
+    assert undone[-1]["policy"] == "poaql"  # after the shown ones
+    # Carried over again, into a plan of both: every row is back.
+    again = dataclasses.replace(old, root=tmp_path / "again")
+    notes = carry.carry_over(again)
+    assert [n.split(" from ")[0] for n in notes[1:]] == ["2 training rows", "3 why-undone rows"]
+    assert [t["method"] for t in training_rows(again)] == ["poaql", "vdn"]
+
+
 def test_carried_rows_come_back_as_they_were_printed() -> None:
     """RESULTS.md's training and why-undone tables, parsed (the first carry-over, before
     training.parquet and unfinished.parquet exist) and printed again, are the same lines."""
     text = RESULTS.read_text()
     lines = text.splitlines()
     training = carry.parse_training(text)
-    assert len(training) == 7 and training[0]["method"] == "poaql"
-    block = tables.training_block(training)
+    assert training and training[0]["method"] == "poaql"
+    block = tables.training_block(training)  # as long as the table: _block_at checks
     assert _block_at(lines, block) == block
     undone = {(r["policy"], r["case"]): r for r in carry.parse_unfinished(text)}
     policies = list(dict.fromkeys(p for p, _ in undone))
     block = tables.unfinished_block(undone, policies)
-    assert len(undone) == 19 and _block_at(lines, block) == block
+    assert undone and _block_at(lines, block) == block
+    if (ARTIFACTS / "unfinished.parquet").is_file():  # the printed rows are committed ones
+        assert set(undone) <= set(_committed_rows()[1])
     for k in range(101):  # a share printed as k% is read as k/100, which prints as k%
         assert f"{k / 100:.0%}" == f"{k}%"
     assert carry.parse_unfinished("no table here") == []

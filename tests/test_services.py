@@ -325,6 +325,9 @@ def test_a_snapshot_without_goal_dist_fails_on_resume_with_one_line(
     assert isinstance(info.value, UserError) and isinstance(info.value, ValueError)
     assert "\n" not in message and len(message) < 400, message  # one line for `poaql train`
     assert str(snap) in message and "EgoSamples lacks obs.goal_dist, next_obs.goal_dist" in message
+    # What the Ray driver checks before it starts replay actors: the schemas alone.
+    with pytest.raises(SnapshotLayoutError, match=r"(ego|alt).arrow .*lacks obs.goal_dist"):
+        Replay.check_layout(snap)
     # Not a torn write: an older pair beside it is not loaded in its place.
     (snap / "ego.arrow").rename(snap / "ego.prev.arrow")
     (snap / "alt.arrow").rename(snap / "alt.prev.arrow")

@@ -394,3 +394,24 @@ def test_poaql_train_exits_2_on_an_impossible_map(tmp_path: Path, capsys) -> Non
         "2 free cells, fewer than the 3 that 3 agents need"
     )
     assert not runs.exists()
+
+
+def test_the_periodic_evaluation_of_a_map_run_plays_its_own_sources(rooms: Path) -> None:
+    """train.eval_every evaluates on fixed draws of the run's sources, not on random grids."""
+    from poaql_dist.runtime.driver import _eval_instances
+
+    cfg = load_config(None, ["env.num_agents=3", f"env.map_file={rooms}", "train.eval_episodes=4"])
+    instances = _eval_instances(cfg)
+    assert len(instances) == 4
+    for inst in instances:
+        assert np.array_equal(inst.obstacles, drawn(TWO_ROOMS))
+        check_instance(inst)
+    again = _eval_instances(cfg)
+    assert [i.starts.tolist() for i in again] == [i.starts.tolist() for i in instances]
+
+
+def test_a_random_source_whose_densest_corner_cannot_hold_the_agents() -> None:
+    """Checked at load time (one trial of the smallest, densest grid), not hours into a run."""
+    msg = config_error(mix("{size: [4, 20], density: [0.1, 0.6]}"), agents=16)
+    assert "env.instances[0]" in msg and "4x4, density 0.6" in msg and "16 agents" in msg
+    env_of(mix("{size: [6, 20], density: [0.1, 0.2]}"), agents=16)  # this one fits

@@ -108,3 +108,16 @@ def test_quality_target_strings() -> None:
     for bad in ("fast", "soc=x", "soc=1,soc=2", "speed=3"):
         with pytest.raises(ConfigError, match=r"train\.quality_target"):
             load_config(None, [f"train.quality_target={bad}"])
+
+
+def test_resume_refuses_another_conflict_resolution(tmp_path):
+    """Values learned under one conflict mode or penalty rule do not continue under another."""
+    from poaql_dist.config import ConfigError
+
+    quick = ["train.total_env_steps=256", "train.eval_every=0", "train.learning_starts=100",
+             "env.conflict_mode=penalty", "train.method=poaql-penalty"]  # fmt: skip
+    Trainer(load_config(None, [*TINY, *quick]), tmp_path / "r").run()
+    other = load_config(tmp_path / "r" / "config.yaml", ["env.penalty_rule=one_mover"])
+    with pytest.raises(ConfigError, match=r"penalty_rule must match .*\(penalty, all_stop\)"):
+        Trainer(other, tmp_path / "r", resume=True)
+    # (A penalty method under bans is already refused by the config itself.)

@@ -2,4 +2,5 @@
 # conflict among movers only, one mover drawn by the env's generator goes, the others are
 # stopped and penalised. Everything else as ../paper/iql-penalty.yaml.
 base: ../paper/iql-penalty.yaml
+name: iql-penalty-1m
 env: {penalty_rule: one_mover}

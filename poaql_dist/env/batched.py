@@ -23,7 +23,7 @@ from poaql_dist.env.sources import random_source as random_source
 class AgentObs(NamedTuple):
     """Compact observations of every agent of a batch (SPEC section 4).
 
-    The network decodes these; nothing here is a float view. About 230 + 2K bytes per agent.
+    The network decodes these; nothing here is a float view. About 240 + 2K bytes per agent.
 
     view: uint8 [B, N, F, F] cell codes (rules.CELL_*), centred on the agent.
     obstacle_history: uint8 [B, N, P+1, ceil(F*F/8)] packed (np.packbits order) obstacle-only
@@ -37,7 +37,8 @@ class AgentObs(NamedTuple):
     valid: bool [B, N, 6] valid-action masks.
     goal_dist: int16 [B, N, 5] shortest-path (BFS, obstacles only, agents ignored) distance
         to the agent's own goal from the cell each of up, down, left, right leads to, and from
-        its own cell (index 4 = stop); -1 where that cell is an obstacle or off the map. The
+        its own cell (index 4 = stop); -1 where that cell is an obstacle or off the map (or the
+        goal is unreachable, which a checked instance never has). Capped at 32767. The
         cost-to-go heuristic reads it; 10 bytes per agent.
     neighbors: int16 [B, N, K] indices of the agents inside the field of view (-1 padded).
     """

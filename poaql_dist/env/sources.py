@@ -146,11 +146,25 @@ def load_sources(cfg: EnvConfig) -> list[Source] | None:
         else:
             assert spec.size is not None  # parse_source guarantees a map file or a size
             densities = spec.density or (cfg.density, cfg.density)
+            _check_worst_grid(spec.size[0], densities[1], cfg.num_agents, f"env.instances[{i}]")
             side = spec.size[1]
             out.append(
                 Source(spec.weight, side, side, "random", sides=spec.size, densities=densities)
             )
     return out
+
+
+def _check_worst_grid(side: int, density: float, num_agents: int, where: str) -> None:
+    """Refuse a random source whose smallest, densest grid cannot hold the agents: one trial
+    of `random_instance` (its 100 map draws) at that corner, with a fixed generator, so the
+    error comes at load time instead of from a rollout worker hours into training."""
+    try:
+        random_instance(side, side, density, num_agents, np.random.default_rng(0))
+    except InstanceError as e:
+        raise InstanceError(
+            f"{where}: its smallest, densest grid ({side}x{side}, density {density:g}) cannot "
+            f"hold {num_agents} agents: {e}"
+        ) from None
 
 
 def canvas_of(sources: Sequence[Source]) -> tuple[int, int]:

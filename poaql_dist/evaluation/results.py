@@ -78,22 +78,39 @@ def run_training_rows(plan: Plan) -> dict[str, dict[str, Any]]:
 
 
 def training_rows(plan: Plan) -> list[dict[str, Any]]:
-    """The training table's rows in the plan's order (methods, then extras): a run's own row,
-    else a carried-over one (carry.carried_training)."""
-    fresh = run_training_rows(plan)
+    """The training table's rows in the plan's order (methods, then extras). A method's
+    carried-over row (carry.carried_training) stands until its run is fresh (carry.fresh_run,
+    the rule of its carried evaluations too), then the run's own row; without a carried row, a
+    run's own row as soon as it has metrics. An extra's row is its checkpoint's own, else a
+    carried one."""
+    own = run_training_rows(plan)
     carried: dict[str, dict[str, Any]] = {}
     for r in carry.carried_training(plan):
         carried.setdefault(r["method"], r)
-    names = [*plan.methods, *(n for n, _ in plan.extra)]
-    _warn_left_out("training rows", set(carried) - set(names))
-    return [row for n in names if (row := fresh.get(n) or carried.get(n)) is not None]
+    rows = []
+    for n in plan.methods:
+        if (row := carried.get(n) or own.get(n)) is not None:
+            rows.append(row)
+    for n, _ in plan.extra:
+        if (row := own.get(n) or carried.get(n)) is not None:
+            rows.append(row)
+    return rows
+
+
+def left_out_training(plan: Plan, shown: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The carried-over training rows the report does not show (of policies not in this plan):
+    kept in training.parquet, so that a later carry-over restores them."""
+    names = {r["method"] for r in shown}
+    rows = [r for r in carry.carried_training(plan) if r["method"] not in names]
+    _warn_left_out("training rows", {r["method"] for r in rows})
+    return rows
 
 
 def _warn_left_out(what: str, names: set[str]) -> None:
     if names:
         print(
             f"report: carried-over {what} of {', '.join(sorted(names))} are not in this plan "
-            "(not among --methods or --extra) and are left out",
+            "(not among --methods or --extra): left out of the report, kept in its artifacts",
             file=sys.stderr,
         )
 
@@ -108,7 +125,6 @@ def unfinished_rows(
     rows: dict[tuple[str, str], dict[str, Any]] = {}
     for r in carry.carried_unfinished(plan):
         rows.setdefault((r["policy"], r["case"]), r)
-    _warn_left_out("why-undone rows", {p for p, _ in rows} - set(policies))
     wanted = [(p, c.name) for c in table3_cases() for p in policies]
     beyond = [p for p in plan.beyond if p in policies]
     wanted += [(p, c) for c in tables.beyond_cases(summary, policies, beyond) for p in beyond]
@@ -129,12 +145,24 @@ def undone_table_rows(
     undone: dict[tuple[str, str], dict[str, Any]],
     policies: Sequence[str],
 ) -> list[dict[str, Any]]:
-    """The why-undone rows the report shows, as written to unfinished.parquet: the Table III
+    """The why-undone rows the report shows, first in unfinished.parquet: the Table III
     cases' (every policy), then the beyond policies' on the other cases of their section."""
     keys = [(p, c.name) for c in table3_cases() for p in policies]
     beyond = [p for p in plan.beyond if p in policies]
     keys += [(p, c) for c in tables.beyond_cases(summary, policies, beyond) for p in beyond]
     return [undone[k] for k in dict.fromkeys(keys) if k in undone]
+
+
+def left_out_undone(
+    undone: dict[tuple[str, str], dict[str, Any]], shown: Sequence[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """The carried-over why-undone rows the report does not show (of policies not in this
+    plan, or cases it does not show them on): kept in unfinished.parquet, so that a later
+    carry-over restores them."""
+    keys = {(r["policy"], r["case"]) for r in shown}
+    rows = [r for k, r in undone.items() if k not in keys and r["carried_over"] is not None]
+    _warn_left_out("why-undone rows", {r["policy"] for r in rows})
+    return rows
 
 
 def report_policies(plan: Plan, present: set[str]) -> list[str]:
@@ -225,11 +253,18 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
     figures.mkdir(parents=True, exist_ok=True)
     if episodes is not None:
         write_parquet(episodes, figures / "episodes.parquet", compression="zstd")
+    # Every carried row, shown or not: a later carry-over restores them all.
     write_parquet(
-        pa.Table.from_pylist(training, schema=tables.TRAINING_SCHEMA), figures / "training.parquet"
+        pa.Table.from_pylist(
+            [*training, *left_out_training(plan, training)], schema=tables.TRAINING_SCHEMA
+        ),
+        figures / "training.parquet",
     )
     write_parquet(
-        pa.Table.from_pylist(undone_table, schema=tables.WHY_UNDONE_SCHEMA),
+        pa.Table.from_pylist(
+            [*undone_table, *left_out_undone(undone, undone_table)],
+            schema=tables.WHY_UNDONE_SCHEMA,
+        ),
         figures / "unfinished.parquet",
     )
     paper = tables.paper_policies(policies, plan.beyond)  # Fig. 4: the paper's policies

@@ -178,6 +178,34 @@ class Replay:
         d = Path(directory)
         return any((d / e).is_file() for e, _ in Replay.PAIRS)
 
+    @staticmethod
+    def check_layout(directory: str | Path) -> None:
+        """Raise `SnapshotLayoutError` if a snapshot file in `directory` holds another
+        version's sample layout, reading only the files' schemas (no samples): what a driver
+        checks before it starts replay actors that would otherwise fail, and be restarted,
+        inside Ray. Unreadable files are left to `load` (torn writes fall back there)."""
+        d = Path(directory)
+        kinds = {"ego": EgoSamples, "alt": AltSamples}
+        for path in sorted(d.glob("*.arrow")):
+            kind = kinds.get(path.name.split(".")[0])
+            if kind is None:
+                continue
+            try:
+                with pa.memory_map(str(path), "r") as source:
+                    schema = ipc.open_file(source).schema
+                meta = json.loads((schema.metadata or {})[b"poaql"])
+            except (OSError, pa.ArrowInvalid, KeyError, ValueError):
+                continue
+            names, expected = list(meta.get("shapes", {})), array_names(kind)
+            if meta.get("size") and names != expected:
+                missing = [n for n in expected if n not in names]
+                raise SnapshotLayoutError(
+                    f"replay snapshot {d}: {path.name} holds another version's sample layout"
+                    + (f" (lacks {', '.join(missing)})" if missing else "")
+                    + ", which this one cannot resume (move the run's replay/ folder away to "
+                    "resume the checkpoint with an empty replay)"
+                )
+
     def save(self, directory: str | Path) -> None:
         """Write both buffers to `directory/{ego,alt}.arrow` (Arrow IPC), torn-write safe."""
         directory = Path(directory)

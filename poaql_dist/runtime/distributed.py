@@ -75,6 +75,14 @@ class RayParts:
             if context.dashboard_url:
                 print(f"Ray dashboard: http://{context.dashboard_url}", file=sys.stderr)
         check_resources(cfg, ray.cluster_resources())
+        if counters.env_steps > 0:
+            # A shard that cannot load its snapshot would fail inside Ray and be restarted
+            # forever: refuse here, with the one-line error, before any actor starts.
+            from poaql_dist.learning.replay import Replay
+
+            replay_root = Path(run_dir) / "replay"
+            for snap in (replay_root, *sorted(replay_root.glob("shard-*"))):
+                Replay.check_layout(snap)
         self.actors = ray_actors.start_actors(cfg, run_dir, resume=counters.env_steps > 0)
         self.coordinator = self.actors["coordinator"]
         self.shards = self.actors["shards"]

@@ -206,6 +206,14 @@ class Trainer:
                     f"cannot resume {state['path']}: train.method, model.* and env.fov must "
                     "match the checkpoint's"
                 )
+            # Values learned under one conflict resolution are wrong under another.
+            rules = ("conflict_mode", "penalty_rule")
+            if any(getattr(cfg.env, k) != getattr(saved.env, k) for k in rules):
+                raise ConfigError(
+                    f"cannot resume {state['path']}: env.conflict_mode and env.penalty_rule "
+                    f"must match the checkpoint's ({saved.env.conflict_mode}, "
+                    f"{saved.env.penalty_rule})"
+                )
             print(f"resuming from {state['path']}", file=sys.stderr)
         elif any(self.ckpt_dir.glob("ckpt-*.pt")):
             raise FileExistsError(
