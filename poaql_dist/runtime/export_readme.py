@@ -94,6 +94,26 @@ def _quality_line(cfg: Config, rows: Sequence[dict[str, Any]], row: dict[str, An
     return f"Time to quality ({what}): met at minute {minute:.1f}{counts}."
 
 
+def _trained_on(cfg: Config) -> str:
+    """What the episodes were drawn from: random grids, a map file or the weighted mix."""
+    e = cfg.env
+    if e.map_file:
+        return f"map {Path(e.map_file.removeprefix('movingai:')).name}"
+    if e.instances:
+        parts = []
+        for s in e.instances:
+            if s.map_file:
+                parts.append(f"{s.weight:g} x {Path(s.map_file.removeprefix('movingai:')).name}")
+            else:
+                assert s.size is not None
+                lo, hi = s.density or (e.density, e.density)
+                parts.append(
+                    f"{s.weight:g} x random {s.size[0]}-{s.size[1]} sides, density {lo:g}-{hi:g}"
+                )
+        return f"a mix on a {e.height}x{e.width} canvas: {'; '.join(parts)}"
+    return f"{e.height}x{e.width}, density {e.density:g}"
+
+
 def _eval_line(cfg: Config, rows: Sequence[dict[str, Any]]) -> str | None:
     evaluated = [r for r in rows if _number(r.get("eval_soc")) is not None]
     if not evaluated:
@@ -101,7 +121,7 @@ def _eval_line(cfg: Config, rows: Sequence[dict[str, Any]]) -> str | None:
     last = evaluated[-1]
     return (
         f"Last periodic evaluation ({cfg.train.eval_episodes} fixed-seed episodes of the "
-        f"training case, greedy; the metric row at {last['env_steps']:,} env steps): SoC "
+        f"training {'sources' if cfg.env.map_file or cfg.env.instances else 'case'}, greedy; the metric row at {last['env_steps']:,} env steps): SoC "
         f"{last['eval_soc']:.1f}, complete {last['eval_complete_rate']:.3f}, success "
         f"{last['eval_success_rate']:.2f}."
     )
@@ -123,8 +143,9 @@ def checkpoint_readme(
     e, method = cfg.env, cfg.train.descriptor
     size = checkpoint.stat().st_size / 1e6
     title = (
-        f"# {method.paper_label} checkpoint `{cfg.name}` ({e.height}x{e.width}, density "
-        f"{e.density:g}, {e.num_agents} agents, conflicts `{e.conflict_mode}`)"
+        f"# {method.paper_label} checkpoint `{cfg.name}` ({_trained_on(cfg)}, "
+        f"{e.num_agents} agents, conflicts `{e.conflict_mode}`"
+        + (f", heuristic `{cfg.model.heuristic}`)" if cfg.model.heuristic != "manhattan" else ")")
     )
     intro = (
         f"Written by `{command}` from the run's counters and metrics (export again rather "
