@@ -1,6 +1,6 @@
 # iql-penalty under the one-mover vertex rule (docs/env.md: PRIMAL/DHC's reading): in a vertex
 # conflict among movers only, one mover drawn by the env's generator goes, the others are
-# stopped and penalised. Everything else as ../paper/iql-penalty.yaml.
+# stopped and penalised. Everything else as ../paper/iql-penalty.yaml. Its default run folder is
+# runs/iql-penalty like the all_stop recipe's: resuming one with the other is refused (the rules differ).
 base: ../paper/iql-penalty.yaml
-name: iql-penalty-1m
 env: {penalty_rule: one_mover}
