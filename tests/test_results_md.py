@@ -193,7 +193,9 @@ def test_results_md_is_regenerated_from_the_committed_files(
     # section where the report has one), as committed.
     tables_of = [(x.index(TRAINING), x.index("## Notes")) for x in (old, new)]
     (a, b), (c, d) = tables_of
-    assert new[c:d] == old[a:b]
+    # Links to repository files are relative to the report, which lives in tmp_path here.
+    rel = os.path.relpath(REPO, tmp_path)
+    assert [line.replace(f"]({rel}/", "](") for line in new[c:d]] == old[a:b]
     # The commands: the committed ones (without their report), then the carry-over.
     start = old.index("```", old.index("## Commands")) + 1
     history = old[start : old.index("```", start)][:-2]
