@@ -30,8 +30,8 @@ import numpy as np
 from poaql_dist.env.config import EnvConfig, SourceSpec
 from poaql_dist.env.distances import largest_component
 from poaql_dist.env.instance import Instance, InstanceError
-from poaql_dist.env.instances import cells_needed, cells_to_positions, place_agents, random_instance
-from poaql_dist.env.movingai import benchmark_maps_dir, load_map
+from poaql_dist.env.instances import cells_needed, random_instance
+from poaql_dist.env.movingai import benchmark_maps_dir, instance_from_map, load_map
 
 # Draws the instance of env `index` for its next episode from that env's generator.
 InstanceSource = Callable[[int, np.random.Generator], Instance]
@@ -91,8 +91,6 @@ class Source:
     """The map's stem (map sources); instance names are `map-<label>-n<N>`."""
     obstacles: np.ndarray | None = None
     """Map sources: the map's obstacles."""
-    cells: np.ndarray | None = None
-    """Map sources: flat cells (map width) of the largest free component."""
     sides: tuple[int, int] = (0, 0)
     """Random sources: inclusive range of the square side."""
     densities: tuple[float, float] = (0.0, 0.0)
@@ -100,13 +98,9 @@ class Source:
 
     def draw(self, num_agents: int, rng: np.random.Generator) -> Instance:
         """An instance of this source, at its own size (not yet on the canvas)."""
-        if self.obstacles is not None and self.cells is not None:
-            starts, goals = place_agents(self.cells, num_agents, rng)
-            return Instance(
-                obstacles=self.obstacles,
-                starts=cells_to_positions(starts, self.width),
-                goals=cells_to_positions(goals, self.width),
-                name=f"map-{self.label}-n{num_agents}",
+        if self.obstacles is not None:
+            return instance_from_map(
+                self.obstacles, num_agents, rng, name=f"map-{self.label}-n{num_agents}"
             )
         lo, hi = self.sides
         side = int(rng.integers(lo, hi + 1)) if lo < hi else lo
@@ -128,9 +122,8 @@ def _map_source(spec: SourceSpec, where: str, num_agents: int) -> Source:
             f"{where}: {name}: its largest connected component has {cells.size} free cells, "
             f"fewer than the {need} that {agents}"
         )
-    cells.setflags(write=False)
     h, w = grid.shape
-    return Source(spec.weight, h, w, Path(name).stem, obstacles=grid, cells=cells)
+    return Source(spec.weight, h, w, Path(name).stem, obstacles=grid)
 
 
 def load_sources(cfg: EnvConfig) -> list[Source] | None:

@@ -157,11 +157,6 @@ def heuristic_egoistic(goal_offset: torch.Tensor) -> torch.Tensor:
     return h
 
 
-def heuristic_altruistic(goal_offset_j: torch.Tensor) -> torch.Tensor:
-    """H_a = -manhattan(pos_j, goal_j) for every action of i: [S, 6]."""
-    return (-goal_offset_j.abs().sum(-1, keepdim=True)).expand(-1, NUM_ACTIONS)
-
-
 def cost_to_go(goal_dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The cost-to-go heuristic from goal_dist [S, 5] (BFS distances of the up, down, left,
     right neighbour cells and of the own cell, -1 = blocked).
