@@ -17,20 +17,6 @@ import argparse
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from poaql_dist.config import Config
-
-
-def _resources_needed(cfg: Config) -> dict[str, float]:
-    rt = cfg.runtime
-    return {
-        "CPU": rt.workers * rt.worker_cpus
-        + rt.learners * rt.learner_cpus
-        + rt.replay_shards * rt.replay_cpus,
-        "GPU": rt.learners * rt.learner_num_gpus,
-    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     from poaql_dist import cli
 
     cli.apply_thread_defaults()  # as `poaql` does, before load_config imports numpy
-    from poaql_dist.config import ConfigError, load_config
+    from poaql_dist.config import ConfigError, load_config, resources_needed
 
     try:
         cfg = load_config(args.config, args.set)
@@ -68,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     if not args.no_check:
-        for name, need in _resources_needed(cfg).items():
+        for name, need in resources_needed(cfg).items():
             if need > total.get(name, 0.0) + 1e-9:
                 print(
                     f"train.py: error: the config asks for {need:g} {name} in all, the cluster "

@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from poaql_dist.env.batched import WarehouseEnv
+    from poaql_dist.env.config import EnvConfig
     from poaql_dist.pettingzoo_env import WarehouseParallelEnv
 
 __all__ = ["make_env", "make_pettingzoo_env"]
@@ -40,9 +41,10 @@ def make_pettingzoo_env(
     density: float = 0.2,
     agents: int = 10,
     seed: int | None = None,
+    trained: EnvConfig | None = None,
     **env_overrides: Any,
 ) -> WarehouseParallelEnv:
     """A PettingZoo parallel env (see `poaql_dist.pettingzoo_env.make_pettingzoo_env`)."""
     from poaql_dist import pettingzoo_env
 
-    return pettingzoo_env.make_pettingzoo_env(size, density, agents, seed, **env_overrides)
+    return pettingzoo_env.make_pettingzoo_env(size, density, agents, seed, trained, **env_overrides)

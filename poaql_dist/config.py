@@ -11,13 +11,14 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import CASE_FIELDS, EnvConfig
 from poaql_dist.env.instance import InstanceError
 from poaql_dist.env.sources import resolve_env
 from poaql_dist.methods import METHOD_NAMES, POAQL, Method, method_of_name
@@ -206,10 +207,13 @@ class Config:
             raise ConfigError(f"train.method must be one of {', '.join(METHODS)}, got {t.method!r}")
         if t.bootstrap not in ("taken", "greedy"):
             raise ConfigError(f"train.bootstrap must be taken or greedy, got {t.bootstrap!r}")
-        if t.conflict_mode != self.env.conflict_mode:
+        # A bans method also trains under the PIBT shield (both learn the executed action,
+        # docs/env.md); a penalty method's loss needs the penalty.
+        allowed = ("bans", "pibt") if t.conflict_mode == "bans" else (t.conflict_mode,)
+        if self.env.conflict_mode not in allowed:
             raise ConfigError(
-                f"train.method {t.method} needs env.conflict_mode={t.conflict_mode}, "
-                f"got {self.env.conflict_mode}"
+                f"train.method {t.method} needs env.conflict_mode="
+                f"{' or '.join(allowed)}, got {self.env.conflict_mode}"
             )
         for name in ("n_step", "batch_size", "num_envs", "chunk_steps", "target_update"):
             if getattr(t, name) < 1:
@@ -422,3 +426,45 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 def save_config(cfg: Config, path: str | Path) -> None:
     Path(path).write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+
+
+def parse_env_overrides(settings: Sequence[str]) -> dict[str, Any]:
+    """`--set env.KEY=VALUE` settings of a play (`poaql eval`, `poaql render`) as EnvConfig
+    fields with checked types: `["env.max_neighbors=4"]` -> `{"max_neighbors": 4}`. The case
+    gives the size, density, agents, map and instances (`env.config.CASE_FIELDS`, the horizon
+    excepted: `env.max_steps` may be set), so those keys are refused, as are non-env keys."""
+    hints = typing.get_type_hints(EnvConfig)
+    settable = [
+        f.name for f in fields(EnvConfig) if f.name not in CASE_FIELDS or f.name == "max_steps"
+    ]
+    out: dict[str, Any] = {}
+    for item in settings:
+        key, sep, text = item.partition("=")
+        if not sep or not key.startswith("env."):
+            raise ConfigError(f"--set {item!r}: expected env.KEY=VALUE (e.g. env.max_neighbors=4)")
+        name = key[len("env.") :]
+        if name not in settable:
+            raise ConfigError(
+                f"--set {item!r}: env.{name} cannot be set for a play "
+                f"(settable: {', '.join(settable)}; the case gives the map, size and agents)"
+            )
+        out[name] = _coerce(_parse_value(text), hints[name], key)
+    try:
+        EnvConfig(**out)  # the values' own checks (ranges, choices), on the defaults
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return out
+
+
+def resources_needed(cfg: Config) -> dict[str, float]:
+    """The Ray resources a distributed run's actors ask for in all: the one rule that sizes a
+    local Ray instance (runtime/distributed.py), refuses a cluster too small at start
+    (`check_resources`) and gates `deploy/train.py`. An actor Ray cannot place waits forever,
+    so a run that needs more than the cluster has must not start."""
+    rt = cfg.runtime
+    return {
+        "CPU": rt.workers * rt.worker_cpus
+        + rt.learners * rt.learner_cpus
+        + rt.replay_shards * rt.replay_cpus,
+        "GPU": rt.learners * rt.learner_num_gpus,
+    }

@@ -32,7 +32,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from poaql_dist.env.batched import AgentObs, InstanceSource, WarehouseEnv
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import EnvConfig, play_config
 from poaql_dist.env.rules import (
     CELL_OBSTACLE,
     IDLE,
@@ -276,17 +276,29 @@ def make_pettingzoo_env(
     density: float = 0.2,
     agents: int = 10,
     seed: int | None = None,
+    trained: EnvConfig | None = None,
     **env_overrides: Any,
 ) -> WarehouseParallelEnv:
     """A PettingZoo parallel env on random `size` x `size` instances with obstacle `density`
     and `agents` agents; `env_overrides` are further `EnvConfig` fields (e.g. `fov`,
     `conflict_mode`, or `height` / `width` for rectangles, which take precedence over
-    `size`). `seed` seeds the episodes of `reset()` calls without a seed."""
+    `size`). `seed` seeds the episodes of `reset()` calls without a seed. `trained` is the env
+    a checkpoint was trained in (`load_policy_and_env(path)[1]`): the play keeps its settings
+    (fov, history, max_neighbors, conflict rules, ...) with this size, density and agents put
+    in, the one rule of `poaql eval` (`env.config.play_config`); `env_overrides` win."""
     if "num_agents" in env_overrides:
         raise TypeError("make_pettingzoo_env: pass the agent count as agents=, not num_agents=")
-    fields: dict[str, Any] = {"height": size, "width": size}
-    fields.update(env_overrides)
-    config = EnvConfig(density=density, num_agents=agents, **fields)
+    height = env_overrides.pop("height", size)
+    width = env_overrides.pop("width", size)
+    config = play_config(
+        trained or EnvConfig(),
+        height=height,
+        width=width,
+        density=density,
+        num_agents=agents,
+        max_steps=env_overrides.pop("max_steps", 0),
+        overrides=env_overrides,
+    )
     return WarehouseParallelEnv(config, seed=seed)
 
 

@@ -56,3 +56,12 @@ def test_bench_replay_json(capsys: pytest.CaptureFixture[str]) -> None:
 def test_bench_rejects_bad_durations(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "replay", "--seconds", "0", "--repeats", "1"]) == 2
     assert "--seconds" in capsys.readouterr().err
+
+
+def test_bench_env_measures_each_conflict_mode() -> None:
+    from poaql_dist.bench.env_bench import MODES, measure
+
+    assert MODES == ("bans", "pibt")
+    for mode in MODES:
+        r = measure(6, 0.1, 3, 2, seconds=0.05, repeats=1, conflict_mode=mode)
+        assert r.conflict_mode == mode and r.agent_steps_per_s > 0 and r.batch == 2

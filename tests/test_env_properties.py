@@ -51,7 +51,12 @@ def check_penalty_invariants(env: WarehouseEnv, live: np.ndarray, res) -> None:
 
 
 # (conflict_mode, penalty_rule) pairs the env supports; the rule only matters under penalty.
-MODES = [("bans", "all_stop"), ("penalty", "all_stop"), ("penalty", "one_mover")]
+MODES = [
+    ("bans", "all_stop"),
+    ("penalty", "all_stop"),
+    ("penalty", "one_mover"),
+    ("pibt", "all_stop"),
+]
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -90,6 +95,8 @@ def test_random_proposals_never_break_the_rules(size, density, agents_frac, mode
         check_step_invariants(env, before_pos, before_status, res)
         if mode == "bans":
             assert res.conflict_passes.max() <= agents * NUM_ACTIONS + agents
+        elif mode == "pibt":  # PIBT's joint move is conflict-free: the bans safety net idles
+            assert res.conflict_passes.max() == 0
         else:  # each penalty pass stops at least one mover
             assert res.conflict_passes.max() <= agents
             check_penalty_invariants(env, live, res)

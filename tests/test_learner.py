@@ -275,3 +275,35 @@ def test_learner_device_falls_back_to_the_cpu_without_a_gpu(
     assert learner_device(gpu).type == expected
     if expected == "cpu":
         assert "torch sees no GPU; using the CPU" in capsys.readouterr().err
+
+
+@torch.no_grad()
+def test_poaql_values_skip_masked_rows_and_equal_the_dense_sum() -> None:
+    """agent_values evaluates only the moving agents' Q_e and the needed agent features; on a
+    crowd with every status it equals the dense masked sum of every pair (eq. 3)."""
+    from poaql_dist.env.batched import WarehouseEnv
+
+    cfg = _cfg("poaql", "env.height=12", "env.width=12", "env.num_agents=40")
+    torch.manual_seed(1)
+    model = QModel(cfg)
+    env = WarehouseEnv(cfg.env, batch=2)
+    obs = env.reset(3)
+    rng = np.random.default_rng(0)
+    status = rng.choice([MOVING, LOADING, IDLE], size=obs.status.shape, p=[0.5, 0.2, 0.3])
+    obs = obs._replace(status=status.astype(np.int8))
+    rec = AgentRecord.of(obs).reshape_flat(2)
+    x = model.inputs(rec)
+    assert model.alt is not None
+    dense = model.ego(x) * x.moving.unsqueeze(-1)
+    n = cfg.env.num_agents
+    nb = obs.neighbors.reshape(-1, obs.neighbors.shape[-1]).astype(np.int64)
+    i_idx, k_idx = np.nonzero(nb >= 0)
+    j_idx = (i_idx // n) * n + nb[i_idx, k_idx]
+    pos = rec.position.astype(np.float32)
+    rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / model.radius)
+    j_t = torch.from_numpy(j_idx)
+    qa = model.alt.pair_values(model.alt.agent_features(x)[j_t], rel, x.h_self[j_t])
+    dense = dense.index_add(0, torch.from_numpy(i_idx), qa * x.moving[j_t].unsqueeze(-1))
+    got = model.agent_values(obs).reshape(-1, 6)
+    assert (status != MOVING).sum() > 20 and i_idx.size > 100
+    torch.testing.assert_close(got, dense, rtol=1e-5, atol=1e-5)

@@ -497,3 +497,21 @@ def test_a_worker_whose_last_k_chunks_were_all_rejected_is_restarted_once(cfg: C
     calls.clear()
     parts._restart_rejected_workers([shard({1: 9}, {1: 9}, {"view": 9}), shard({1: 0}, {}, {})])
     assert not [c for c in calls if c[0] == "kill"]
+
+
+def test_one_resource_rule_sums_every_actor_request() -> None:
+    """Issue 20: 2 workers + 1 learner + 4 x 0.5 shard CPUs = 5 CPUs; a 4-CPU cluster is refused
+    at start (before, Ray left a shard pending and the run hung), and the local Ray instance
+    is sized by the same sum."""
+    from poaql_dist.config import ConfigError, load_config, resources_needed
+    from poaql_dist.runtime.distributed import check_resources
+
+    cfg = load_config(None, ["runtime.workers=2", "runtime.replay_shards=4"])
+    assert resources_needed(cfg) == {"CPU": 5.0, "GPU": 0.0}
+    with pytest.raises(ConfigError, match=r"ask for 5 CPUs in all .* has 4"):
+        check_resources(cfg, {"CPU": 4.0})
+    check_resources(cfg, {"CPU": 5.0})
+    gpus = load_config(
+        None, ["runtime.workers=1", "runtime.learners=2", "runtime.learner_num_gpus=1"]
+    )
+    assert resources_needed(gpus)["GPU"] == 2.0

@@ -22,6 +22,7 @@ from poaql_dist.cli.plot import add_plot_parser
 from poaql_dist.cli.render import add_render_parser
 from poaql_dist.cli.status import add_status_parser
 from poaql_dist.cli.train import add_train_parser
+from poaql_dist.cli.warehouse import add_warehouse_parser
 from poaql_dist.errors import UserError
 
 __all__ = ["UserError", "apply_thread_defaults", "build_parser", "main"]
@@ -54,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_experiment_parser,
         add_status_parser,
         add_render_parser,
+        add_warehouse_parser,
         add_bench_parser,
         add_export_parser,
         add_info_parser,

@@ -23,6 +23,7 @@ def _bench_env(args: argparse.Namespace) -> int:
         for r in results:
             print(
                 f"{r.size:>3}x{r.size:<3} d={r.density} N={r.agents:<3} B={r.batch:<2} "
+                f"{r.conflict_mode:<4} "
                 f"{r.agent_steps_per_s:>12,.0f} agent-steps/s  "
                 f"{r.bytes_per_agent_obs:.0f} B/agent-obs"
             )

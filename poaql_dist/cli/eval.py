@@ -59,16 +59,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.batch is not None and args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")
     cases = _cases(args)
+    from poaql_dist.config import ConfigError, parse_env_overrides
     from poaql_dist.evaluation.play import policy_from
     from poaql_dist.evaluation.runner import evaluate, summarize, summary_markdown
 
-    # A checkpoint under its own conflict settings unless --conflict-mode says otherwise.
+    try:
+        overrides = parse_env_overrides(args.set)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    if args.horizon is not None:
+        if args.horizon < 1:
+            raise UserError(f"--horizon must be >= 1, got {args.horizon}")
+        overrides["max_steps"] = args.horizon
+    # A checkpoint in its own training env (the case put in) unless an override says otherwise.
     chosen = policy_from(
         args.policy,
         args.checkpoint,
         name=args.name,
         seed=args.seed,
         conflict_mode=args.conflict_mode,
+        env_overrides=overrides,
     )
     out = Path(args.out or f"runs/eval-{chosen.name}")
     table = evaluate(
@@ -79,9 +89,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         out,
         batch=args.batch,
         base_seed=args.seed,
-        conflict_mode=chosen.conflict_mode,
-        penalty_rule=chosen.penalty_rule,
         diagnose=args.diagnose,
+        env=chosen.env,
+        overrides=chosen.overrides,
+        env_record=chosen.env_record(),
     )
     print(summary_markdown(summarize(table)))
     extra = ", unfinished.parquet" if args.diagnose else ""
@@ -123,10 +134,29 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--name", help="policy name in the tables (the policy or checkpoint name)")
     p.add_argument(
         "--conflict-mode",
-        choices=["bans", "penalty"],
+        choices=["bans", "penalty", "pibt"],
         default=None,
-        help="conflict resolution of the env: bans (paper) or penalty (default: the "
-        "checkpoint's own, bans for the reference policies)",
+        help="conflict resolution of the env: bans (paper), penalty, or pibt (the CS-PIBT "
+        "shield over the policy's ranking; docs/env.md). Default: the checkpoint's own, bans "
+        "for the reference policies",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        metavar="N",
+        help="episode length in steps (env.max_steps; default: the case's max_steps, else 10 x "
+        "width), e.g. 128 for POGEMA's warehouse",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="env.KEY=VALUE",
+        help="override one env key of the play (repeatable), e.g. --set env.max_neighbors=4. "
+        "A checkpoint plays in its training env (fov, history, max_neighbors, loading_steps, "
+        "conflict rules) with the case's map, size and agents; overrides win and are recorded "
+        "in summary.json and episodes.parquet's metadata",
     )
     p.add_argument(
         "--diagnose",

@@ -9,7 +9,7 @@ from poaql_dist.errors import UserError
 
 if TYPE_CHECKING:
     from poaql_dist.env.batched import WarehouseEnv
-    from poaql_dist.env.config import EnvConfig
+    from poaql_dist.evaluation.play import ChosenPolicy
 
 
 def _env_args(p: argparse.ArgumentParser) -> None:
@@ -24,16 +24,15 @@ def _env_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _instance_env(args: argparse.Namespace, conflicts: EnvConfig | None = None) -> WarehouseEnv:
-    """A batch-1 env for --size/--density/--agents, --map with --agents, or --scen, under the
-    conflict settings (`conflict_mode`, `penalty_rule`) of `conflicts` (default: EnvConfig's)."""
+def _instance_env(args: argparse.Namespace, chosen: ChosenPolicy) -> WarehouseEnv:
+    """A batch-1 env for --size/--density/--agents, --map with --agents, or --scen, in the
+    policy's play env (`ChosenPolicy.case_env`: its training env, the instance put in, the
+    overrides on top)."""
     import numpy as np
 
     from poaql_dist.env.batched import WarehouseEnv, fixed_source
-    from poaql_dist.env.config import EnvConfig
     from poaql_dist.env.movingai import instance_from_map, load_map, load_scen
 
-    rules = conflicts or EnvConfig()
     if args.scen:
         inst = load_scen(args.scen, num_agents=args.agents)
     elif args.map_file:
@@ -41,38 +40,31 @@ def _instance_env(args: argparse.Namespace, conflicts: EnvConfig | None = None) 
             load_map(args.map_file), args.agents, np.random.default_rng(args.seed)
         )
     else:
-        cfg = EnvConfig(
-            height=args.size,
-            width=args.size,
-            density=args.density,
-            num_agents=args.agents,
-            conflict_mode=rules.conflict_mode,
-            penalty_rule=rules.penalty_rule,
-        )
+        cfg = chosen.case_env(args.size, args.size, args.density, args.agents)
         return WarehouseEnv(cfg, batch=1, autoreset=False)
-    cfg = EnvConfig(
-        height=inst.height,
-        width=inst.width,
-        density=0.0,
-        num_agents=inst.num_agents,
-        conflict_mode=rules.conflict_mode,
-        penalty_rule=rules.penalty_rule,
-    )
+    cfg = chosen.case_env(inst.height, inst.width, 0.0, inst.num_agents)
     return WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from poaql_dist.env.config import EnvConfig
+    from poaql_dist.config import ConfigError, parse_env_overrides
     from poaql_dist.evaluation.play import policy_from
     from poaql_dist.render import render_rollout
 
-    # A checkpoint (which wins over --policy) plays under its own conflict settings.
-    chosen = policy_from(
-        None if args.checkpoint else args.policy, args.checkpoint or None, seed=args.seed
-    )
-    conflicts = EnvConfig(conflict_mode=chosen.conflict_mode, penalty_rule=chosen.penalty_rule)
     try:
-        env = _instance_env(args, conflicts)
+        overrides = parse_env_overrides(args.set)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    # A checkpoint (which wins over --policy) plays in its own training env.
+    chosen = policy_from(
+        None if args.checkpoint else args.policy,
+        args.checkpoint or None,
+        seed=args.seed,
+        conflict_mode=args.conflict_mode,
+        env_overrides=overrides,
+    )
+    try:
+        env = _instance_env(args, chosen)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     try:
@@ -95,6 +87,19 @@ def add_render_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--policy", default="pibt", help="random | greedy | pibt (pibt)")
     p.add_argument("--checkpoint", help="a trained checkpoint instead of --policy")
+    p.add_argument(
+        "--conflict-mode",
+        choices=["bans", "penalty", "pibt"],
+        default=None,
+        help="conflict resolution (default: the checkpoint's own, bans for --policy)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="env.KEY=VALUE",
+        help="override one env key of the play, e.g. env.max_neighbors=4 (repeatable)",
+    )
     _env_args(p)
     p.add_argument("--out", default="episode.gif", help="output .gif or .png (episode.gif)")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many steps")

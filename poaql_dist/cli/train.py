@@ -10,6 +10,31 @@ from poaql_dist.cli.config_help import add_config_keys_help
 from poaql_dist.errors import UserError
 
 
+def _init_config(init: str, overrides: list[str]) -> Any:
+    """`--init CHECKPOINT` without `--config`: the checkpoint's own config (its run's or
+    export's config.yaml, else the one inside the checkpoint), renamed `<name>-ft` unless `name` is set, with the overrides. A map
+    given as env.map_file replaces the checkpoint's mix (env.instances) and the reverse."""
+    import tempfile
+
+    from poaql_dist.config import config_from_dict, load_config, save_config
+    from poaql_dist.storage import load_checkpoint, run_dir_of
+
+    saved = run_dir_of(init) / "config.yaml"
+    if not saved.is_file():  # a bare checkpoint folder: the config saved inside the checkpoint
+        saved = Path(tempfile.mkdtemp(prefix="poaql-init-")) / "config.yaml"
+        save_config(config_from_dict(load_checkpoint(init)["config"]), saved)
+    keys = {o.partition("=")[0] for o in overrides}
+    extra = []
+    if "env.map_file" in keys and "env.instances" not in keys:
+        extra.append("env.instances=null")
+    if "env.instances" in keys and "env.map_file" not in keys:
+        extra.append("env.map_file=")
+    cfg = load_config(saved, [*extra, *overrides])
+    if "name" not in keys:
+        cfg = load_config(saved, [*extra, *overrides, f"name={cfg.name}-ft"])
+    return cfg
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from poaql_dist.config import ConfigError, load_config
     from poaql_dist.learning.learner import LearnerDiverged
@@ -28,19 +53,22 @@ def cmd_train(args: argparse.Namespace) -> int:
             if not (run_dir / "config.yaml").is_file():
                 raise UserError(f"--resume {run_dir}: not a run directory (no config.yaml)")
             cfg = load_config(run_dir / "config.yaml", overrides)
+        elif args.init and not args.config:
+            cfg = _init_config(args.init, overrides)
+            run_dir = Path(args.runs) / cfg.name
         else:
             if not args.config:
-                raise UserError("give --config FILE (or --resume RUN_DIR)")
+                raise UserError("give --config FILE (or --resume RUN_DIR, or --init CHECKPOINT)")
             cfg = load_config(args.config, overrides)
             run_dir = Path(args.runs) / cfg.name
         if cfg.runtime.workers > 0:
             from poaql_dist.runtime.distributed import train_distributed
 
-            train_distributed(cfg, run_dir, resume=bool(args.resume))
+            train_distributed(cfg, run_dir, resume=bool(args.resume), init=args.init)
         else:
             from poaql_dist.runtime.driver import train
 
-            train(cfg, run_dir, resume=bool(args.resume))
+            train(cfg, run_dir, resume=bool(args.resume), init=args.init)
     except (ConfigError, CheckpointError, LearnerDiverged) as exc:
         raise UserError(str(exc)) from None
     print(f"run directory: {run_dir}")
@@ -74,6 +102,15 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="data-parallel learner ranks (runtime.learners; needs --workers >= 1)",
     )
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest checkpoint")
+    p.add_argument(
+        "--init",
+        metavar="CHECKPOINT",
+        help="start a new run from a checkpoint's weights (a .pt file, checkpoints/, a run or an "
+        "export, e.g. checkpoints/poaql-ctg): fresh counters, optimiser, replay and epsilon "
+        "schedule; the method, model.* and env.fov/history must be the checkpoint's. Without "
+        "--config the checkpoint's own config is the base (run name <name>-ft), e.g. "
+        "--init checkpoints/poaql-ctg --set env.map_file=my-warehouse.map",
+    )
     p.add_argument("--runs", default="runs", help="parent of run directories (runs)")
     p.set_defaults(func=cmd_train)
     return p

@@ -145,6 +145,8 @@ class WarehouseEnv:
         self.lower_bounds = np.zeros(b, dtype=np.int64)
         self.active = np.ones(b, dtype=np.bool_)
         self.rng_state = np.zeros(b, dtype=np.uint64)
+        # Conflict mode pibt: each agent's priority tie-break in [0, 1), drawn per episode.
+        self.tiebreak = np.zeros((b, n), dtype=np.float64)
         self.generators: list[np.random.Generator] = []
         self.instances: list[Instance] = []
         f, p = config.fov, config.history
@@ -209,6 +211,8 @@ class WarehouseEnv:
         maps = distance_maps(inst.obstacles, inst.goals).reshape(cfg.num_agents, -1)
         self._goal_maps[b] = np.minimum(maps, np.iinfo(np.int16).max)
         self.rng_state[b] = np.uint64(self.generators[b].integers(0, 2**63))
+        if cfg.conflict_mode == "pibt":  # drawn only here: the other modes' streams unchanged
+            self.tiebreak[b] = self.generators[b].random(cfg.num_agents)
         self._act_hist[b] = -1
 
     def _refresh(self, envs: np.ndarray, shift_history: bool) -> None:
@@ -309,6 +313,7 @@ class WarehouseEnv:
             self._trunc,
             self._passes,
             self._cell_scratch,
+            self.tiebreak,
         )
         executed = self._act.astype(np.int8)
         # Action history: shift back one slot, newest first (inactive envs keep theirs).

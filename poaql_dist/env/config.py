@@ -223,3 +223,41 @@ class EnvConfig:
         """K: the fixed width of the padded neighbour lists."""
         k = min(self.num_agents - 1, self.fov * self.fov - 1)
         return min(k, self.max_neighbors) if self.max_neighbors else k
+
+
+# The fields an evaluation case (or a PettingZoo env, or a render) gives; the rest of a play's
+# env is the policy's training env (docs/evaluation.md, "Which env a checkpoint plays in").
+CASE_FIELDS = ("height", "width", "density", "num_agents", "map_file", "instances", "max_steps")
+
+
+def play_config(
+    trained: EnvConfig,
+    *,
+    height: int,
+    width: int,
+    density: float,
+    num_agents: int,
+    max_steps: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+) -> EnvConfig:
+    """The env a policy plays a case in: its training env (`trained`: a checkpoint's saved
+    env, or `EnvConfig()` for a reference policy) with the case's size, density, agents and
+    horizon put in (its instances come from the case, so no map file or mix), then the
+    explicit `overrides` (EnvConfig fields, e.g. `{"max_neighbors": 4}`, `{"conflict_mode":
+    "pibt"}`, `{"max_steps": 128}`), which win. So `fov`, `history`, `loading_steps`,
+    `max_neighbors`, the conflict rules and `penalty` are the training env's unless
+    overridden. ValueError for an unknown field or a bad value."""
+    extra = dict(overrides or {})
+    unknown = [k for k in extra if k not in {f.name for f in dataclasses.fields(EnvConfig)}]
+    if unknown:
+        raise ValueError(f"unknown env key {unknown[0]!r}")
+    case = {
+        "height": height,
+        "width": width,
+        "density": density,
+        "num_agents": num_agents,
+        "map_file": "",
+        "instances": None,
+        "max_steps": max_steps,
+    }
+    return dataclasses.replace(trained, **{**case, **extra})

@@ -32,6 +32,7 @@ def _resolve(
     ranking: np.ndarray,
     grid_shape: tuple[int, int],
     rng_state: int,
+    tiebreak: np.ndarray | None = None,
 ) -> Resolution:
     pos = np.ascontiguousarray(positions, dtype=np.int64)
     n = pos.shape[0]
@@ -53,6 +54,7 @@ def _resolve(
         act,
         penalized,
         scratch,
+        np.zeros(n) if tiebreak is None else np.asarray(tiebreak, dtype=np.float64),
     )
     return Resolution(act, penalized, int(passes), int(state[0]))
 
@@ -94,6 +96,27 @@ def resolve_penalty(
     """
     mode = kernels.conflict_mode_code("penalty", rule)
     return _resolve(mode, positions, statuses, valid, proposed, ranking, grid_shape, rng_state)
+
+
+def resolve_pibt(
+    positions: np.ndarray,
+    statuses: np.ndarray,
+    valid: np.ndarray,
+    ranking: np.ndarray,
+    grid_shape: tuple[int, int],
+    tiebreak: np.ndarray,
+) -> Resolution:
+    """CS-PIBT (conflict mode `pibt`, docs/env.md): PIBT with priority inheritance and
+    backtracking over each agent's ranking (int [N,6], best first; invalid entries skipped).
+    tiebreak float [N] in [0, 1): the priorities (larger plans first; idle agents after the
+    others). Deterministic: no random draw. The proposals are the rankings' first valid
+    actions, so none is passed."""
+    ranking = np.asarray(ranking, dtype=np.int64)
+    valid = np.asarray(valid, dtype=np.bool_)
+    proposed = np.array(
+        [next(a for a in row if v[a]) for row, v in zip(ranking, valid, strict=True)]
+    )
+    return _resolve(3, positions, statuses, valid, proposed, ranking, grid_shape, 0, tiebreak)
 
 
 def find_conflicts(positions: np.ndarray, actions: np.ndarray, grid_shape: tuple[int, int]):

@@ -62,12 +62,14 @@ def _rand_below(state: np.ndarray, b: int, n: int) -> int:
 
 # --------------------------------------------------------------------------------------------
 def conflict_mode_code(conflict_mode: str, penalty_rule: str = "all_stop") -> int:
-    """The `mode` argument of the kernels: 0 bans, 1 penalty all_stop, 2 penalty one_mover
-    (the penalty rule is ignored under bans)."""
+    """The `mode` argument of the kernels: 0 bans, 1 penalty all_stop, 2 penalty one_mover,
+    3 pibt (the penalty rule is ignored under bans and pibt)."""
     if conflict_mode == "bans":
         return 0
     if conflict_mode == "penalty" and penalty_rule in ("all_stop", "one_mover"):
         return 1 if penalty_rule == "all_stop" else 2
+    if conflict_mode == "pibt":
+        return 3
     raise ValueError(f"unknown conflict mode {conflict_mode!r} / penalty rule {penalty_rule!r}")
 
 
@@ -239,6 +241,7 @@ def resolve_env(
     act: np.ndarray,
     penalized: np.ndarray,
     scratch: np.ndarray,
+    tiebreak: np.ndarray,
 ) -> int:
     """Conflict resolution of one env (SPEC section 3.2). Writes the resolved actions to `act`
     [N] and, in penalty mode, marks `penalized` [N]. Returns the number of loop passes.
@@ -253,6 +256,9 @@ def resolve_env(
     mode 2 = penalty, rule one_mover: as mode 1, except that a vertex conflict among movers
     only is resolved by letting one of them (drawn from the env's generator) go; see
     `_resolve_penalty_pass`.
+    mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `tiebreak` [N] its priorities; other
+    modes ignore it) makes the joint move; the bans loop then runs on it as a safety net (PIBT
+    leaves no conflict, so it makes no pass: `tests/test_pibt_mode.py` checks that).
     Terminates: each bans pass adds a ban or freezes an agent, each penalty pass stops at least
     one mover, and agents staying in place never conflict with each other (starts are distinct).
     """
@@ -265,8 +271,12 @@ def resolve_env(
     pair_b = np.empty(cap, dtype=np.int64)
     banned = np.zeros((n, NUM_ACTIONS), dtype=np.bool_)
     frozen = np.zeros(n, dtype=np.bool_)
+    if mode == 3:
+        resolve_pibt(pos, status, valid, ranking, tiebreak, width, act, scratch)
+    else:
+        for i in range(n):
+            act[i] = proposed[i]
     for i in range(n):
-        act[i] = proposed[i]
         penalized[i] = False
     passes = 0
     while True:
@@ -274,7 +284,7 @@ def resolve_env(
         if m == 0:
             return passes
         passes += 1
-        if mode != 0:
+        if mode == 1 or mode == 2:
             _resolve_penalty_pass(mode == 2, pos, act, m, pair_a, pair_b, rng_state, b, penalized)
             continue
         k = _rand_below(rng_state, b, m)
@@ -296,6 +306,145 @@ def resolve_env(
             for i in (x, y):
                 frozen[i] = True
                 act[i] = LOAD if status[i] == LOADING else STOP
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def pibt_search(
+    root: int,
+    cur: np.ndarray,
+    cand: np.ndarray,
+    ncand: np.ndarray,
+    occ_now: np.ndarray,
+    occ_next: np.ndarray,
+    nxt: np.ndarray,
+    stack: np.ndarray,
+) -> None:
+    """PIBT(root, none) with an explicit stack instead of recursion (Okumura et al., IJCAI
+    2019). Shared by the `pibt` conflict mode (`resolve_pibt`) and the PIBT reference policy
+    (policies/pibt.py). cur [N] flat cells; cand [N, <=5] candidate cells of each agent, best
+    first, ncand [N] how many; occ_now / occ_next [H*W] who stands / will stand on a cell
+    (-1 none); nxt [N] the planned cell (-1 unplanned); stack [N, 3] scratch.
+
+    Numba's on-disk cache of recursive functions segfaults (numba issue #6061), so the
+    recursion PIBT(i, parent) is unrolled: a frame is (agent, parent, candidate index) in
+    `stack` [N, 3]. Each agent is on the stack at most once (it reserves a cell before it
+    pushes anyone, and only unplanned agents are pushed), so depth <= N.
+    """
+    stack[0, 0], stack[0, 1], stack[0, 2] = root, -1, 0
+    depth = 1
+    ret = -1  # what the frame just popped returned: -1 nothing, 0 failed, 1 succeeded
+    while depth > 0:
+        t = depth - 1
+        i, parent = stack[t, 0], stack[t, 1]
+        if ret == 1:
+            depth -= 1  # a child succeeded, so this agent keeps its reservation: success
+            continue
+        if ret == 0:
+            stack[t, 2] += 1  # the child could not leave (it now holds the cell): next one
+        ret = -1
+        pushed = False
+        while stack[t, 2] < ncand[i]:
+            v = cand[i, stack[t, 2]]
+            if occ_next[v] >= 0 or (parent >= 0 and v == cur[parent]):
+                stack[t, 2] += 1  # reserved, or a swap with the agent pushing i
+                continue
+            occ_next[v] = i
+            nxt[i] = v
+            j = occ_now[v]
+            if j >= 0 and j != i and nxt[j] < 0:
+                stack[depth, 0], stack[depth, 1], stack[depth, 2] = j, i, 0
+                depth += 1
+                pushed = True
+            else:
+                ret = 1
+            break
+        if pushed:
+            continue
+        if ret != 1:  # no candidate left: stay put
+            occ_next[cur[i]] = i
+            nxt[i] = cur[i]
+            ret = 0
+        depth -= 1
+
+
+@njit(cache=True)
+def resolve_pibt(
+    pos: np.ndarray,
+    status: np.ndarray,
+    valid: np.ndarray,
+    ranking: np.ndarray,
+    tiebreak: np.ndarray,
+    width: int,
+    act: np.ndarray,
+    scratch: np.ndarray,
+) -> None:
+    """Mode 3 = pibt (CS-PIBT, Veerapaneni et al., ICAPS 2024): every agent's ranking of its
+    valid actions is its preference order over cells (a move its target cell, stop and load
+    its own cell, the first of the two it ranks), and PIBT's priority inheritance with
+    backtracking turns them into a joint move with no vertex and no swap conflict.
+
+    Fixed before planning (they cannot be pushed): loading agents, and moving agents whose
+    best-ranked valid action is load (on their goal, about to start it). Then moving agents
+    plan in decreasing priority, then idle agents: in one-shot episodes every moving agent has
+    been moving since the start, so PIBT's "time since the last goal" is equal for all and the
+    order is the per-episode `tiebreak` [N] in [0, 1) drawn by the env's generator (fixed for
+    the episode, as PIBT's guarantee needs). An agent that stays executes its best-ranked
+    staying action (stop or load). Writes `act` [N]; `scratch` [2, H*W] of -1 is restored.
+    """
+    n = pos.shape[0]
+    occ_now, occ_next = scratch[0], scratch[1]
+    cur = np.empty(n, dtype=np.int64)
+    nxt = np.full(n, -1, dtype=np.int64)
+    cand = np.empty((n, 5), dtype=np.int64)
+    cand_act = np.empty((n, 5), dtype=np.int64)
+    ncand = np.zeros(n, dtype=np.int64)
+    stack = np.empty((n, 3), dtype=np.int64)
+    order_key = np.empty(n, dtype=np.float64)
+    for i in range(n):
+        cur[i] = pos[i, 0] * width + pos[i, 1]
+        occ_now[cur[i]] = i
+    for i in range(n):
+        stay_seen = False
+        first = -1
+        for k in range(NUM_ACTIONS):
+            a = ranking[i, k]
+            if not valid[i, a]:
+                continue
+            if first < 0:
+                first = a
+            if a == STOP or a == LOAD:
+                if stay_seen:
+                    continue
+                stay_seen = True
+                v = cur[i]
+            else:
+                v = (pos[i, 0] + _DELTAS[a, 0]) * width + pos[i, 1] + _DELTAS[a, 1]
+            cand[i, ncand[i]] = v
+            cand_act[i, ncand[i]] = a
+            ncand[i] += 1
+        if status[i] == LOADING or first == LOAD:
+            nxt[i] = cur[i]
+            occ_next[cur[i]] = i
+        # Moving agents first (larger tie-break first), then idle ones.
+        order_key[i] = (2.0 if status[i] == IDLE else 0.0) - tiebreak[i]
+    order = np.argsort(order_key)
+    for k in range(n):
+        i = order[k]
+        if nxt[i] < 0:
+            pibt_search(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
+    for i in range(n):
+        a = LOAD if status[i] == LOADING else STOP
+        for k in range(ncand[i]):
+            if cand[i, k] == nxt[i]:
+                a = cand_act[i, k]
+                break
+        act[i] = a
+    for i in range(n):
+        occ_now[cur[i]] = -1
+        occ_next[cur[i]] = -1
+        for k in range(ncand[i]):
+            occ_next[cand[i, k]] = -1
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,6 +472,7 @@ def step_kernel(
     truncated: np.ndarray,
     passes_out: np.ndarray,
     scratch: np.ndarray,
+    tiebreak: np.ndarray,
 ) -> None:
     """Resolve, execute, update statuses and rewards for every active env (SPEC section 3).
 
@@ -354,6 +504,7 @@ def step_kernel(
             act_out[b],
             penalized,
             scratch,
+            tiebreak[b],
         )
         all_idle = True
         for i in range(n):

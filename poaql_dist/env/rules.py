@@ -25,4 +25,4 @@ CELL_VALUES = np.array([0.0, 1.0, 0.3, 0.7, 2.0], dtype=np.float32)
 # Cell code an agent of each status shows in a view, indexed by status.
 STATUS_CELL_CODE = np.array([CELL_MOVING, CELL_LOADING, CELL_IDLE], dtype=np.uint8)
 
-CONFLICT_MODES = ("bans", "penalty")
+CONFLICT_MODES = ("bans", "penalty", "pibt")

@@ -8,6 +8,7 @@ would give every Ray worker different "fixed" instances.
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from dataclasses import dataclass, fields
 from itertools import product
@@ -21,6 +22,7 @@ from poaql_dist.config import PAPER_TABLE_II
 from poaql_dist.env.instance import Instance, InstanceError
 from poaql_dist.env.instances import random_instance
 from poaql_dist.env.movingai import instance_from_map, load_map, load_scen
+from poaql_dist.env.sources import MOVINGAI_PREFIX, map_path
 from poaql_dist.methods import METHODS, POAQL
 
 PAPER_SIZES = (10, 40, 100)
@@ -54,6 +56,8 @@ class EvalCase:
     agents: int
     map_file: str | None = None
     scen_file: str | None = None
+    max_steps: int = 0
+    """The horizon; 0 = the env's rule (10 x width). Not part of the instances' seeds."""
 
 
 def _name(size: str, density: float, agents: int) -> str:
@@ -223,7 +227,10 @@ def _case_from_dict(where: str, raw: Any, base: Path) -> EvalCase:
     d = dict(raw)
     for key in ("map_file", "scen_file"):
         if d.get(key) is not None:
-            d[key] = str(base / str(d[key]))  # relative to the YAML file
+            text = str(d[key])
+            # `movingai:NAME` names a benchmark map (env.map_file's convention); any other
+            # path is relative to the YAML file.
+            d[key] = str(map_path(text) if text.startswith(MOVINGAI_PREFIX) else base / text)
     if d.get("scen_file"):
         agents = _int(where, "agents", d["agents"]) if "agents" in d else None
         case = scen_case(d["scen_file"], agents)
@@ -250,7 +257,9 @@ def _case_from_dict(where: str, raw: Any, base: Path) -> EvalCase:
             _int(where, "agents", d["agents"]),
         )
     if "name" in d:
-        case = EvalCase(str(d["name"]), *(getattr(case, f.name) for f in fields(EvalCase)[1:]))
+        case = dataclasses.replace(case, name=str(d["name"]))
+    if "max_steps" in d:
+        case = dataclasses.replace(case, max_steps=_int(where, "max_steps", d["max_steps"]))
     return case
 
 
@@ -258,7 +267,8 @@ def load_cases(path: str | Path) -> list[EvalCase]:
     """Cases from a YAML list of mappings; any defect is a one-line ValueError.
 
     Keys: `height`, `width` (or `size`), `density`, `agents`; or `map_file` + `agents`; or
-    `scen_file` (+ `agents`); `name` optional. File paths are relative to the YAML file.
+    `scen_file` (+ `agents`), a `movingai:NAME` map naming a benchmark map; `name` and `max_steps` (the horizon, e.g. POGEMA's 128)
+    optional. File paths are relative to the YAML file.
     """
     path = Path(path)
     try:

@@ -277,7 +277,7 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
     from poaql_dist.storage import write_parquet
 
-    # A reference policy under the default conflict settings, a checkpoint under its own.
+    # A reference policy in the default env, a checkpoint in its own training env.
     chosen = (
         policy_from(job.policy)
         if job.checkpoint is None
@@ -289,9 +289,9 @@ def _evaluate_job(job: EvalJob, start: float) -> tuple[str, float]:
         job.case,
         job.episodes,
         policy_name=chosen.name,
-        conflict_mode=chosen.conflict_mode,
-        penalty_rule=chosen.penalty_rule,
         unfinished=left,
+        env=chosen.env,
+        overrides=chosen.overrides,
     )
     # The unfinished agents first: the episode file's existence means the job is done.
     for out, table in (

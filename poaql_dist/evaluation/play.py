@@ -5,19 +5,21 @@ env's episode has ended; the evaluation runner (`runner.evaluate_case`), the tra
 greedy evaluation (`runtime.driver.greedy_evaluation`) and the tests use it.
 
 `policy_from` is the one reading of "--policy NAME or --checkpoint PATH" (`poaql eval`,
-`poaql render`, the experiment's eval jobs): a reference policy plays under the default
-conflict settings, a checkpoint under its own env's `conflict_mode` and `penalty_rule` (the
-resolution its values were learned for), unless the caller names a conflict mode.
+`poaql render`, the experiment's eval jobs): a reference policy plays in the default env, a
+checkpoint in its own training env (its conflict rules, fov, history, max_neighbors, loading
+steps: what its values were learned for), the case's map, size and agents put in, and explicit
+overrides win over both (`ChosenPolicy.case_env`, `env.config.play_config`).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
+from poaql_dist.env.config import EnvConfig, play_config
 from poaql_dist.errors import UserError
 
 if TYPE_CHECKING:
@@ -73,17 +75,67 @@ class ChosenPolicy:
     policy: Policy
     name: str
     """Its name in tables and file names."""
-    conflict_mode: str
-    """The env's conflict resolution to play it under (`EnvConfig.conflict_mode`)."""
-    penalty_rule: str
-    """The env's penalty rule to play it under (`EnvConfig.penalty_rule`)."""
+    env: EnvConfig
+    """The env it was trained in (a checkpoint's saved env; `EnvConfig()` for a reference
+    policy). A case's play puts the case into it (`env.config.play_config`)."""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    """Explicit env settings that win over `env` and the case (`--conflict-mode`, `--horizon`,
+    `--set env.KEY=VALUE`), recorded with the results."""
     checkpoint: str | None = None
     """The checkpoint it was loaded from; None for a reference policy."""
+
+    @property
+    def conflict_mode(self) -> str:
+        """The env's conflict resolution to play it under (`EnvConfig.conflict_mode`)."""
+        return str(self.overrides.get("conflict_mode", self.env.conflict_mode))
+
+    @property
+    def penalty_rule(self) -> str:
+        """The env's penalty rule to play it under (`EnvConfig.penalty_rule`)."""
+        return str(self.overrides.get("penalty_rule", self.env.penalty_rule))
 
     @property
     def label(self) -> str:
         """A title for pictures: the reference policy's name, or `checkpoint <file name>`."""
         return self.name if self.checkpoint is None else f"checkpoint {Path(self.checkpoint).name}"
+
+    def case_env(
+        self, height: int, width: int, density: float, num_agents: int, max_steps: int = 0
+    ) -> EnvConfig:
+        """The env of one case's play: the training env, the case, then the overrides."""
+        try:
+            return play_config(
+                self.env,
+                height=height,
+                width=width,
+                density=density,
+                num_agents=num_agents,
+                max_steps=max_steps,
+                overrides=self.overrides,
+            )
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+
+    def env_record(self) -> dict[str, Any]:
+        """What results record of the play's env: the training env's settings that a case does
+        not give, after the overrides, and the overrides themselves."""
+        base = play_config(
+            self.env, height=1, width=1, density=0.0, num_agents=1, overrides=self.overrides
+        )
+        kept = {
+            k: getattr(base, k)
+            for k in (
+                "fov",
+                "history",
+                "loading_steps",
+                "conflict_mode",
+                "penalty_rule",
+                "penalty",
+                "max_neighbors",
+                "max_steps",
+            )
+        }
+        return {"env": kept, "overrides": dict(self.overrides)}
 
 
 def policy_from(
@@ -93,14 +145,19 @@ def policy_from(
     name: str | None = None,
     seed: int = 0,
     conflict_mode: str | None = None,
+    env_overrides: dict[str, Any] | None = None,
 ) -> ChosenPolicy:
     """The reference policy `policy` (`random`, `greedy`, `pibt`, seeded with `seed`) or the
     checkpoint `checkpoint`, exactly one of them, named `name` (default: the policy's name, or
-    the checkpoint's file stem). A checkpoint plays under its own env's conflict mode and
-    penalty rule, a reference policy under `EnvConfig`'s defaults; `conflict_mode` overrides
-    the mode (the rule stays). Bad input raises `UserError`."""
+    the checkpoint's file stem). A checkpoint plays in its own training env (every env key but
+    the case's: fov, history, max_neighbors, conflict rules, ...), a reference policy in
+    `EnvConfig`'s defaults; `conflict_mode` and `env_overrides` (EnvConfig fields) win over
+    both. Bad input raises `UserError`."""
     if (policy is None) == (checkpoint is None):
         raise UserError("give a reference policy or a checkpoint, not both and not neither")
+    overrides = dict(env_overrides or {})
+    if conflict_mode is not None:
+        overrides["conflict_mode"] = conflict_mode
     if checkpoint is not None:
         from poaql_dist.storage import CheckpointError
 
@@ -112,14 +169,14 @@ def policy_from(
             learned, env = load_policy_and_env(checkpoint)
         except CheckpointError as exc:
             raise UserError(str(exc)) from None
+        if "fov" in overrides or "history" in overrides:
+            raise UserError(
+                "env.fov and env.history shape the network's input: a checkpoint plays with "
+                f"its own (fov {env.fov}, history {env.history})"
+            )
         return ChosenPolicy(
-            learned,
-            name or Path(checkpoint).stem or "learned",
-            conflict_mode or env.conflict_mode,
-            env.penalty_rule,
-            str(checkpoint),
+            learned, name or Path(checkpoint).stem or "learned", env, overrides, str(checkpoint)
         )
-    from poaql_dist.env.config import EnvConfig
     from poaql_dist.policies.reference import make_policy
 
     assert policy is not None
@@ -127,7 +184,4 @@ def policy_from(
         reference = make_policy(policy, seed=seed)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    default = EnvConfig()
-    return ChosenPolicy(
-        reference, name or policy, conflict_mode or default.conflict_mode, default.penalty_rule
-    )
+    return ChosenPolicy(reference, name or policy, EnvConfig(), overrides)

@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poaql_dist.env.batched import EpisodeStats, WarehouseEnv, fixed_source
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import EnvConfig, play_config
 from poaql_dist.evaluation.cases import (
     EvalCase,
     case_instances,
@@ -102,6 +102,8 @@ def evaluate_case(
     penalty_rule: str = "all_stop",
     unfinished: list[dict[str, Any]] | None = None,
     trail_window: int = 100,
+    env: EnvConfig | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """One row per episode of `policy` on the case's fixed instances.
 
@@ -112,23 +114,27 @@ def evaluate_case(
     env's cost of one step of one episode, roughly. Given a list, `unfinished` receives one
     row per agent left moving at truncation (`unfinished.unfinished_rows`, over the last
     `trail_window` steps of its trail). `conflict_mode` and `penalty_rule` are the env's
-    conflict settings (`EnvConfig`): a checkpoint's own (`load_policy_and_env`).
+    conflict settings (`EnvConfig`) when no `env` is given. `env` is the policy's training
+    env (`ChosenPolicy.env`: a checkpoint's fov, history, max_neighbors, ... ): the case is
+    put into it and `overrides` win over both (`env.config.play_config`, the one rule).
     """
     instances = case_instances(case, episodes, base_seed)
     seeds = episode_seeds(case, episodes, base_seed)
-    config = EnvConfig(
+    base = env or EnvConfig(conflict_mode=conflict_mode, penalty_rule=penalty_rule)
+    config = play_config(
+        base,
         height=case.height,
         width=case.width,
         density=case.density,
         num_agents=case.agents,
-        conflict_mode=conflict_mode,
-        penalty_rule=penalty_rule,
+        max_steps=case.max_steps,
+        overrides=overrides,
     )
     name = policy_name or type(policy).__name__
     chunk = batch or default_batch(case, len(instances))
     rows: list[dict[str, Any]] = []
     for lo in range(0, len(instances), chunk):
-        stats, wall_per_step, env, trail = _run_chunk(
+        stats, wall_per_step, played, trail = _run_chunk(
             policy,
             config,
             instances[lo : lo + chunk],
@@ -136,7 +142,9 @@ def evaluate_case(
             trail_window if unfinished is not None else 0,
         )
         if unfinished is not None and trail is not None:
-            unfinished += unfinished_rows(env, trail, policy=name, case=case.name, first_episode=lo)
+            unfinished += unfinished_rows(
+                played, trail, policy=name, case=case.name, first_episode=lo
+            )
         for s in stats:
             k = lo + s.env_index
             rows.append(
@@ -240,8 +248,11 @@ def _json_safe(row: dict[str, Any]) -> dict[str, Any]:
     return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}
 
 
-def write_report(table: pa.Table, out_dir: str | Path) -> list[dict[str, Any]]:
-    """summary.md, summary.json and criteria.png of an episodes table into out_dir."""
+def write_report(
+    table: pa.Table, out_dir: str | Path, env_record: dict[str, Any] | None = None
+) -> list[dict[str, Any]]:
+    """summary.md, summary.json and criteria.png of an episodes table into out_dir; with
+    `env_record`, every summary.json row says which env the play used (key `env`)."""
     from poaql_dist.evaluation.plots import plot_criteria
 
     out = Path(out_dir)
@@ -249,6 +260,8 @@ def write_report(table: pa.Table, out_dir: str | Path) -> list[dict[str, Any]]:
     summary = summarize(table)
     (out / "summary.md").write_text(summary_markdown(summary))
     rows = [{**_json_safe(r), "paper": paper_figures_for(r)} for r in summary]
+    if env_record is not None:
+        rows = [{**r, "env": env_record} for r in rows]
     (out / "summary.json").write_text(json.dumps(rows, indent=1))
     plot_criteria(summary, out / "criteria.png")
     return summary
@@ -266,9 +279,14 @@ def evaluate(
     conflict_mode: str = "bans",
     penalty_rule: str = "all_stop",
     diagnose: bool = False,
+    env: EnvConfig | None = None,
+    overrides: dict[str, Any] | None = None,
+    env_record: dict[str, Any] | None = None,
 ) -> pa.Table:
     """Evaluate on every case; write episodes.parquet and the report into out_dir, and with
-    `diagnose` unfinished.parquet: the agents each episode left undone (unfinished.py)."""
+    `diagnose` unfinished.parquet: the agents each episode left undone (unfinished.py). `env` and
+    `overrides` as in `evaluate_case`; `env_record` (`ChosenPolicy.env_record`) goes into
+    episodes.parquet's metadata (key `poaql_env`) and every summary.json row (`env`)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
@@ -286,6 +304,8 @@ def evaluate(
             conflict_mode=conflict_mode,
             penalty_rule=penalty_rule,
             unfinished=case_left,
+            env=env,
+            overrides=overrides,
         )
         rows += case_rows
         complete = _mean([r["complete_rate"] for r in case_rows])
@@ -298,12 +318,14 @@ def evaluate(
             why = summarize_unfinished(case_left, len(case_rows), case.agents)
             print(f"  unfinished agents: {json.dumps(why)}", file=sys.stderr)
     table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA)
+    if env_record is not None:
+        table = table.replace_schema_metadata({"poaql_env": json.dumps(env_record)})
     write_parquet(table, out / "episodes.parquet")
     if diagnose:
         write_parquet(
             pa.Table.from_pylist(left, schema=UNFINISHED_SCHEMA), out / "unfinished.parquet"
         )
-    write_report(table, out)
+    write_report(table, out, env_record)
     return table
 
 

@@ -149,7 +149,9 @@ class Learner:
         self.target.load_state_dict(state["target"])
         # Adam's load keeps same-device tensors as they are: without the copy this learner
         # would share (and step on) the moments of the learner the state came from.
-        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        # A state without one (`poaql train --init`: weights only) keeps the fresh optimiser.
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.updates = int(state["updates"])
         self.skipped = int(state.get("skipped", 0))
 

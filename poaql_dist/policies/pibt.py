@@ -34,67 +34,13 @@ from numba import njit
 
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
 from poaql_dist.env.distances import distance_maps
+from poaql_dist.env.kernels import pibt_search
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, LOAD, LOADING, MOVING, STOP
 from poaql_dist.policies.selection import rank_actions
 
 _DELTAS = ACTION_DELTAS.copy()
 _FAR = 1 << 30  # distance key of a cell the agent cannot reach (never a real choice)
 _PROPOSAL_BONUS = 1e12  # value added to the PIBT move so the ranking puts it first
-
-
-@njit(cache=True)
-def _pibt(
-    root: int,
-    cur: np.ndarray,
-    cand: np.ndarray,
-    ncand: np.ndarray,
-    occ_now: np.ndarray,
-    occ_next: np.ndarray,
-    nxt: np.ndarray,
-    stack: np.ndarray,
-) -> None:
-    """PIBT(root, none) with an explicit stack instead of recursion.
-
-    Numba's on-disk cache of recursive functions segfaults (numba issue #6061), so the
-    recursion PIBT(i, parent) is unrolled: a frame is (agent, parent, candidate index) in
-    `stack` [N, 3]. Each agent is on the stack at most once (it reserves a cell before it
-    pushes anyone, and only unplanned agents are pushed), so depth <= N.
-    """
-    stack[0, 0], stack[0, 1], stack[0, 2] = root, -1, 0
-    depth = 1
-    ret = -1  # what the frame just popped returned: -1 nothing, 0 failed, 1 succeeded
-    while depth > 0:
-        t = depth - 1
-        i, parent = stack[t, 0], stack[t, 1]
-        if ret == 1:
-            depth -= 1  # a child succeeded, so this agent keeps its reservation: success
-            continue
-        if ret == 0:
-            stack[t, 2] += 1  # the child could not leave (it now holds the cell): next one
-        ret = -1
-        pushed = False
-        while stack[t, 2] < ncand[i]:
-            v = cand[i, stack[t, 2]]
-            if occ_next[v] >= 0 or (parent >= 0 and v == cur[parent]):
-                stack[t, 2] += 1  # reserved, or a swap with the agent pushing i
-                continue
-            occ_next[v] = i
-            nxt[i] = v
-            j = occ_now[v]
-            if j >= 0 and j != i and nxt[j] < 0:
-                stack[depth, 0], stack[depth, 1], stack[depth, 2] = j, i, 0
-                depth += 1
-                pushed = True
-            else:
-                ret = 1
-            break
-        if pushed:
-            continue
-        if ret != 1:  # no candidate left: stay put
-            occ_next[cur[i]] = i
-            nxt[i] = cur[i]
-            ret = 0
-        depth -= 1
 
 
 @njit(cache=True)
@@ -183,7 +129,7 @@ def pibt_kernel(
         for k in range(n):
             i = order[k]
             if nxt[i] < 0:
-                _pibt(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
+                pibt_search(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
         for i in range(n):
             a = LOAD
             for k in range(ncand[i]):

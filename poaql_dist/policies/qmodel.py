@@ -13,6 +13,7 @@ from torch import nn
 
 from poaql_dist.config import Config
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
+from poaql_dist.env.rules import MOVING, NUM_ACTIONS
 from poaql_dist.policies.features import AgentRecord, Inputs, decode
 from poaql_dist.policies.networks import AltruisticNet, EgoisticNet, parameter_count
 from poaql_dist.policies.selection import epsilon_greedy, rank_actions
@@ -51,27 +52,45 @@ class QModel(nn.Module):
         return counts
 
     def agent_values(self, obs: AgentObs) -> torch.Tensor:
-        """Values every agent acts on: float [B, N, 6] (POAQL: the subteam value)."""
+        """Values every agent acts on: float [B, N, 6] (POAQL: the subteam value).
+
+        POAQL evaluates only what the masks keep (SPEC section 5): Q_e of the moving agents,
+        and the agent features of the moving agents that are someone's neighbour, each once.
+        In a crowd late in an episode most agents are idle, so this is most of the cost saved;
+        the values are those of the dense computation (rows of a batch are independent)."""
         b, n = obs.status.shape
         rec = AgentRecord.of(obs).reshape_flat(2)
         x = self.inputs(rec)
-        q = self.ego(x)
         if self.alt is None:
-            return q.reshape(b, n, -1)
-        q = q * x.moving.unsqueeze(-1)
+            return self.ego(x).reshape(b, n, -1)
+        moving = rec.status == MOVING
+        dev = x.moving.device
+        q = torch.zeros(b * n, NUM_ACTIONS, device=dev)
+        rows = np.flatnonzero(moving)
+        if rows.size:
+            q[torch.from_numpy(rows).to(dev)] = self.ego(_rows(x, rows, dev))
         nb = obs.neighbors.reshape(b * n, -1).astype(np.int64)
         i_idx, k_idx = np.nonzero(nb >= 0)
+        j_idx = (i_idx // n) * n + nb[i_idx, k_idx]
+        keep = moving[j_idx]  # Q_a = 0 unless j is moving
+        i_idx, j_idx = i_idx[keep], j_idx[keep]
         if i_idx.size:
-            j_idx = (i_idx // n) * n + nb[i_idx, k_idx]
+            needed, inverse = np.unique(j_idx, return_inverse=True)
+            features = self.alt.agent_features(_rows(x, needed, dev))
             pos = rec.position.astype(np.float32)
-            dev = q.device
             rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius).to(dev)
-            features = self.alt.agent_features(x)
             j_t = torch.from_numpy(j_idx).to(dev)
-            qa = self.alt.pair_values(features[j_t], rel, x.h_self[j_t])
-            qa = qa * x.moving[j_t].unsqueeze(-1)
+            qa = self.alt.pair_values(
+                features[torch.from_numpy(inverse).to(dev)], rel, x.h_self[j_t]
+            )
             q = q.index_add(0, torch.from_numpy(i_idx).to(dev), qa)
         return q.reshape(b, n, -1)
+
+
+def _rows(x: Inputs, rows: np.ndarray, device: torch.device) -> Inputs:
+    """The inputs of the given rows only."""
+    index = torch.from_numpy(rows).to(device)
+    return Inputs(*(t.index_select(0, index) for t in x))
 
 
 class LearnedPolicy:

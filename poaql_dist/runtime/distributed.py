@@ -8,6 +8,7 @@ feeds the status page.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -15,27 +16,37 @@ from typing import Any
 
 import numpy as np
 
-from poaql_dist.config import Config, ConfigError
+from poaql_dist.config import Config, ConfigError, resources_needed
 from poaql_dist.runtime.driver import Counters, Progress, Trainer
 
 
 def check_resources(cfg: Config, available: dict[str, float]) -> None:
-    """Refuse at start what Ray would otherwise leave pending forever: an actor that asks for
-    more GPUs or CPUs than the whole cluster has is never scheduled, and the run would hang."""
+    """Refuse at start what Ray would otherwise leave pending forever: actors that ask, in all
+    (`config.resources_needed`) or one by one, for more GPUs or CPUs than the cluster has are
+    never all scheduled, and the run would hang."""
     rt = cfg.runtime
+    needed = resources_needed(cfg)
     gpus = available.get("GPU", 0.0)
-    if rt.learner_num_gpus * rt.learners > gpus:
+    if needed["GPU"] > gpus + 1e-9:
         raise ConfigError(
             f"runtime.learner_num_gpus={rt.learner_num_gpus:g} per rank x runtime.learners="
             f"{rt.learners} but the Ray cluster has "
             f"{gpus:g} GPUs: use a GPU node (deploy/cluster-aws.yaml ray.head.gpu) or set it to 0"
         )
     cpus = available.get("CPU", 0.0)
-    biggest = max(rt.worker_cpus, rt.learner_cpus)
-    if biggest > cpus or rt.learners * rt.learner_cpus > cpus:
+    biggest = max(rt.worker_cpus, rt.learner_cpus, rt.replay_cpus)
+    if biggest > cpus + 1e-9:
         raise ConfigError(
-            f"an actor asks for {biggest:g} CPUs (runtime.worker_cpus / learner_cpus; "
-            f"{rt.learners} learner ranks) but the Ray cluster has {cpus:g}"
+            f"an actor asks for {biggest:g} CPUs (runtime.worker_cpus / learner_cpus / "
+            f"replay_cpus) but the Ray cluster has {cpus:g}"
+        )
+    if needed["CPU"] > cpus + 1e-9:
+        raise ConfigError(
+            f"the actors ask for {needed['CPU']:g} CPUs in all ({rt.workers} workers x "
+            f"{rt.worker_cpus:g} + {rt.learners} learner ranks x {rt.learner_cpus:g} + "
+            f"{rt.replay_shards} replay shards x {rt.replay_cpus:g}) but the Ray cluster has "
+            f"{cpus:g}: Ray would leave some pending forever (lower runtime.workers, learners "
+            "or replay_shards, or add nodes)"
         )
 
 
@@ -65,8 +76,10 @@ class RayParts:
                 # from 83 to 371 MB. 10,000 keeps the dashboard's task view useful. A user's
                 # own setting wins.
                 os.environ.setdefault("RAY_task_events_max_num_task_in_gcs", "10000")
+                # Logical CPUs for every actor's request (resources_needed, the rule the
+                # cluster check applies): a local instance never leaves an actor pending.
                 context = ray.init(
-                    num_cpus=cfg.runtime.workers + cfg.runtime.learners + 1,
+                    num_cpus=math.ceil(resources_needed(cfg)["CPU"] - 1e-9),
                     include_dashboard=True,
                     dashboard_host="127.0.0.1",
                     log_to_driver=True,
@@ -348,5 +361,7 @@ class RayParts:
             ray.shutdown()
 
 
-def train_distributed(cfg: Config, run_dir: str | Path, resume: bool = False) -> Path:
-    return Trainer(cfg, run_dir, resume=resume, parts_factory=RayParts).run()
+def train_distributed(
+    cfg: Config, run_dir: str | Path, resume: bool = False, init: str | Path | None = None
+) -> Path:
+    return Trainer(cfg, run_dir, resume=resume, parts_factory=RayParts, init=init).run()

@@ -28,7 +28,7 @@ from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.learner import Learner
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.policies.qmodel import QModel
-from poaql_dist.runtime.checkpoint import load_latest, save_checkpoint
+from poaql_dist.runtime.checkpoint import load_checkpoint, load_latest, save_checkpoint
 from poaql_dist.runtime.metrics import MetricsWriter
 
 
@@ -182,11 +182,42 @@ def greedy_evaluation(cfg: Config, weights: dict[str, np.ndarray], instances) ->
     }
 
 
+def initial_weights(cfg: Config, source: str | Path) -> dict[str, Any]:
+    """The learner state that `poaql train --init` starts from: a checkpoint's (file, folder,
+    run or export) online net, and its target net where it has one (an export has not: the
+    online net is copied), with update 0 and no optimiser state, so Adam, epsilon, counters and
+    replay start afresh under `cfg`. The method, the networks and the heuristic must be the
+    checkpoint's (the weights mean nothing under others): ConfigError otherwise."""
+    data = load_checkpoint(source)
+    saved = config_from_dict(data["config"])
+    for what, mine, theirs in (
+        ("train.method", cfg.train.method, saved.train.method),
+        ("model", cfg.model, saved.model),
+        ("env.fov", cfg.env.fov, saved.env.fov),
+        ("env.history", cfg.env.history, saved.env.history),
+    ):
+        if mine != theirs:
+            raise ConfigError(
+                f"--init {source}: {what} is {theirs!r} in the checkpoint but {mine!r} here; "
+                "a checkpoint's weights only start a run of the same method, networks and "
+                "heuristic"
+            )
+    online = data["learner"]["online"]
+    target = data["learner"].get("target", online)
+    print(f"initialising from {source} ({saved.train.method})", file=sys.stderr)
+    return {"online": online, "target": target, "updates": 0}
+
+
 class Trainer:
     """The driver loop. `parts` decides where rollout, replay and learner run."""
 
     def __init__(
-        self, cfg: Config, run_dir: str | Path, resume: bool = False, parts_factory=None
+        self,
+        cfg: Config,
+        run_dir: str | Path,
+        resume: bool = False,
+        parts_factory=None,
+        init: str | Path | None = None,
     ) -> None:
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
@@ -220,6 +251,9 @@ class Trainer:
                 f"{self.run_dir} already holds a run: continue it with --resume {self.run_dir} "
                 "or choose another name with --set name=..."
             )
+        if init is not None and resume:
+            raise ConfigError("give --init CHECKPOINT or --resume RUN_DIR, not both")
+        init_state = initial_weights(cfg, init) if init is not None else None
         self.cfg = cfg
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, self.run_dir / "config.yaml")
@@ -229,6 +263,9 @@ class Trainer:
         self.parts = factory(cfg, self.counters, self.run_dir)
         if state is not None:
             self.parts.restore(state["learner"], self.run_dir / "replay")
+        elif init_state is not None:
+            # Weights only: no replay (the folder does not exist yet), fresh counters.
+            self.parts.restore(init_state, self.run_dir / "replay")
         self.metrics = MetricsWriter(self.run_dir / "metrics.parquet", resume=resume)
         self.eval_instances = _eval_instances(cfg) if cfg.train.eval_every else []
         self.last_eval: dict[str, float] = {}
@@ -432,5 +469,7 @@ EVAL_KEYS = ("eval_soc", "eval_complete_rate", "eval_success_rate")
 QUALITY_KEYS = ("quality_minute", "quality_env_steps", "quality_updates")
 
 
-def train(cfg: Config, run_dir: str | Path, resume: bool = False) -> Path:
-    return Trainer(cfg, run_dir, resume=resume).run()
+def train(
+    cfg: Config, run_dir: str | Path, resume: bool = False, init: str | Path | None = None
+) -> Path:
+    return Trainer(cfg, run_dir, resume=resume, init=init).run()

@@ -1,0 +1,202 @@
+"""Conflict mode `pibt` (CS-PIBT, docs/env.md): PIBT with priority inheritance and
+backtracking over each agent's own ranking, on hand-drawn cases with exact outcomes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from poaql_dist.env.batched import WarehouseEnv, fixed_source
+from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.conflicts import find_conflicts, resolve_bans, resolve_pibt
+from poaql_dist.env.rules import DOWN, IDLE, LEFT, LOAD, LOADING, RIGHT, STOP
+from poaql_dist.policies.selection import rank_actions
+from tests.drawing import instance
+from tests.test_conflicts import rankings, setup
+
+
+def test_head_on_in_a_corridor_the_lower_priority_agent_backs_off():
+    # Bans: the swap bans one move at random, then the stop it falls back on conflicts with
+    # the other's move and one of the two is banned again: both stop in some draws (a step
+    # lost to deference), one backs off in others.
+    pos, status, valid, shape = setup(". A B .")
+    rank = rankings([RIGHT, STOP, LEFT], [LEFT, STOP, RIGHT])
+    seen = set()
+    for seed in range(200):
+        res = resolve_bans(pos, status, valid, rank[:, 0], rank, shape, rng_state=seed)
+        seen.add(tuple(res.actions.tolist()))
+    assert seen == {(STOP, STOP), (RIGHT, RIGHT), (LEFT, LEFT)}
+    # PIBT: the higher priority keeps its move and pushes the other, which may not swap into
+    # the pusher's cell nor stay in the cell the pusher reserved: it backs off.
+    a_first = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.9, 0.1]))
+    assert a_first.actions.tolist() == [RIGHT, RIGHT]
+    b_first = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.1, 0.9]))
+    assert b_first.actions.tolist() == [LEFT, LEFT]
+    assert a_first.passes == b_first.passes == 0
+
+
+def test_push_chain():
+    # A pushes B, B (which wanted to stay) pushes C into the free cell: all three move.
+    pos, status, valid, shape = setup("A B C .")
+    rank = rankings([RIGHT, STOP], [STOP, RIGHT, LEFT], [STOP, RIGHT, LEFT])
+    res = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.9, 0.5, 0.1]))
+    assert res.actions.tolist() == [RIGHT, RIGHT, RIGHT]
+    # Bans keeps B and C where they are and stops A.
+    bans = resolve_bans(pos, status, valid, rank[:, 0], rank, shape, rng_state=0)
+    assert bans.actions.tolist() == [STOP, STOP, STOP]
+
+
+def test_backtracking_when_the_pushed_agent_is_boxed_in():
+    # B cannot leave (walls, and A's cell would be a swap): A backtracks to its next choice.
+    pos, status, valid, shape = setup(
+        """
+        A B #
+        . # #
+        """
+    )
+    rank = rankings([RIGHT, DOWN, STOP], [LEFT, STOP])
+    res = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.9, 0.1]))
+    assert res.actions.tolist() == [DOWN, STOP]
+    assert find_conflicts(pos, res.actions, shape) == []
+
+
+def test_loading_agents_and_agents_about_to_load_are_never_pushed():
+    pos, status, valid, shape = setup("A B C .", statuses={"B": LOADING}, on_goal="C")
+    rank = rankings([RIGHT, STOP], [LOAD], [LOAD, RIGHT])
+    res = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.9, 0.5, 0.1]))
+    assert res.actions.tolist() == [STOP, LOAD, LOAD]
+
+
+def test_idle_agents_plan_after_moving_ones():
+    # The idle agent I has the larger tie-break but plans last: A's move wins the free cell.
+    pos, status, valid, shape = setup("A . B", statuses={"B": IDLE})
+    rank = rankings([RIGHT, STOP], [LEFT, STOP])
+    res = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.1, 0.9]))
+    assert res.actions.tolist() == [RIGHT, STOP]
+
+
+class DistanceGreedy:
+    """Ranks by the BFS distance to the goal (load first where valid): a deterministic
+    stand-in for a learned ranking."""
+
+    def act(self, env, obs):
+        d = obs.goal_dist.astype(np.float64)
+        values = np.full(obs.valid.shape, -np.inf)
+        values[..., :5] = np.where(d >= 0, -d, -np.inf)
+        values[..., LOAD] = 1.0
+        return rank_actions(values, obs.valid)
+
+
+def play(picture: str, goals: dict, mode: str, steps: int, seed: int = 0):
+    inst = instance(picture, goals)
+    cfg = EnvConfig(
+        height=inst.height,
+        width=inst.width,
+        num_agents=inst.num_agents,
+        conflict_mode=mode,
+        max_steps=steps,
+    )
+    env = WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
+    obs = env.reset(seed)
+    policy = DistanceGreedy()
+    trail = [env.pos[0].tolist()]
+    rewards = []
+    for _ in range(steps):
+        if env.done.all():
+            break
+        res = env.step(*policy.act(env, obs))
+        trail.append(env.pos[0].tolist())
+        rewards.append(res.rewards[0].tolist())
+        obs = res.obs
+    return env, trail, rewards
+
+
+# A (0,0) -> (0,1) and B (0,1) -> (0,0) on a 2 x 2 ring.
+SWAP = """
+A B
+. .
+"""
+SWAP_GOALS = {"A": (0, 1), "B": (0, 0)}
+
+
+def test_swap_through_a_side_cell_bans_also_clears_it():
+    # On a ring bans clear it too: after stop is banned, the next choice steps aside.
+    env, _, _ = play(SWAP, SWAP_GOALS, "bans", 20)
+    assert env.status[0].tolist() == [IDLE, IDLE]
+
+
+# A corridor with one pocket near each end; A and B start at the two ends, each bound for
+# the other's start.
+CORRIDOR = """
+# . # # . #
+A . . . . B
+"""
+CORRIDOR_GOALS = {"A": (1, 5), "B": (1, 0)}
+# A has the priority: it pushes B back into the pocket at (0, 4), passes, and B comes out.
+A_PASSES = [
+    [[1, 0], [1, 5]],
+    [[1, 1], [1, 4]],
+    [[1, 2], [1, 3]],
+    [[1, 3], [1, 4]],
+    [[1, 4], [0, 4]],
+    [[1, 5], [1, 4]],
+    [[1, 5], [1, 3]],
+    [[1, 5], [1, 2]],
+    [[1, 5], [1, 1]],
+    [[1, 5], [1, 0]],
+]
+
+
+def test_corridor_bans_defer_pibt_clears_in_twelve_steps():
+    bans, pibt = [], []
+    for seed in range(30):
+        env, _, _ = play(CORRIDOR, CORRIDOR_GOALS, "bans", 80, seed)
+        assert env.status[0].tolist() == [IDLE, IDLE]
+        bans.append(int(env.t[0]))
+        env, trail, _ = play(CORRIDOR, CORRIDOR_GOALS, "pibt", 80, seed)
+        assert env.status[0].tolist() == [IDLE, IDLE]
+        pibt.append(int(env.t[0]))
+        if trail[3] == A_PASSES[3]:
+            assert trail[: len(A_PASSES)] == A_PASSES
+    # Under bans the two defer to each other at random (one backs off a step, both stop, or
+    # they meet again): longer in most draws, up to 46 steps in these 30.
+    assert pibt == [12] * 30
+    assert min(bans) == 12 and sum(b > 12 for b in bans) >= 25 and max(bans) >= 40
+
+
+def test_swap_through_a_side_cell_pibt_exact_positions():
+    # Which agent has the priority depends on the seed (the env's generator, per episode);
+    # each way is exact: the pushed agent steps down, goes round the ring onto its goal.
+    a_pushes = [[[0, 0], [0, 1]], [[0, 1], [1, 1]], [[0, 1], [1, 0]], [[0, 1], [0, 0]]]
+    b_pushes = [[[0, 0], [0, 1]], [[1, 0], [0, 0]], [[1, 1], [0, 0]], [[0, 1], [0, 0]]]
+    seen = []
+    for seed in range(20):
+        env, trail, _ = play(SWAP, SWAP_GOALS, "pibt", 20, seed)
+        assert trail[:4] in (a_pushes, b_pushes)
+        seen.append(trail[:4] == a_pushes)
+        assert env.status[0].tolist() == [IDLE, IDLE]
+        assert env.cost[0].tolist() in ([1, 3], [3, 1])
+    assert any(seen) and not all(seen)
+
+
+def test_swap_through_a_side_cell_pibt_rewards():
+    for seed in range(20):
+        env, trail, rewards = play(SWAP, SWAP_GOALS, "pibt", 20, seed)
+        if trail[1] == [[0, 1], [1, 1]]:
+            break
+    else:
+        pytest.fail("no seed gave A the priority")
+    # Step 1: A reaches its goal (still moving: -1), B steps aside (-1). Steps 2-4: A loads
+    # (0, loading, then idle); B goes round (-1, -1) and starts loading at step 4 (0).
+    assert rewards[:4] == [[-1.0, -1.0], [0.0, -1.0], [0.0, -1.0], [0.0, 0.0]]
+    assert env.status[0].tolist() == [IDLE, IDLE]
+
+
+def test_tiebreaks_are_drawn_only_under_pibt():
+    # The other modes' random streams are unchanged by the new mode: no tie-break drawn.
+    inst = instance(SWAP, SWAP_GOALS)
+    for mode, drawn in (("bans", False), ("pibt", True)):
+        cfg = EnvConfig(height=2, width=2, num_agents=2, conflict_mode=mode)
+        env = WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
+        env.reset(5)
+        assert bool(env.tiebreak.any()) is drawn
