@@ -111,12 +111,74 @@ def _refuse_dirty(plan: Any) -> None:
         )
 
 
+def _play(text: str, checkpoints: dict[str, str]):  # -> crowds.Play
+    """`NAME@MODE[+KEY=VALUE...]`, NAME an --extra checkpoint or a reference policy."""
+    from poaql_dist.config import ConfigError, parse_env_overrides
+    from poaql_dist.evaluation.crowds import MODES, Play
+
+    head, *sets = text.split("+")
+    name, sep, mode = head.partition("@")
+    if not sep or mode not in MODES:
+        raise UserError(f"--play {text!r}: expected NAME@MODE[+KEY=VALUE...], MODE in {MODES}")
+    if name not in checkpoints and name not in ("greedy", "pibt", "random"):
+        raise UserError(f"--play {text!r}: {name} is neither an --extra checkpoint nor a planner")
+    try:
+        overrides = parse_env_overrides([f"env.{s}" for s in sets])
+    except ConfigError as exc:
+        raise UserError(f"--play {text!r}: {exc}") from None
+    return Play(name, mode, checkpoints.get(name), tuple(overrides.items()))
+
+
+def _crowds(args: argparse.Namespace) -> int:
+    """`poaql experiment crowds`: evaluate and report the crowd cases (evaluation/crowds.py)."""
+    from poaql_dist.evaluation import crowds
+
+    checkpoints: dict[str, str] = {}
+    for item in args.extra:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path or not Path(path).exists():
+            raise UserError(f"--extra expects NAME=CHECKPOINT of an existing checkpoint: {item!r}")
+        checkpoints[name] = path
+    if args.episodes < 1 or args.parallel < 1:
+        raise UserError("--episodes and --parallel must be >= 1")
+    try:
+        cases = crowds.load_crowd_cases(Path(args.crowd_cases))
+    except (OSError, ValueError) as exc:
+        raise UserError(f"--crowd-cases: {exc}") from None
+    extra = tuple(_play(p, checkpoints) for p in args.play)
+    root = Path("runs/crowds" if args.root == "runs/paper" else args.root)
+    plan = crowds.CrowdPlan(
+        root=root,
+        report=Path(args.crowd_report),
+        artifacts=Path(args.crowd_artifacts),
+        episodes=args.episodes,
+        parallel=args.parallel,
+        plays=tuple(crowds.plays(list(checkpoints.items()), extra)),
+        cases=cases,
+        only=_names(args.only, None, "--only") if args.only else (),
+    )
+    stages = args.stage or ["eval", "report"]
+    unknown = [s for s in stages if s not in ("eval", "report")]
+    if unknown:
+        raise UserError(f"poaql experiment crowds has the stages eval and report, not {unknown[0]}")
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "commands.txt", "a") as log:
+        log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
+    status = 1 if "eval" in stages and crowds.run_all(plan) else 0
+    if "report" in stages:
+        out = crowds.write_report(plan)
+        print(f"wrote {out} and {plan.artifacts}/episodes.parquet, unfinished.parquet")
+    return status
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     from poaql_dist.evaluation.experiment import eval_all, train_all
     from poaql_dist.evaluation.results import write_results
 
+    if args.which == "crowds":
+        return _crowds(args)
     if args.which != "paper":
-        raise UserError(f"unknown experiment {args.which!r} (valid: paper)")
+        raise UserError(f"unknown experiment {args.which!r} (valid: paper, crowds)")
     plan = plan_from_args(args)
     for method in plan.methods:
         if not (plan.configs / f"{method}.yaml").is_file():
@@ -166,7 +228,32 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         "paper's figures beside ours and Fig. 4-style plots. Every stage is idempotent: run "
         "the same command again to continue an interrupted experiment.",
     )
-    p.add_argument("which", choices=["paper"], help="the experiment (paper)")
+    p.add_argument(
+        "which",
+        choices=["paper", "crowds"],
+        help="paper: the paper's experiment (RESULTS.md); crowds: the crowd cases of "
+        "--crowd-cases, PIBT, greedy and every --extra checkpoint under bans and under the "
+        "PIBT shield, into --crowd-report (stages eval and report; --episodes, --parallel, "
+        "--only and --play apply)",
+    )
+    p.add_argument(
+        "--crowd-cases",
+        default="configs/crowd-cases.yaml",
+        help="crowds: the cases (configs/crowd-cases.yaml)",
+    )
+    p.add_argument("--crowd-report", default="docs/crowds.md", help="crowds: the report")
+    p.add_argument(
+        "--crowd-artifacts",
+        default="docs/results/crowds",
+        help="crowds: where the report's rows go (docs/results/crowds)",
+    )
+    p.add_argument(
+        "--play",
+        action="append",
+        default=[],
+        metavar="NAME@MODE[+KEY=VALUE]",
+        help="crowds: a further play, e.g. poaql-ctg@bans+max_neighbors=4 (repeatable)",
+    )
     p.add_argument(
         "--budget",
         type=float,

@@ -1,0 +1,305 @@
+"""`poaql experiment crowds`: the crowd cases of issue 19, every policy under bans and under the
+PIBT shield, and the report `docs/crowds.md` with its goal checks.
+
+One job per (play, case), a play being a policy with a conflict mode (and env overrides, if
+any): PIBT itself, greedy and each checkpoint under `bans` and `pibt`. Jobs write
+`ROOT/eval/<play>/<case>.parquet` (episode rows, policy = the play's name) and the agents left
+undone beside them (`.unfinished.parquet`), atomically; jobs whose file exists are skipped, so
+the command continues where it stopped. The report reads only those files and writes the
+tables between the markers of the report file; `docs/results/crowds/` keeps the rows, so
+`tests/test_crowds_report.py` rebuilds the tables from committed files.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from poaql_dist.evaluation.cases import EvalCase, load_cases
+
+CASES_FILE = Path("configs/crowd-cases.yaml")
+MODES = ("bans", "pibt")
+REFERENCE = "pibt"
+"""The planner every learned row is measured against (success and SoC goals)."""
+COMPLETE_GOAL = 0.995
+SOC_FACTOR = 1.15
+BEGIN, END = "<!-- crowds tables: begin -->", "<!-- crowds tables: end -->"
+
+
+@dataclass(frozen=True)
+class Play:
+    """A policy under one conflict mode (and explicit env overrides)."""
+
+    policy: str
+    """A reference policy (`pibt`, `greedy`) or the name of a checkpoint."""
+    mode: str
+    checkpoint: str | None = None
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def name(self) -> str:
+        """The row name: `poaql-crowd / pibt`, `poaql-ctg / bans, max_neighbors=4`."""
+        extra = "".join(f", {k}={v}" for k, v in self.overrides)
+        return f"{self.policy} / {self.mode}{extra}"
+
+    @property
+    def key(self) -> str:
+        """The folder name: `poaql-crowd@pibt`, `poaql-ctg@bans+max_neighbors=4`."""
+        return f"{self.policy}@{self.mode}" + "".join(f"+{k}={v}" for k, v in self.overrides)
+
+
+def plays(checkpoints: Sequence[tuple[str, str]], extra: Sequence[Play] = ()) -> list[Play]:
+    """PIBT (its own moves are conflict-free: one mode), greedy under both modes, every
+    checkpoint under both modes, then `extra`."""
+    out = [Play(REFERENCE, "bans"), *(Play("greedy", m) for m in MODES)]
+    out += [Play(name, m, path) for name, path in checkpoints for m in MODES]
+    return [*out, *extra]
+
+
+@dataclass(frozen=True)
+class CrowdJob:
+    play: Play
+    case: EvalCase
+    episodes: int
+    out: Path
+
+    @property
+    def unfinished_out(self) -> Path:
+        return self.out.with_suffix(".unfinished.parquet")
+
+
+@dataclass(frozen=True)
+class CrowdPlan:
+    root: Path = Path("runs/crowds")
+    report: Path = Path("docs/crowds.md")
+    artifacts: Path = Path("docs/results/crowds")
+    episodes: int = 25
+    parallel: int = 1
+    plays: tuple[Play, ...] = ()
+    cases: tuple[EvalCase, ...] = field(default_factory=tuple)
+    only: tuple[str, ...] = ()
+    """Run only the jobs of these plays (keys or policy names); all when empty."""
+
+    def jobs(self) -> list[CrowdJob]:
+        out = []
+        for play in self.plays:
+            if self.only and play.key not in self.only and play.policy not in self.only:
+                continue
+            for case in self.cases:
+                path = self.root / "eval" / play.key / f"{case.name}.parquet"
+                out.append(CrowdJob(play, case, self.episodes, path))
+        return out
+
+
+def load_crowd_cases(path: Path = CASES_FILE) -> tuple[EvalCase, ...]:
+    return tuple(load_cases(path))
+
+
+# ---------------------------------------------------------------------------------- running
+def run_job(job: CrowdJob) -> tuple[str, float]:
+    """Evaluate one (play, case) and write its two files (unfinished first: the episode file's
+    existence means the job is done)."""
+    import pyarrow as pa
+
+    from poaql_dist.evaluation.play import policy_from
+    from poaql_dist.evaluation.runner import EPISODE_SCHEMA, evaluate_case
+    from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
+    from poaql_dist.storage import write_parquet
+
+    start = time.perf_counter()
+    p = job.play
+    chosen = policy_from(
+        None if p.checkpoint else p.policy,
+        p.checkpoint,
+        name=p.name,
+        conflict_mode=p.mode,
+        env_overrides=dict(p.overrides),
+    )
+    left: list[dict[str, Any]] = []
+    rows = evaluate_case(
+        chosen.policy,
+        job.case,
+        job.episodes,
+        policy_name=p.name,
+        unfinished=left,
+        env=chosen.env,
+        overrides=chosen.overrides,
+    )
+    job.out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"poaql_env": json.dumps(chosen.env_record())}
+    write_parquet(
+        pa.Table.from_pylist(left, schema=UNFINISHED_SCHEMA).replace_schema_metadata(meta),
+        job.unfinished_out,
+    )
+    table = pa.Table.from_pylist(rows, schema=EPISODE_SCHEMA).replace_schema_metadata(meta)
+    write_parquet(table, job.out)
+    return f"{p.name} {job.case.name}", time.perf_counter() - start
+
+
+def run_all(plan: CrowdPlan) -> int:
+    """Run the jobs whose file is missing, `plan.parallel` at a time; returns the failures."""
+    todo = [j for j in plan.jobs() if not j.out.is_file()]
+    # Costliest first (agents x horizon), so the long den312d jobs do not trail at the end.
+    todo.sort(key=lambda j: -j.case.agents * j.case.width)
+    print(f"crowds: {len(todo)} (play, case) jobs to run", file=sys.stderr)
+    failed = 0
+    start = time.perf_counter()
+    if plan.parallel <= 1:
+        for job in todo:
+            what, took = run_job(job)
+            print(f"crowds: {what} done in {took:.0f} s", file=sys.stderr)
+        return 0
+    with ProcessPoolExecutor(plan.parallel, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(run_job, j): j for j in todo}
+        for done, fut in enumerate(as_completed(futures), 1):
+            job = futures[fut]
+            try:
+                what, took = fut.result()
+                print(
+                    f"crowds [{done}/{len(todo)}, {time.perf_counter() - start:.0f} s]: "
+                    f"{what} in {took:.0f} s",
+                    file=sys.stderr,
+                )
+            except Exception as exc:  # one job's failure must not lose the others
+                failed += 1
+                print(f"crowds: {job.play.name} {job.case.name} FAILED: {exc}", file=sys.stderr)
+    return failed
+
+
+# ---------------------------------------------------------------------------------- report
+def collect(plan: CrowdPlan) -> tuple[Any, Any]:
+    """(episode rows, unfinished rows) of every finished job, in plan order, as two tables."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from poaql_dist.evaluation.runner import EPISODE_SCHEMA
+    from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
+
+    eps, left = [], []
+    for job in plan.jobs():
+        if job.out.is_file():
+            eps.append(pq.read_table(job.out).cast(EPISODE_SCHEMA))
+            left.append(pq.read_table(job.unfinished_out).cast(UNFINISHED_SCHEMA))
+    empty_e, empty_u = EPISODE_SCHEMA.empty_table(), UNFINISHED_SCHEMA.empty_table()
+    return (
+        pa.concat_tables(eps) if eps else empty_e,
+        pa.concat_tables(left) if left else empty_u,
+    )
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "-" if value is None or value != value else format(value, spec)
+
+
+def tables_markdown(episodes: Any, unfinished: Any) -> str:
+    """The report's tables from the two row tables: one per case (every play, with PIBT's
+    figures as the yardstick), the goal checks of the learned plays, and why tasks stay
+    undone."""
+    from poaql_dist.evaluation.runner import summarize
+    from poaql_dist.evaluation.unfinished import CIRCLING_CELLS, KINDS, summarize_unfinished
+
+    summary = summarize(episodes)
+    by_case: dict[str, list[dict[str, Any]]] = {}
+    for row in summary:
+        by_case.setdefault(row["case"], []).append(row)
+    left_rows = unfinished.to_pylist()
+    lines: list[str] = []
+    goals: list[list[str]] = []
+    for case, rows in by_case.items():
+        ref = next((r for r in rows if r["policy"].startswith(f"{REFERENCE} / ")), None)
+        first = rows[0]
+        lines += [
+            f"### {case}",
+            "",
+            f"{first['height']} x {first['width']}, {first['agents']} agents, "
+            f"{first['episodes']} episodes.",
+            "",
+            "| policy / conflicts | SoC | x PIBT | complete | success | makespan | ms/step |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            ratio = r["soc"] / ref["soc"] if ref else None
+            lines.append(
+                f"| {r['policy']} | {_fmt(r['soc'], ',.1f')} | {_fmt(ratio, '.2f')} | "
+                f"{_fmt(r['complete_rate'], '.3f')} | {_fmt(r['success_rate'], '.2f')} | "
+                f"{_fmt(r['makespan'], '.1f')} | {_fmt(1000 * r['wall_s_per_step'], '.1f')} |"
+            )
+            if ref is None or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
+                continue
+            met = [
+                r["complete_rate"] >= COMPLETE_GOAL - 1e-9,
+                r["success_rate"] >= ref["success_rate"] - 1e-9,
+                r["soc"] <= SOC_FACTOR * ref["soc"] + 1e-9,
+            ]
+            goals.append(
+                [
+                    case,
+                    r["policy"],
+                    *("met" if m else "**missed**" for m in met),
+                ]
+            )
+        lines.append("")
+    lines += [
+        "### Goals of the learned plays",
+        "",
+        f"complete >= {COMPLETE_GOAL}, success >= PIBT's, SoC <= {SOC_FACTOR} x PIBT's, on the "
+        "same instances.",
+        "",
+        "| case | policy / conflicts | complete | success | SoC |",
+        "|---|---|---|---|---|",
+        *(f"| {' | '.join(g)} |" for g in goals),
+        "",
+        "### Why tasks stay undone",
+        "",
+        "Agents left undone at the horizon (still moving, or loading), as a share of all "
+        "tasks of the case, and their counts by kind (evaluation/unfinished.py: a detour when "
+        "the BFS way is longer than the Manhattan one; circling: at most "
+        f"{CIRCLING_CELLS} cells visited in the last 100 steps).",
+        "",
+        f"| case | policy / conflicts | undone | {' | '.join(KINDS)} | circling | alone in view |",
+        "|---|---|---|" + "---|" * len(KINDS) + "---|---|",
+    ]
+    for r in summary:
+        mine = [u for u in left_rows if u["policy"] == r["policy"] and u["case"] == r["case"]]
+        if not mine:
+            continue
+        why = summarize_unfinished(mine, r["episodes"], r["agents"])
+        circling = why[f"circling (<= {CIRCLING_CELLS} cells)"]
+        counts = " | ".join(str(why["kinds"][k]) for k in KINDS)
+        lines.append(
+            f"| {r['case']} | {r['policy']} | {why['unfinished_share']:.3f} | {counts} | "
+            f"{circling} | {why['alone in view']} |"
+        )
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def write_report(plan: CrowdPlan) -> Path:
+    """The tables into plan.report (between BEGIN and END; the text around them is kept) and
+    the rows into plan.artifacts (episodes.parquet, unfinished.parquet)."""
+    from poaql_dist.storage import write_parquet
+
+    episodes, unfinished = collect(plan)
+    plan.artifacts.mkdir(parents=True, exist_ok=True)
+    write_parquet(episodes, plan.artifacts / "episodes.parquet", compression="zstd")
+    write_parquet(unfinished, plan.artifacts / "unfinished.parquet", compression="zstd")
+    tables = tables_markdown(episodes, unfinished)
+    text = plan.report.read_text() if plan.report.is_file() else f"# Crowds\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in text or END not in text:
+        text = text.rstrip() + f"\n\n{BEGIN}\n{END}\n"
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    plan.report.write_text(f"{head}{BEGIN}\n{tables}{END}{tail}")
+    return plan.report
+
+
+def report_tables(report: Path) -> str:
+    """The tables part of a written report (what `tables_markdown` wrote there)."""
+    text = report.read_text()
+    return text.split(BEGIN, 1)[1].split(END, 1)[0].lstrip("\n")

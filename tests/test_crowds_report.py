@@ -1,0 +1,86 @@
+"""`poaql experiment crowds` (evaluation/crowds.py): jobs per (play, case), idempotent, and a
+report whose tables are rebuilt from the committed rows, character for character."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from poaql_dist.cli import main
+from poaql_dist.config import load_config
+from poaql_dist.evaluation import crowds
+from poaql_dist.learning.learner import Learner
+from poaql_dist.runtime.checkpoint import save_checkpoint
+from tests.conftest import TINY
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_plays_names_and_keys() -> None:
+    plays = crowds.plays(
+        [("mine", "ck")], [crowds.Play("mine", "bans", "ck", (("max_neighbors", 4),))]
+    )
+    assert [p.name for p in plays] == [
+        "pibt / bans",
+        "greedy / bans",
+        "greedy / pibt",
+        "mine / bans",
+        "mine / pibt",
+        "mine / bans, max_neighbors=4",
+    ]
+    assert plays[-1].key == "mine@bans+max_neighbors=4"
+
+
+def test_experiment_crowds_runs_every_play_once_and_reports(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = load_config(None, [*TINY, "env.max_neighbors=2"])
+    save_checkpoint(
+        tmp_path / "ck", 1, {"config": cfg.to_dict(), "learner": Learner(cfg).state_dict()}
+    )
+    cases = tmp_path / "cases.yaml"
+    cases.write_text("- {size: 6, density: 0.1, agents: 4, name: tiny}\n")
+    args = [
+        "experiment", "crowds", "--crowd-cases", str(cases), "--extra", f"mine={tmp_path / 'ck'}",
+        "--episodes", "2", "--root", str(tmp_path / "root"), "--crowd-report",
+        str(tmp_path / "crowds.md"), "--crowd-artifacts", str(tmp_path / "art"),
+        "--play", "mine@pibt+max_neighbors=1",
+    ]  # fmt: skip
+    assert main(args) == 0
+    eval_dir = tmp_path / "root" / "eval"
+    keys = sorted(p.name for p in eval_dir.iterdir())
+    assert keys == sorted(
+        ["pibt@bans", "greedy@bans", "greedy@pibt", "mine@bans", "mine@pibt",
+         "mine@pibt+max_neighbors=1"]
+    )  # fmt: skip
+    rows = pq.read_table(tmp_path / "art" / "episodes.parquet").to_pylist()
+    assert len(rows) == 6 * 2 and {r["case"] for r in rows} == {"tiny"}
+    text = (tmp_path / "crowds.md").read_text()
+    assert "| mine / pibt, max_neighbors=1 |" in text and "### Goals of the learned plays" in text
+    # The checkpoint played in its own env (K = 2) unless the play said otherwise.
+    meta = pq.read_schema(eval_dir / "mine@bans" / "tiny.parquet").metadata
+    assert b'"max_neighbors": 2' in meta[b"poaql_env"]
+    # Run again: nothing left to do, and the report is the same.
+    before = text
+    assert main(args) == 0
+    assert "crowds: 0 (play, case) jobs to run" in capsys.readouterr().err
+    assert (tmp_path / "crowds.md").read_text() == before
+
+
+def test_bad_play_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["experiment", "crowds", "--play", "nobody@pibt", "--root", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "neither an --extra checkpoint nor a planner" in err[0]
+
+
+REPORT = REPO / "docs" / "crowds.md"
+ARTIFACTS = REPO / "docs" / "results" / "crowds"
+
+
+@pytest.mark.skipif(not REPORT.is_file(), reason="no committed crowds report")
+def test_committed_crowds_report_is_rebuilt_from_its_rows() -> None:
+    episodes = pq.read_table(ARTIFACTS / "episodes.parquet")
+    unfinished = pq.read_table(ARTIFACTS / "unfinished.parquet")
+    assert crowds.tables_markdown(episodes, unfinished) == crowds.report_tables(REPORT)
