@@ -266,7 +266,11 @@ class Trainer:
         elif init_state is not None:
             # Weights only: no replay (the folder does not exist yet), fresh counters.
             self.parts.restore(init_state, self.run_dir / "replay")
-        self.metrics = MetricsWriter(self.run_dir / "metrics.parquet", resume=resume)
+        self.metrics = MetricsWriter(
+            self.run_dir / "metrics.parquet",
+            resume=resume,
+            tensorboard_dir=self.run_dir / "tensorboard",
+        )
         self.eval_instances = _eval_instances(cfg) if cfg.train.eval_every else []
         self.last_eval: dict[str, float] = {}
         self.quality_target = parse_quality_target(cfg.train.quality_target, cfg.train.method)
@@ -378,6 +382,7 @@ class Trainer:
                 print(f"final checkpoint {path}", file=sys.stderr)
                 self._write_summary(time.perf_counter() - wall0)
             finally:
+                self.metrics.close()
                 self.parts.close()
         return path
 
