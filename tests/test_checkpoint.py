@@ -359,3 +359,26 @@ def test_export_keeps_only_what_evaluation_needs(run: dict[str, Any], tmp_path: 
         assert main(["export", str(run["dir"]), "--out", str(into)]) == 2
     assert sorted((run["dir"] / "checkpoints").iterdir()) == before
     assert load_latest(run["dir"])["learner"].keys() == full["learner"].keys()
+
+
+def test_resume_refuses_a_map_file_whose_contents_changed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 21: a checkpoint records the sha256 of its map files; the same name with other
+    contents is refused at resume with one line (exit 2), the unchanged map resumes."""
+    from poaql_dist.cli import main
+    from poaql_dist.env.warehouse import WarehouseLayout, map_text
+
+    grid = tmp_path / "w.map"
+    grid.write_text(map_text(WarehouseLayout(2, 2, 1, 1, 2, 1).obstacles()))  # 6 x 6
+    sets = ["env.num_agents=3", "train.num_envs=2", "train.total_env_steps=32",
+            "train.learning_starts=8", "train.eval_every=0", f"env.map_file={grid}", "name=m"]  # fmt: skip
+    base = ["train", "--serial", "--config", "configs/debug.yaml", "--runs", str(tmp_path)]
+    assert main([*base, *(f"--set={s}" for s in sets)]) == 0
+    more = ["train", "--serial", "--resume", str(tmp_path / "m")]
+    assert main([*more, "--set=train.total_env_steps=64"]) == 0
+    grid.write_text(map_text(WarehouseLayout(1, 1, 2, 2, 1, 2).obstacles()))  # 6 x 6 too
+    capsys.readouterr()
+    assert main([*more, "--set=train.total_env_steps=96"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"the map {grid} changed since the checkpoint" in err[0]

@@ -75,3 +75,35 @@ def test_the_cost_to_go_checkpoint_finds_detours_in_a_maze() -> None:
 
     assert mean(ctg, "complete_rate") >= 0.9
     assert mean(ctg, "complete_rate") > mean(w2, "complete_rate")
+
+
+CROWD = ROOT / "poaql-crowd"
+
+
+@pytest.mark.skipif(not CROWD.is_dir(), reason="checkpoints/poaql-crowd is not committed")
+def test_the_crowd_checkpoint_holds_up_in_a_crowd() -> None:
+    """checkpoints/poaql-crowd in its own env (the nearest 4 neighbours, the PIBT shield) on
+    room-32-32-4 with 128 agents, where poaql-ctg as shipped (every neighbour in view, bans)
+    freezes: see docs/crowds.md for the 10-episode figures."""
+    from poaql_dist.env.movingai import benchmark_maps_dir
+    from poaql_dist.evaluation.cases import map_case
+    from poaql_dist.evaluation.play import policy_from
+    from tests.conftest import require
+
+    room = benchmark_maps_dir() / "room-32-32-4.map"
+    require(room.is_file(), f"{room} (MovingAI data) is absent", waiver="POAQL_CI_WITHOUT_MOVINGAI")
+    case = map_case(room, 128)
+
+    def play(path: Path) -> list[dict]:
+        chosen = policy_from(checkpoint=path)
+        return evaluate_case(chosen.policy, case, 2, env=chosen.env, overrides=chosen.overrides)
+
+    crowd = policy_from(checkpoint=CROWD)
+    assert (crowd.env.max_neighbors, crowd.env.conflict_mode) == (4, "pibt")
+    mine, ctg = play(CROWD), play(CTG)
+
+    def mean(rows, key):
+        return float(np.mean([r[key] for r in rows]))
+
+    assert mean(mine, "complete_rate") >= 0.99
+    assert mean(mine, "complete_rate") > mean(ctg, "complete_rate") + 0.1

@@ -199,6 +199,21 @@ def resolve_env(cfg: EnvConfig) -> EnvConfig:
     return dataclasses.replace(cfg, height=h, width=w, map_file=map_file, instances=instances)
 
 
+def map_digests(cfg: EnvConfig) -> dict[str, str]:
+    """sha256 of every map file the env trains on (`env.map_file`, the map entries of
+    `env.instances`), keyed by the config's value: a checkpoint records them, so that a resumed
+    run refuses a map that changed under the same name (runtime/driver.py)."""
+    import hashlib
+
+    names = [cfg.map_file] if cfg.map_file else []
+    names += [s.map_file for s in cfg.instances or () if s.map_file]
+    out = {}
+    for name in names:
+        path = map_path(name)
+        out[name] = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+    return out
+
+
 def random_source(config: EnvConfig) -> InstanceSource:
     """A new random instance each episode (the training case)."""
 

@@ -245,6 +245,16 @@ class Trainer:
                     f"must match the checkpoint's ({saved.env.conflict_mode}, "
                     f"{saved.env.penalty_rule})"
                 )
+            # The same map names with other contents would resume on other maps unnoticed.
+            from poaql_dist.env.sources import map_digests
+
+            for name, digest in state.get("maps", {}).items():
+                now = map_digests(cfg.env).get(name)
+                if now is not None and now != digest:
+                    raise ConfigError(
+                        f"cannot resume {state['path']}: the map {name} changed since the "
+                        f"checkpoint (sha256 {digest[:12]} then, {now[:12] or 'missing'} now)"
+                    )
             print(f"resuming from {state['path']}", file=sys.stderr)
         elif any(self.ckpt_dir.glob("ckpt-*.pt")):
             raise FileExistsError(
@@ -255,6 +265,9 @@ class Trainer:
             raise ConfigError("give --init CHECKPOINT or --resume RUN_DIR, not both")
         init_state = initial_weights(cfg, init) if init is not None else None
         self.cfg = cfg
+        from poaql_dist.env.sources import map_digests
+
+        self._maps = map_digests(cfg.env)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, self.run_dir / "config.yaml")
         if state is not None:
@@ -292,6 +305,7 @@ class Trainer:
             "config": self.cfg.to_dict(),
             "learner": self.parts.learner_state(),
             "counters": vars(self.counters).copy(),
+            "maps": self._maps,
         }
         path = save_checkpoint(self.ckpt_dir, self.counters.env_steps, payload)
         self.parts.save_replay(self.run_dir / "replay")
