@@ -61,6 +61,7 @@ def _no_nan(text: str) -> Any:
 def _row(k: int, **extra: Any) -> dict[str, Any]:
     return {
         "env_steps": 1000 * (k + 1),
+        "wall_s": 30.0 * k,
         "updates": 10 * k,
         "env_steps_per_s": 500.0 + 7.0 * k,
         "updates_per_s": 2.5,
@@ -492,7 +493,7 @@ def test_browser_renders_live_figures(server: StatusServer, coordinator: Coordin
     def feed() -> None:
         k = 0
         while not stop.is_set():
-            row = _row(k)
+            row = _row(k, eval_complete_rate=0.5 + 0.01 * k)
             coordinator.add_row(row)
             added.append(row)
             k += 1
@@ -516,7 +517,7 @@ def test_browser_renders_live_figures(server: StatusServer, coordinator: Coordin
         assert int(dom.text["refreshes"]) >= 1
         assert dom.text["name"] == "dash-test" and dom.text["method"] == "poaql"
         assert dom.text["version"] == "4" and dom.text["epsilon"] == "0.800"
-        assert set(dom.text) >= {f"v-{key}" for key, _ in CHARTS}
+        assert set(dom.text) >= {f"v-{key}" for key, _, _ in CHARTS}
         assert "tiny" not in dom.tags  # escaped, not parsed as an element
     # The first dump shows one of the rows fed so far, consistently across figures.
     steps1 = int(first.text["env-steps"])
@@ -559,12 +560,29 @@ def test_browser_renders_live_figures(server: StatusServer, coordinator: Coordin
             "success_rate",
         ]
         assert evaluation[1] == ["6x6 d0.1 n3 <tiny>", "50", "1000", "12.5", "0.800", "-"]
-    # The charts draw one point per row.
-    match = re.search(
-        r'id="v-env_steps_per_s">[^<]*</div><svg[^>]*><polyline[^>]*points="([^"]*)"', html
-    )
+    # The charts draw one point per row, with axes: minutes on x, the unit on y.
+    match = re.search(r'id="v-env_steps_per_s">[^<]*</div>(<svg.*?</svg>)', html, flags=re.DOTALL)
     assert match is not None
-    assert len(match.group(1).split()) == len(coordinator.status()["rows"])
+    svg = match.group(1)
+    points = re.search(r'class="series"[^>]*points="([^"]*)"', svg)
+    assert points is not None
+    assert len(points.group(1).split()) == len(coordinator.status()["rows"])
+    assert svg.count('class="axis"') == 2
+    labels = dict(re.findall(r'class="(xlabel|ylabel)"[^>]*>([^<]*)<', svg))
+    assert labels == {"xlabel": "minutes", "ylabel": "env steps / s"}
+    # The quality target (the paper's Table II row for POAQL) on the eval chart.
+    assert coordinator.status()["targets"] == {
+        "eval_soc": 137.2,
+        "eval_complete_rate": 0.98,
+        "eval_success_rate": 0.84,
+    }
+    rate = re.search(r'id="v-eval_complete_rate">[^<]*</div>(<svg.*?</svg>)', html, re.DOTALL)
+    assert rate is not None and 'class="target"' in rate.group(1)
+    assert re.search(r'class="target-label"[^>]*>target 0.98<', rate.group(1))
+    assert 'class="target"' not in svg  # no target for env steps / s
+    ticks = re.findall(r'class="xtick"[^>]*>([^<]*)<', svg)
+    rows = coordinator.status()["rows"]
+    assert ticks == ["0", f"{rows[-1]['wall_s'] / 60:.3g}".rstrip(".")]
 
 
 def test_dump_dom_without_a_browser(tmp_path: Any) -> None:

@@ -17,17 +17,19 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
+# (metrics key, chart title, unit of the y axis). x is the run's wall-clock time in minutes.
 CHARTS = (
-    ("env_steps_per_s", "env steps / s"),
-    ("agent_steps_per_s", "agent steps / s"),
-    ("updates_per_s", "updates / s"),
-    ("replay_ratio", "replay ratio (drawn / inserted)"),
-    ("policy_lag", "policy lag (versions)"),
-    ("loss", "loss"),
-    ("epsilon", "epsilon"),
-    ("eval_complete_rate", "eval complete rate"),
-    ("eval_success_rate", "eval success rate"),
-    ("replay_ego", "replay size (egoistic)"),
+    ("env_steps_per_s", "env steps / s", "env steps / s"),
+    ("agent_steps_per_s", "agent steps / s", "agent steps / s"),
+    ("updates_per_s", "updates / s", "updates / s"),
+    ("replay_ratio", "replay ratio (drawn / inserted)", "ratio"),
+    ("policy_lag", "policy lag (versions)", "versions"),
+    ("loss", "loss", "MSE"),
+    ("epsilon", "epsilon", "probability"),
+    ("eval_soc", "eval sum of costs", "steps"),
+    ("eval_complete_rate", "eval complete rate", "share of tasks"),
+    ("eval_success_rate", "eval success rate", "share of episodes"),
+    ("replay_ego", "replay size (egoistic)", "samples"),
 )
 
 PAGE = """<!doctype html>
@@ -60,15 +62,35 @@ function fmt(v){ if(v===null||v===undefined||Number.isNaN(v)) return "-";
   if(Number.isInteger(v)) return String(v);
   return Math.abs(v)>=100? v.toFixed(0) : v.toPrecision(3); }
 function esc(v){ return String(v).replace(/[&<>"']/g, c=>({'&':'&amp;','<':'&lt;','>':'&gt;','"':'&quot;',"'":'&#39;'})[c]); }
-function chart(rows, key, title){
-  const pts = rows.map(r=>[r.env_steps, r[key]]).filter(p=>p[1]!==null && p[1]!==undefined && !Number.isNaN(p[1]));
-  let svg = '<svg width="280" height="90" style="background:#fafafa">';
+function tick(v){ if(Math.abs(v)>=1000) return (v/1000).toPrecision(3)+'k';
+  return Math.abs(v)>=100? v.toFixed(0) : Number(v.toPrecision(3)).toString(); }
+// A chart with axes: x = wall-clock minutes of the run, y = the metric in its unit, the
+// quality target (when the run has one for this metric) as a dashed red line.
+function chart(rows, key, title, unit, target){
+  const pts = rows.map(r=>[(r.wall_s ?? 0)/60, r[key]]).filter(p=>p[1]!==null && p[1]!==undefined && !Number.isNaN(p[1]));
+  const W=290, H=130, L=46, R=8, T=8, B=30;  // plot area: [L, W-R] x [T, H-B]
+  let svg = '<svg width="'+W+'" height="'+H+'" style="background:#fafafa">';
   if(pts.length>1){
     const xs=pts.map(p=>p[0]), ys=pts.map(p=>p[1]);
+    if(target!==undefined && target!==null) ys.push(target);
     const x0=Math.min(...xs), x1=Math.max(...xs), y0=Math.min(...ys), y1=Math.max(...ys);
-    const sx=v=>5+270*(v-x0)/Math.max(x1-x0,1e-9), sy=v=>85-80*(v-y0)/Math.max(y1-y0,1e-9);
-    svg += '<polyline fill="none" stroke="#1f77b4" stroke-width="1.5" points="'+
+    const sx=v=>L+(W-L-R)*(v-x0)/Math.max(x1-x0,1e-9), sy=v=>(H-B)-(H-B-T)*(v-y0)/Math.max(y1-y0,1e-9);
+    svg += '<polyline class="series" fill="none" stroke="#1f77b4" stroke-width="1.5" points="'+
       pts.map(p=>sx(p[0]).toFixed(1)+','+sy(p[1]).toFixed(1)).join(' ')+'"/>';
+    svg += '<line class="axis" x1="'+L+'" y1="'+(H-B)+'" x2="'+(W-R)+'" y2="'+(H-B)+'" stroke="#555"/>';
+    svg += '<line class="axis" x1="'+L+'" y1="'+T+'" x2="'+L+'" y2="'+(H-B)+'" stroke="#555"/>';
+    const text=(x,y,s,cls,anchor,extra)=>'<text class="'+cls+'" x="'+x+'" y="'+y+
+      '" font-size="9" text-anchor="'+anchor+'"'+(extra||'')+'>'+esc(s)+'</text>';
+    svg += text(L, H-B+11, tick(x0), 'xtick', 'start') + text(W-R, H-B+11, tick(x1), 'xtick', 'end');
+    svg += text((L+W-R)/2, H-4, 'minutes', 'xlabel', 'middle');
+    svg += text(L-3, H-B, tick(y0), 'ytick', 'end') + text(L-3, T+8, tick(y1), 'ytick', 'end');
+    const my=(T+H-B)/2;
+    svg += text(10, my, unit, 'ylabel', 'middle', ' transform="rotate(-90 10 '+my+')"');
+    if(target!==undefined && target!==null){
+      svg += '<line class="target" x1="'+L+'" y1="'+sy(target).toFixed(1)+'" x2="'+(W-R)+
+        '" y2="'+sy(target).toFixed(1)+'" stroke="#d62728" stroke-dasharray="4 3"/>';
+      svg += text(W-R, sy(target)-2, 'target '+tick(target), 'target-label', 'end', ' fill="#d62728"');
+    }
   }
   svg += '</svg>';
   const last = pts.length? pts[pts.length-1][1] : null;
@@ -93,7 +115,8 @@ async function refresh(){
     document.getElementById('epsilon').textContent = fmt(s.epsilon);
     document.getElementById('uptime').textContent = s.uptime_s.toFixed(0);
     document.getElementById('refreshes').textContent = refreshes;
-    document.getElementById('charts').innerHTML = CHARTS.map(c=>chart(s.rows, c[0], c[1])).join('');
+    const targets = s.targets || {};
+    document.getElementById('charts').innerHTML = CHARTS.map(c=>chart(s.rows, c[0], c[1], c[2], targets[c[0]])).join('');
     table(document.getElementById('workers'), s.workers.map(w=>({worker:w.worker, alive:w.alive,
       restarts:w.restarts, policy_lag:w.policy_lag ?? null, env_steps:w.env_steps ?? 0,
       policy_version:w.policy_version ?? -1})));

@@ -238,4 +238,20 @@ class Coordinator:
                 "rows": list(self.rows),
                 "evaluation": list(self.evaluation),
                 "rejected": dict(self.rejected),
+                "targets": self._targets(),
             }
+
+    def _targets(self) -> dict[str, float]:
+        """The quality target's thresholds by metrics key: the status page draws them as
+        lines on the periodic evaluation's charts."""
+        from poaql_dist.config import ConfigError, parse_quality_target
+
+        try:
+            target = parse_quality_target(self.cfg.train.quality_target, self.cfg.train.method)
+        except ConfigError:
+            return {}
+        if target is None:
+            return {}
+        keys = {"eval_soc": target.soc, "eval_complete_rate": target.complete,
+                "eval_success_rate": target.success}  # fmt: skip
+        return {k: v for k, v in keys.items() if v is not None}
