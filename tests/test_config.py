@@ -31,12 +31,33 @@ def test_defaults_are_the_papers_table_i() -> None:
     assert cfg == Config()
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.glob("**/*.yaml")), ids=lambda p: p.name)
+CASE_LISTS = CONFIGS / "cases"  # evaluation case lists (poaql eval --cases), not configs
+
+
+@pytest.mark.parametrize(
+    "path",
+    sorted(p for p in CONFIGS.glob("**/*.yaml") if CASE_LISTS not in p.parents),
+    ids=lambda p: p.name,
+)
 def test_every_shipped_config_loads(path: Path) -> None:
     cfg = load_config(path)
     assert cfg.name == path.stem
     assert cfg.train.method in METHODS
-    assert cfg.env.conflict_mode == cfg.train.conflict_mode
+    # A bans method may also train under the PIBT shield (configs/crowd.yaml).
+    modes = ("bans", "pibt") if cfg.train.conflict_mode == "bans" else (cfg.train.conflict_mode,)
+    assert cfg.env.conflict_mode in modes
+
+
+@pytest.mark.parametrize("path", sorted(CASE_LISTS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_case_list_loads(path: Path) -> None:
+    from poaql_dist.env.movingai import benchmark_maps_dir
+    from poaql_dist.evaluation.cases import load_cases
+    from tests.conftest import require
+
+    maps = benchmark_maps_dir()
+    require(maps.is_dir(), f"{maps} (MovingAI data) is absent", waiver="POAQL_CI_WITHOUT_MOVINGAI")
+    cases = load_cases(path)
+    assert cases and all(c.agents >= 1 for c in cases)
 
 
 def test_local_config_is_the_training_case() -> None:

@@ -251,6 +251,14 @@ def test_movingai_cases(tmp_path: Path) -> None:
     assert load_cases(yaml_file) == [case]
 
 
+def _rules(kw: dict) -> tuple[str, str]:
+    """The conflict mode and penalty rule a play was asked for: the policy's env (a
+    checkpoint's training env, EnvConfig() for a reference) with the overrides on top."""
+    env = kw.get("env") or EnvConfig()
+    over = kw.get("overrides") or {}
+    return over.get("conflict_mode", env.conflict_mode), over.get("penalty_rule", env.penalty_rule)
+
+
 def test_eval_runs_a_checkpoint_under_its_own_conflict_mode(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -265,7 +273,7 @@ def test_eval_runs_a_checkpoint_under_its_own_conflict_mode(
     seen: list[str] = []
 
     def fake_evaluate(policy, name, cases, episodes, out, **kw):
-        seen.append(kw["conflict_mode"])
+        seen.append(_rules(kw)[0])
         return evaluate(policy, name, cases[:1], 1, out, **kw)
 
     import poaql_dist.evaluation.runner as runner
@@ -331,7 +339,7 @@ def test_a_checkpoint_plays_under_its_own_penalty_rule(
     real_case = runner.evaluate_case
 
     def spy_case(policy, case, episodes, *a, **kw):
-        seen.append((kw["conflict_mode"], kw["penalty_rule"]))
+        seen.append(_rules(kw))
         return real_case(policy, case, 1, *a, **kw)
 
     monkeypatch.setattr(runner, "evaluate_case", spy_case)

@@ -238,8 +238,8 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--crowd-cases",
-        default="configs/crowd-cases.yaml",
-        help="crowds: the cases (configs/crowd-cases.yaml)",
+        default="configs/cases/crowds.yaml",
+        help="crowds: the cases (configs/cases/crowds.yaml)",
     )
     p.add_argument("--crowd-report", default="docs/crowds.md", help="crowds: the report")
     p.add_argument(

@@ -24,7 +24,7 @@ from typing import Any
 
 from poaql_dist.evaluation.cases import EvalCase, load_cases
 
-CASES_FILE = Path("configs/crowd-cases.yaml")
+CASES_FILE = Path("configs/cases/crowds.yaml")
 MODES = ("bans", "pibt")
 REFERENCE = "pibt"
 """The planner every learned row is measured against (success and SoC goals)."""
