@@ -65,3 +65,19 @@ def test_bench_env_measures_each_conflict_mode() -> None:
     for mode in MODES:
         r = measure(6, 0.1, 3, 2, seconds=0.05, repeats=1, conflict_mode=mode)
         assert r.conflict_mode == mode and r.agent_steps_per_s > 0 and r.batch == 2
+
+
+def test_bench_crowd_json(capsys: pytest.CaptureFixture[str]) -> None:
+    from poaql_dist.cli import main
+
+    assert (
+        main(["bench", "crowd", "--agents", "8", "--seconds", "0.2", "--repeats", "1", "--json"])
+        == 0
+    )
+    data = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    by_k = {c["max_neighbors"]: c for c in data["cases"]}
+    assert set(by_k) == {4, 0} and all(c["agents"] == 8 for c in data["cases"])
+    # At most K pair samples per egoistic sample with K = 4.
+    k4 = by_k[4]
+    assert k4["alt_samples_per_env_step"] <= 4 * k4["ego_samples_per_env_step"] + 1e-9
+    assert k4["learner_s_per_env_step"] > 0 and k4["env_steps_per_s"] > 0

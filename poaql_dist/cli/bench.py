@@ -155,7 +155,30 @@ def _bench_soak(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_crowd(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
+    from poaql_dist.bench.crowd_bench import run
+
+    agents = _int_list(args.agents, "--agents")
+    if min(agents) < 1:
+        raise UserError(f"--agents expects positive counts, got {args.agents!r}")
+    results = run(agents, seconds=args.seconds or 2.0, repeats=args.repeats)
+    if not args.json:
+        for r in results:
+            print(
+                f"N={r.agents:<4} K={r.max_neighbors} {r.conflict_mode}: "
+                f"{r.env_steps_per_s:8.1f} env steps/s, {r.ego_samples_per_env_step:.0f} + "
+                f"{r.alt_samples_per_env_step:.0f} samples/env step, learner "
+                f"{r.learner_samples_per_s:,.0f} samples/s = "
+                f"{1000 * r.learner_s_per_env_step:.1f} ms of learning per env step"
+            )
+    print(json.dumps({"cases": [asdict(r) for r in results]}))
+    return 0
+
+
 _BENCHMARKS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "crowd": _bench_crowd,
     "env": _bench_env,
     "learner": _bench_learner,
     "replay": _bench_replay,
@@ -190,10 +213,20 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         "of the data-parallel learner group). soak: a --minutes training with --workers W "
         "--learners L on Ray, sampling the RSS of the driver and every Ray process every "
         "--sample-seconds (rss.parquet, rss.png) and reporting growth after the replay is full, "
-        "rejected chunks, restarts and time to quality.",
+        "rejected chunks, restarts and time to quality. crowd: for --agents N on a 32 x 32 "
+        "map under configs/crowd.yaml (K = 4 and all neighbours, the PIBT shield): rollout env "
+        "steps/s, samples emitted per env step, learner samples/s and the learner's seconds "
+        "per env step at replay ratio 1.",
     )
     p.add_argument(
-        "what", choices=["env", "learner", "replay", "pipeline", "soak"], help="what to measure"
+        "what",
+        choices=["env", "learner", "replay", "pipeline", "soak", "crowd"],
+        help="what to measure",
+    )
+    p.add_argument(
+        "--agents",
+        default="16,64,256",
+        help="crowd: agent counts on one 32 x 32 map (16,64,256)",
     )
     p.add_argument("--minutes", type=float, default=30.0, help="soak: training minutes (30)")
     p.add_argument(
