@@ -79,8 +79,39 @@ REPORT = REPO / "docs" / "crowds.md"
 ARTIFACTS = REPO / "docs" / "results" / "crowds"
 
 
-@pytest.mark.skipif(not REPORT.is_file(), reason="no committed crowds report")
+@pytest.mark.skipif(
+    not (ARTIFACTS / "episodes.parquet").is_file(), reason="no committed crowds rows"
+)
 def test_committed_crowds_report_is_rebuilt_from_its_rows() -> None:
     episodes = pq.read_table(ARTIFACTS / "episodes.parquet")
     unfinished = pq.read_table(ARTIFACTS / "unfinished.parquet")
     assert crowds.tables_markdown(episodes, unfinished) == crowds.report_tables(REPORT)
+
+
+def test_only_runs_a_subset_but_the_report_keeps_every_play(tmp_path: Path) -> None:
+    plan = crowds.CrowdPlan(
+        root=tmp_path,
+        plays=tuple(crowds.plays([], [crowds.Play("greedy", "bans")])),
+        cases=(crowds.EvalCase("c", 6, 6, 0.1, 3),),
+        only=("greedy@pibt",),
+    )
+    assert [j.play.key for j in plan.jobs()] == ["greedy@pibt"]
+    assert [j.play.key for j in plan.jobs(only=False)] == [
+        "pibt@bans",
+        "greedy@bans",
+        "greedy@pibt",
+    ]
+
+
+def test_play_names_that_clash_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = load_config(None, [*TINY])
+    save_checkpoint(
+        tmp_path / "ck", 1, {"config": cfg.to_dict(), "learner": Learner(cfg).state_dict()}
+    )
+    base = ["experiment", "crowds", "--root", str(tmp_path / "r")]
+    assert main([*base, "--extra", f"pibt={tmp_path / 'ck'}"]) == 2
+    assert main([*base, "--play", "greedy@bans+conflict_mode=pibt"]) == 2
+    err = capsys.readouterr().err
+    assert "taken by a planner" in err and "the conflict mode is the @MODE part" in err

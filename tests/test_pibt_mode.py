@@ -200,3 +200,17 @@ def test_tiebreaks_are_drawn_only_under_pibt():
         env = WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
         env.reset(5)
         assert bool(env.tiebreak.any()) is drawn
+
+
+def test_rankings_must_be_permutations():
+    # PIBT keeps at most five cells per agent; a repeated action would overflow its table.
+    pos, status, valid, shape = setup("A . .")
+    bad = np.array([[0, 0, 1, 1, 2, 3]])
+    with pytest.raises(ValueError, match="permutation"):
+        resolve_pibt(pos, status, valid, bad, shape, tiebreak=np.zeros(1))
+    inst = instance("A . a")
+    cfg = EnvConfig(height=1, width=3, num_agents=1, conflict_mode="pibt")
+    env = WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
+    env.reset(0)
+    with pytest.raises(ValueError, match="permutation"):
+        env.step(np.array([[STOP]]), bad[None])

@@ -126,6 +126,8 @@ def _play(text: str, checkpoints: dict[str, str]):  # -> crowds.Play
         overrides = parse_env_overrides([f"env.{s}" for s in sets])
     except ConfigError as exc:
         raise UserError(f"--play {text!r}: {exc}") from None
+    if "conflict_mode" in overrides:
+        raise UserError(f"--play {text!r}: the conflict mode is the @MODE part, not a +KEY")
     return Play(name, mode, checkpoints.get(name), tuple(overrides.items()))
 
 
@@ -138,6 +140,8 @@ def _crowds(args: argparse.Namespace) -> int:
         name, sep, path = item.partition("=")
         if not sep or not name or not path or not Path(path).exists():
             raise UserError(f"--extra expects NAME=CHECKPOINT of an existing checkpoint: {item!r}")
+        if name in ("greedy", "pibt", "random"):
+            raise UserError(f"--extra: name {name!r} is taken by a planner")
         checkpoints[name] = path
     if args.episodes < 1 or args.parallel < 1:
         raise UserError("--episodes and --parallel must be >= 1")

@@ -290,6 +290,10 @@ class WarehouseEnv:
             ranking = np.asarray(rankings, dtype=np.int64)
             if ranking.shape != (*self.status.shape, NUM_ACTIONS):
                 raise ValueError(f"rankings must have shape {(*self.status.shape, NUM_ACTIONS)}")
+            # The kernels index fixed-size tables by rank (PIBT keeps <= 5 cells an agent):
+            # a row that is not a permutation would write past them.
+            if not (np.sort(ranking, axis=-1) == np.arange(NUM_ACTIONS)).all():
+                raise ValueError("each rankings row must be a permutation of the six actions")
         kernels.step_kernel(
             self._mode,
             cfg.loading_steps,

@@ -112,6 +112,8 @@ def resolve_pibt(
     others). Deterministic: no random draw. The proposals are the rankings' first valid
     actions, so none is passed."""
     ranking = np.asarray(ranking, dtype=np.int64)
+    if not (np.sort(ranking, axis=-1) == np.arange(6)).all():
+        raise ValueError("each ranking row must be a permutation of the six actions")
     valid = np.asarray(valid, dtype=np.bool_)
     proposed = np.array(
         [next(a for a in row if v[a]) for row, v in zip(ranking, valid, strict=True)]

@@ -60,7 +60,7 @@ def plays(checkpoints: Sequence[tuple[str, str]], extra: Sequence[Play] = ()) ->
     checkpoint under both modes, then `extra`."""
     out = [Play(REFERENCE, "bans"), *(Play("greedy", m) for m in MODES)]
     out += [Play(name, m, path) for name, path in checkpoints for m in MODES]
-    return [*out, *extra]
+    return list(dict.fromkeys([*out, *extra]))  # a play named twice runs (and counts) once
 
 
 @dataclass(frozen=True)
@@ -87,10 +87,13 @@ class CrowdPlan:
     only: tuple[str, ...] = ()
     """Run only the jobs of these plays (keys or policy names); all when empty."""
 
-    def jobs(self) -> list[CrowdJob]:
+    def jobs(self, only: bool = True) -> list[CrowdJob]:
+        """Every (play, case) job; with `only`, those of `self.only` (the eval stage's
+        filter: the report always reads every play's files)."""
         out = []
         for play in self.plays:
-            if self.only and play.key not in self.only and play.policy not in self.only:
+            chosen = play.key in self.only or play.policy in self.only
+            if only and self.only and not chosen:
                 continue
             for case in self.cases:
                 path = self.root / "eval" / play.key / f"{case.name}.parquet"
@@ -183,7 +186,7 @@ def collect(plan: CrowdPlan) -> tuple[Any, Any]:
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
 
     eps, left = [], []
-    for job in plan.jobs():
+    for job in plan.jobs(only=False):
         if job.out.is_file():
             eps.append(pq.read_table(job.out).cast(EPISODE_SCHEMA))
             left.append(pq.read_table(job.unfinished_out).cast(UNFINISHED_SCHEMA))

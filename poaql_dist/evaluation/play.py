@@ -157,6 +157,11 @@ def policy_from(
         raise UserError("give a reference policy or a checkpoint, not both and not neither")
     overrides = dict(env_overrides or {})
     if conflict_mode is not None:
+        if overrides.get("conflict_mode", conflict_mode) != conflict_mode:
+            raise UserError(
+                f"--conflict-mode {conflict_mode} and env.conflict_mode="
+                f"{overrides['conflict_mode']} disagree: give one"
+            )
         overrides["conflict_mode"] = conflict_mode
     if checkpoint is not None:
         from poaql_dist.storage import CheckpointError
