@@ -21,10 +21,13 @@ env:
     - {weight: 1, map_file: "movingai:room-32-32-4.map"}
     - {weight: 1, map_file: "movingai:random-32-32-20.map"}
 train:
-  epsilon_start: 0.2
+  # A gentle fine-tune: at lr 1e-4 and epsilon 0.2 the loss rose from 15 to 24 in 67k env
+  # steps and the periodic evaluation fell below the starting weights' (docs/crowds.md).
+  lr: 3.0e-5
+  epsilon_start: 0.05
   epsilon_decay: 1.0e-6
   learning_starts: 5000
-  max_minutes: 60
-  eval_every: 20000
+  max_minutes: 35
+  eval_every: 10000
   eval_episodes: 20
   checkpoint_every: 10000

@@ -221,20 +221,23 @@ def tables_markdown(episodes: Any, unfinished: Any) -> str:
         lines += [
             f"### {case}",
             "",
-            f"{first['height']} x {first['width']}, {first['agents']} agents, "
-            f"{first['episodes']} episodes.",
+            f"{first['height']} x {first['width']}, {first['agents']} agents.",
             "",
-            "| policy / conflicts | SoC | x PIBT | complete | success | makespan | ms/step |",
-            "|---|---|---|---|---|---|---|",
+            "| policy / conflicts | episodes | SoC | x PIBT | complete | success | makespan "
+            "| ms/step |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:
-            ratio = r["soc"] / ref["soc"] if ref else None
+            # The ratio only where both rows played the same instances (the same count).
+            same = ref is not None and ref["episodes"] == r["episodes"]
+            ratio = r["soc"] / ref["soc"] if same else None
             lines.append(
-                f"| {r['policy']} | {_fmt(r['soc'], ',.1f')} | {_fmt(ratio, '.2f')} | "
+                f"| {r['policy']} | {r['episodes']} | {_fmt(r['soc'], ',.1f')} | "
+                f"{_fmt(ratio, '.2f')} | "
                 f"{_fmt(r['complete_rate'], '.3f')} | {_fmt(r['success_rate'], '.2f')} | "
                 f"{_fmt(r['makespan'], '.1f')} | {_fmt(1000 * r['wall_s_per_step'], '.1f')} |"
             )
-            if ref is None or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
+            if not same or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
                 continue
             met = [
                 r["complete_rate"] >= COMPLETE_GOAL - 1e-9,
@@ -253,7 +256,7 @@ def tables_markdown(episodes: Any, unfinished: Any) -> str:
         "### Goals of the learned plays",
         "",
         f"complete >= {COMPLETE_GOAL}, success >= PIBT's, SoC <= {SOC_FACTOR} x PIBT's, on the "
-        "same instances.",
+        "same instances (rows with PIBT's episode count only).",
         "",
         "| case | policy / conflicts | complete | success | SoC |",
         "|---|---|---|---|---|",
