@@ -230,14 +230,14 @@ def tables_markdown(episodes: Any, unfinished: Any) -> str:
         for r in rows:
             # The ratio only where both rows played the same instances (the same count).
             same = ref is not None and ref["episodes"] == r["episodes"]
-            ratio = r["soc"] / ref["soc"] if same else None
+            ratio = r["soc"] / ref["soc"] if ref is not None and same else None
             lines.append(
                 f"| {r['policy']} | {r['episodes']} | {_fmt(r['soc'], ',.1f')} | "
                 f"{_fmt(ratio, '.2f')} | "
                 f"{_fmt(r['complete_rate'], '.3f')} | {_fmt(r['success_rate'], '.2f')} | "
                 f"{_fmt(r['makespan'], '.1f')} | {_fmt(1000 * r['wall_s_per_step'], '.1f')} |"
             )
-            if not same or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
+            if ref is None or not same or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
                 continue
             met = [
                 r["complete_rate"] >= COMPLETE_GOAL - 1e-9,
