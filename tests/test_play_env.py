@@ -241,3 +241,25 @@ def test_train_init_refuses_other_networks_with_one_line(
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"--init {checkpoint}: {says}" in err[0]
+
+
+def test_train_init_on_a_new_map_takes_its_canvas(tmp_path: Path) -> None:
+    """The README's use case: `poaql train --init CHECKPOINT --set env.map_file=my.map` where
+    the checkpoint trained on a mix in a larger canvas (its saved height/width give way)."""
+    from poaql_dist.config import save_config
+    from poaql_dist.env.warehouse import WarehouseLayout, map_text
+
+    mix = ["env.instances=[{size: [8, 12], density: 0.1}]", "train.num_envs=2",
+           "env.num_agents=3", "name=mix"]  # fmt: skip
+    cfg = load_config(None, mix)
+    assert (cfg.env.height, cfg.env.width) == (12, 12)
+    folder = tmp_path / "ck"
+    save_checkpoint(folder, 1, {"config": cfg.to_dict(), "learner": Learner(cfg).state_dict()})
+    save_config(cfg, folder / "config.yaml")
+    grid = tmp_path / "w.map"
+    grid.write_text(map_text(WarehouseLayout(2, 2, 1, 1, 2, 1).obstacles()))  # 6 x 6
+    steps = ["train.total_env_steps=32", "train.learning_starts=8", "train.eval_every=0"]
+    args = ["train", "--serial", "--runs", str(tmp_path / "runs"), "--init", str(folder)]
+    assert main([*args, f"--set=env.map_file={grid}", *(f"--set={s}" for s in steps)]) == 0
+    saved = load_config(tmp_path / "runs" / "mix-ft" / "config.yaml")
+    assert (saved.env.height, saved.env.width, saved.env.instances) == (6, 6, None)

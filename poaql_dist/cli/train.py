@@ -29,6 +29,13 @@ def _init_config(init: str, overrides: list[str]) -> Any:
         extra.append("env.instances=null")
     if "env.instances" in keys and "env.map_file" not in keys:
         extra.append("env.map_file=")
+    if {"env.map_file", "env.instances"} & keys:
+        # The saved height/width are the old canvas; at their defaults they give way to the
+        # new maps' canvas (env/sources.py resolve_env).
+        from poaql_dist.env.config import EnvConfig
+
+        extra += [f"env.{k}={getattr(EnvConfig(), k)}" for k in ("height", "width")
+                  if f"env.{k}" not in keys]  # fmt: skip
     cfg = load_config(saved, [*extra, *overrides])
     if "name" not in keys:
         cfg = load_config(saved, [*extra, *overrides, f"name={cfg.name}-ft"])
