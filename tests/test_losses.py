@@ -1,4 +1,5 @@
-"""Golden values of `poaql_loss` and `vdn_loss` on 2-sample batches, computed by hand.
+"""Golden values of `poaql_loss`, `iql_loss` and `vdn_loss` on 2-sample batches, computed by
+hand.
 
 The networks are stand-ins whose outputs are fixed tables: `inputs(rec)` keeps each record's
 `position[..., 0]` as a sample id and its status, the heads return the id's row of Q-values. So
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 
 from poaql_dist.env.rules import IDLE, LOADING, MOVING
-from poaql_dist.learning.losses import poaql_loss, vdn_loss
+from poaql_dist.learning.losses import iql_loss, poaql_loss, vdn_loss
 from poaql_dist.learning.samples import AltSamples, EgoSamples
 from poaql_dist.policies.features import AgentRecord
 
@@ -135,3 +136,23 @@ def test_vdn_loss_golden() -> None:
     # loss = ((3 + 1)^2 + (-1 + 4)^2) / 2 = (16 + 9) / 2 = 12.5
     assert loss.item() == 12.5
     assert metrics == {"loss_ego": 12.5, "q_tot": 1.0}
+
+
+def test_iql_loss_golden() -> None:
+    # IQL bootstraps whatever the status at t+n (the status is an input of its net): sample 1
+    # is loading at t+n and still bootstraps, unlike POAQL's egoistic target.
+    ego = EgoSamples(
+        obs=record([0, 1], [MOVING, IDLE]),
+        action=np.array([3, 4], np.int8),
+        ret=f32([-3.0, 0.0]),
+        discount=f32([1.0, 0.5]),
+        next_obs=record([10, 11], [MOVING, LOADING]),
+        next_action=np.array([0, 5], np.int8),
+    )
+    online = TableNets(ego={0: row(3, -1.0), 1: row(4, 2.0)}, alt={})
+    target = TableNets(ego={10: row(0, -4.0), 11: row(5, 6.0)}, alt={})
+    loss, metrics = iql_loss(online, target, ego, None)  # type: ignore[arg-type]
+    # y0 = -3 + 1.0 * -4.0 = -7.0 against Q -1.0; y1 = 0 + 0.5 * 6.0 = 3.0 against Q 2.0
+    # loss = ((-1 + 7)^2 + (2 - 3)^2) / 2 = (36 + 1) / 2 = 18.5; mean Q = 0.5
+    assert loss.item() == 18.5
+    assert metrics == {"loss_ego": 18.5, "q_ego": 0.5}
