@@ -90,19 +90,25 @@ def _eval(checkpoint: Path, out: Path, *extra: str) -> dict:
     return json.loads((out / "summary.json").read_text())[0]
 
 
-def test_poaql_eval_plays_and_records_the_checkpoint_env(
-    checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+@pytest.fixture
+def played(monkeypatch: pytest.MonkeyPatch) -> list[EnvConfig]:
+    """The env of every chunk the evaluation runner plays, in order."""
     import poaql_dist.evaluation.runner as runner
 
-    played: list[EnvConfig] = []
+    configs: list[EnvConfig] = []
     real = runner._run_chunk
 
     def spy(policy, config, *rest):
-        played.append(config)
+        configs.append(config)
         return real(policy, config, *rest)
 
     monkeypatch.setattr(runner, "_run_chunk", spy)
+    return configs
+
+
+def test_poaql_eval_plays_and_records_the_checkpoint_env(
+    checkpoint: Path, tmp_path: Path, played: list[EnvConfig]
+) -> None:
     row = _eval(checkpoint, tmp_path / "own")
     assert (played[-1].max_neighbors, played[-1].fov, played[-1].loading_steps) == (4, 7, 2)
     assert played[-1].horizon == 100  # 10 x width of the 10 x 10 training case
@@ -159,19 +165,10 @@ def test_render_plays_the_checkpoint_env(
 
 
 def test_the_experiment_eval_job_plays_the_checkpoint_env(
-    checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    checkpoint: Path, tmp_path: Path, played: list[EnvConfig]
 ) -> None:
-    import poaql_dist.evaluation.runner as runner
     from poaql_dist.evaluation.experiment import EvalJob, _evaluate_job
 
-    played: list[EnvConfig] = []
-    real = runner._run_chunk
-
-    def spy(policy, config, *rest):
-        played.append(config)
-        return real(policy, config, *rest)
-
-    monkeypatch.setattr(runner, "_run_chunk", spy)
     out = tmp_path / "eval" / "case" / "ck.parquet"
     out.parent.mkdir(parents=True)
     _evaluate_job(EvalJob("ck", random_case(6, 6, 0.1, 3), 1, str(checkpoint), out), 0.0)

@@ -369,6 +369,31 @@ def pibt_search(
 
 
 @njit(cache=True)
+def pibt_plan(
+    order: np.ndarray,
+    cur: np.ndarray,
+    cand: np.ndarray,
+    ncand: np.ndarray,
+    occ_now: np.ndarray,
+    occ_next: np.ndarray,
+    nxt: np.ndarray,
+    stack: np.ndarray,
+) -> None:
+    """Run `pibt_search` from every agent not yet planned, in `order` (highest priority
+    first), then return the scratch `occ_now` / `occ_next` to -1 (the cells of `cur` and
+    `cand` are the only ones the search writes)."""
+    for k in range(order.shape[0]):
+        i = order[k]
+        if nxt[i] < 0:
+            pibt_search(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
+    for i in range(cur.shape[0]):
+        occ_now[cur[i]] = -1
+        occ_next[cur[i]] = -1
+        for k in range(ncand[i]):
+            occ_next[cand[i, k]] = -1
+
+
+@njit(cache=True)
 def resolve_pibt(
     pos: np.ndarray,
     status: np.ndarray,
@@ -428,11 +453,7 @@ def resolve_pibt(
             occ_next[cur[i]] = i
         # Moving agents first (larger tie-break first), then idle ones.
         order_key[i] = (2.0 if status[i] == IDLE else 0.0) - tiebreak[i]
-    order = np.argsort(order_key)
-    for k in range(n):
-        i = order[k]
-        if nxt[i] < 0:
-            pibt_search(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
+    pibt_plan(np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack)
     for i in range(n):
         a = LOAD if status[i] == LOADING else STOP
         for k in range(ncand[i]):
@@ -440,11 +461,6 @@ def resolve_pibt(
                 a = cand_act[i, k]
                 break
         act[i] = a
-    for i in range(n):
-        occ_now[cur[i]] = -1
-        occ_next[cur[i]] = -1
-        for k in range(ncand[i]):
-            occ_next[cand[i, k]] = -1
 
 
 # --------------------------------------------------------------------------------------------

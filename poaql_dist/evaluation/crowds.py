@@ -153,12 +153,10 @@ def run_all(plan: CrowdPlan) -> int:
     todo.sort(key=lambda j: -j.case.agents * j.case.width)
     print(f"crowds: {len(todo)} (play, case) jobs to run", file=sys.stderr)
     failed = 0
-    start = time.perf_counter()
-    if plan.parallel <= 1:
-        for job in todo:
-            what, took = run_job(job)
-            print(f"crowds: {what} done in {took:.0f} s", file=sys.stderr)
+    if not todo:
         return 0
+    start = time.perf_counter()
+    # spawn, not fork, as the paper experiment's eval stage: no torch or numba state copied.
     with ProcessPoolExecutor(plan.parallel, mp_context=get_context("spawn")) as pool:
         futures = {pool.submit(run_job, j): j for j in todo}
         for done, fut in enumerate(as_completed(futures), 1):

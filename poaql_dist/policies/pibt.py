@@ -34,7 +34,7 @@ from numba import njit
 
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
 from poaql_dist.env.distances import distance_maps
-from poaql_dist.env.kernels import pibt_search
+from poaql_dist.env.kernels import pibt_plan
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, LOAD, LOADING, MOVING, STOP
 from poaql_dist.policies.selection import rank_actions
 
@@ -125,11 +125,7 @@ def pibt_kernel(
                 order_key[i] = 1.0 + noise[b, i, 4]
             else:
                 order_key[i] = -priority[b, i]
-        order = np.argsort(order_key)
-        for k in range(n):
-            i = order[k]
-            if nxt[i] < 0:
-                pibt_search(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
+        pibt_plan(np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack)
         for i in range(n):
             a = LOAD
             for k in range(ncand[i]):
@@ -137,11 +133,6 @@ def pibt_kernel(
                     a = cand_act[i, k]
             act_out[b, i] = a
             values_out[b, i, a] += _PROPOSAL_BONUS
-        for i in range(n):
-            occ_now[cur[i]] = -1
-            occ_next[cur[i]] = -1
-            for k in range(ncand[i]):
-                occ_next[cand[i, k]] = -1
 
 
 class PIBTPolicy:
