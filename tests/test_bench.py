@@ -35,6 +35,20 @@ def test_bench_learner_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert cases[("poaql", 1)]["agents_per_sample"] == 1
 
 
+def test_bench_learner_batches(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["bench", "learner", "--batch", "32,128", "--json", "--seconds", "0.2"]
+    assert main([*argv, "--repeats", "1"]) == 0
+    cases = {(c["method"], c["batch_per_rank"]): c for c in _last_json(capsys)["cases"]}
+    assert set(cases) == {("poaql", 32), ("poaql", 128), ("vdn", 32), ("vdn", 128)}
+    for (_, batch), c in cases.items():
+        per_buffer = batch * c["updates_per_s"]
+        assert c["samples_per_s_per_buffer"] == pytest.approx(per_buffer)
+        assert c["samples_per_s"] == pytest.approx(c["buffers"] * per_buffer)
+        assert c["samples_per_s_per_core"] == pytest.approx(c["samples_per_s"])  # 1 rank, 1 thread
+    assert main(["bench", "learner", "--batch", "0"]) == 2
+    assert "--batch expects batch sizes >= 1" in capsys.readouterr().err
+
+
 def test_bench_rejects_bad_lists(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "learner", "--learners", "one"]) == 2
     assert "--learners expects a list like 1,2" in capsys.readouterr().err

@@ -88,6 +88,43 @@ def test_committed_crowds_report_is_rebuilt_from_its_rows() -> None:
     assert crowds.tables_markdown(episodes, unfinished) == crowds.report_tables(REPORT)
 
 
+@pytest.mark.skipif(
+    not (ARTIFACTS / "episodes.parquet").is_file(), reason="no committed crowds rows"
+)
+def test_results_md_crowds_section_is_rebuilt_from_the_rows() -> None:
+    lines = (REPO / "RESULTS.md").read_text().splitlines()
+    block = crowds.results_block(
+        ARTIFACTS.relative_to(REPO), Path("docs/crowds.md"), Path("RESULTS.md")
+    )
+    assert block[1] == crowds.RESULTS_HEADING
+    start = lines.index(crowds.RESULTS_BEGIN)
+    assert lines[start : start + len(block)] == block
+
+
+def test_crowds_report_writes_its_results_md_section(tmp_path: Path) -> None:
+    plan = crowds.CrowdPlan(
+        root=tmp_path / "root",
+        report=tmp_path / "crowds.md",
+        artifacts=tmp_path / "art",
+        episodes=1,
+        plays=tuple(crowds.plays([])),
+        cases=(crowds.EvalCase("c", 6, 6, 0.1, 3),),
+    )
+    results = tmp_path / "RESULTS.md"
+    assert not crowds.write_results_section(plan.artifacts, plan.report, results)  # no rows
+    assert crowds.run_all(plan) == 0
+    crowds.write_report(plan)
+    assert not crowds.write_results_section(plan.artifacts, plan.report, results)  # no file
+    results.write_text("# R\n\n## Table\n\nx\n\n## Notes\n\nn\n")
+    assert crowds.write_results_section(plan.artifacts, plan.report, results)
+    first = results.read_text()
+    assert first.startswith("# R\n\n## Table\n\nx\n\n" + crowds.RESULTS_BEGIN)
+    assert first.endswith(crowds.RESULTS_END + "\n\n## Notes\n\nn\n")
+    assert "| pibt / bans | 1 |" in first and "[" + str(plan.report) + "](crowds.md)" in first
+    assert crowds.write_results_section(plan.artifacts, plan.report, results)  # in place
+    assert results.read_text() == first
+
+
 def test_only_runs_a_subset_but_the_report_keeps_every_play(tmp_path: Path) -> None:
     plan = crowds.CrowdPlan(
         root=tmp_path,

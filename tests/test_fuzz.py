@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from poaql_dist.config import Config, load_config
-from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner import Learner, Outcome
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.runtime.services import ReplayServer
 from poaql_dist.runtime.wire import decode_chunk, encode_chunk
@@ -257,9 +257,9 @@ def fuzz(method: str, mutated: int, seed: int) -> dict[str, Any]:
             loss, _ = learner.loss_fn(learner.online, learner.target, ego, alt)
         if not torch.isfinite(loss):
             nonfinite.append(f"{what}: loss {loss.item()}")
-        metrics = learner.update(ego, alt)
+        result = learner.update(ego, alt)
         updates += 1
-        skipped += int(metrics.get("skipped", 0))
+        skipped += int(result.outcome is Outcome.SKIPPED)
         assert _finite(learner), f"non-finite learner state after {what}"
 
     for k in range(mutated):

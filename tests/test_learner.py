@@ -67,14 +67,14 @@ def test_the_loss_falls_on_a_fixed_batch(method: str) -> None:
     half = np.arange(32)
     ego, alt = take(ego, half), (take(alt, half) if alt is not None else None)
     learner = Learner(_cfg(method))
-    first = learner.update(ego, alt)
+    first = learner.update(ego, alt).metrics
     assert np.isfinite(first["loss"]) and first["loss"] > 0
     if method == "poaql":
         assert {"loss_ego", "loss_alt", "grad_norm"} <= first.keys()
         assert first["loss"] == pytest.approx(first["loss_ego"] + first["loss_alt"], rel=1e-5)
     last = first
     for _ in range(149):
-        last = learner.update(ego, alt)
+        last = learner.update(ego, alt).metrics
     assert learner.updates == 150
     assert last["loss"] < 0.5 * first["loss"], (first["loss"], last["loss"])
 
@@ -102,7 +102,7 @@ def test_read_only_batches_are_copied_and_update_identically(method: str) -> Non
     b.load_state_dict(a.state_dict())
     got = b.update(ro, _read_only(alt) if alt is not None else None)
     want = a.update(ego, alt)
-    assert got["loss"] == want["loss"]
+    assert got.metrics["loss"] == want.metrics["loss"]
 
 
 def test_targets_change_only_every_target_update() -> None:
@@ -174,7 +174,7 @@ def test_state_dict_round_trip_continues_identically(through_bytes: bool) -> Non
     assert _equal(_params(a.online), _params(b.online))
     assert _equal(_params(a.target), _params(b.target))
     for batch in ((ego2, alt2), (ego, alt), (ego2, alt2)):  # crosses the copy at update 4
-        ma, mb = a.update(*batch), b.update(*batch)
+        ma, mb = a.update(*batch).metrics, b.update(*batch).metrics
         assert ma["loss"] == mb["loss"]
         assert _equal(_params(a.online), _params(b.online))
         assert _equal(_params(a.target), _params(b.target))

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from poaql_dist.config import Config, load_config
-from poaql_dist.learning.learner import Learner, LearnerDiverged
+from poaql_dist.learning.learner import Learner, LearnerDiverged, Outcome, UpdateResult
 from poaql_dist.learning.learner_group import run_ranks
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
@@ -59,8 +59,7 @@ def _train_rank(sync, method: str, per_rank: list) -> dict[str, np.ndarray]:
     """Rank `sync.rank` of a group: 3 updates on its own batches (runs in a spawned process)."""
     learner = Learner(_cfg(method), sync=sync)
     for ego, alt in per_rank[sync.rank]:
-        metrics = learner.update(ego, alt)
-        assert "loss" in metrics
+        assert learner.update(ego, alt).stepped
     return _state(learner)
 
 
@@ -127,8 +126,7 @@ def test_a_non_finite_update_is_skipped_before_it_reaches_parameters_or_adam(val
     learner.update(*batches[0])
     params = _state(learner)
     moments = copy.deepcopy(learner.optimizer.state_dict())
-    metrics = learner.update(*_poisoned(batches[1], value))
-    assert metrics == {"skipped": 1.0}
+    assert learner.update(*_poisoned(batches[1], value)) == UpdateResult(Outcome.SKIPPED)
     after = _state(learner)
     assert all(np.array_equal(params[k], after[k]) for k in params)
     state = learner.optimizer.state_dict()["state"]
@@ -137,7 +135,7 @@ def test_a_non_finite_update_is_skipped_before_it_reaches_parameters_or_adam(val
         assert torch.equal(s["exp_avg_sq"], state[k]["exp_avg_sq"])
         assert float(s["step"]) == float(state[k]["step"]) == 1.0
     assert learner.updates == 1 and learner.skipped == 1
-    assert "loss" in learner.update(*batches[1])  # a good batch goes through again
+    assert learner.update(*batches[1]).stepped  # a good batch goes through again
     assert learner.skipped_in_row == 0
 
 
@@ -166,7 +164,7 @@ def _rank_with_one_poisoned_batch(sync, method: str, batches: list) -> dict:
     for k, batch in enumerate(batches):
         if sync.rank == 1 and k == 1:
             batch = _poisoned(batch, float("nan"))
-        out.append(sorted(learner.update(*batch)))
+        out.append(learner.update(*batch).outcome.value)
     return {"metrics": out, "updates": learner.updates, "state": _state(learner)}
 
 
@@ -174,7 +172,7 @@ def _rank_with_one_poisoned_batch(sync, method: str, batches: list) -> dict:
 def test_a_bad_batch_on_one_rank_is_skipped_by_every_rank() -> None:
     batches = _batches("poaql", 3)
     r0, r1 = run_ranks(2, _rank_with_one_poisoned_batch, "poaql", batches)
-    assert r0["metrics"][1] == r1["metrics"][1] == ["skipped"]
+    assert r0["metrics"] == r1["metrics"] == ["stepped", "skipped", "stepped"]
     assert r0["updates"] == r1["updates"] == 2
     assert all(np.array_equal(r0["state"][k], r1["state"][k]) for k in r0["state"])
     assert all(np.isfinite(v).all() for v in r0["state"].values())
@@ -183,12 +181,13 @@ def test_a_bad_batch_on_one_rank_is_skipped_by_every_rank() -> None:
 def _rank_that_leaves(sync, method: str, batches: list) -> list:
     """Rank 0 sees the stop flag after one update and leaves; rank 1 is mid-update."""
     learner = Learner(_cfg(method), sync=sync)
-    seen = [sorted(learner.update(*batches[0]))]
+    first = learner.update(*batches[0])
+    seen = [first.outcome.value, sorted(first.metrics)]
     if sync.rank == 0:
         learner.leave()
-        seen.append(["left"])
+        seen.append("left")
     else:
-        seen.append(sorted(learner.update(*batches[1])))
+        seen.append(learner.update(*batches[1]).outcome.value)
     return seen
 
 
@@ -196,8 +195,8 @@ def _rank_that_leaves(sync, method: str, batches: list) -> list:
 def test_a_rank_that_leaves_ends_the_other_ranks_update_without_a_step() -> None:
     batches = _batches("poaql", 2)
     r0, r1 = run_ranks(2, _rank_that_leaves, "poaql", batches, timeout_s=120)
-    assert r0[0] == r1[0] and "loss" in r0[0]  # the first update was a normal one on both
-    assert r0[1] == ["left"] and r1[1] == ["stop"]  # then both left after the same collective
+    assert r0[:2] == r1[:2] and r0[0] == "stepped" and "loss" in r0[1]  # a normal first one
+    assert r0[2] == "left" and r1[2] == "stopped"  # then both left after the same collective
 
 
 def test_learner_group_settings_are_checked_with_one_line() -> None:

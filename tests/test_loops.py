@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from poaql_dist.config import Config, load_config
-from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.runtime.loops import Done, LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import Coordinator, ReplayServer
@@ -193,12 +193,12 @@ def test_learner_loop_skips_bad_updates_without_publishing(cfg: Config) -> None:
     server.replay.ego.storage[server.replay.ego.names.index("ret")][:] = float("nan")
     control = LocalControl(Coordinator(cfg), stop_after=3)
     learner = Learner(cfg)
-    seen: list[dict[str, float]] = []
+    seen: list[UpdateResult] = []
     loop = LearnerLoop(
         learner, control, [LocalShard(server)], cfg.train.batch_size, 1,
         on_update=lambda m, n: seen.append(m),
         clock=iter(range(10**6)).__next__,
     )  # fmt: skip
     loop.run()
-    assert seen and all(m == {"skipped": 1.0} for m in seen)
+    assert seen and all(r == UpdateResult(Outcome.SKIPPED) for r in seen)
     assert learner.updates == 0 and control.published == [0]

@@ -9,7 +9,7 @@ from the numbers in this file alone.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -22,6 +22,13 @@ from poaql_dist.policies.features import AgentRecord
 RADIUS = 4
 
 
+class TableInputs(NamedTuple):
+    """What the stand-in decodes: the sample ids and the moving mask (rows may be joined)."""
+
+    ids: torch.Tensor
+    moving: torch.Tensor
+
+
 class TableNets:
     """A QModel stand-in: Q rows by sample id, for the egoistic and the altruistic head."""
 
@@ -32,18 +39,18 @@ class TableNets:
         self.alt = self._alt
         self.relatives: list[torch.Tensor] = []
 
-    def inputs(self, rec: AgentRecord) -> SimpleNamespace:
-        return SimpleNamespace(
-            ids=[int(i) for i in rec.position[:, 0]],
+    def inputs(self, rec: AgentRecord) -> TableInputs:
+        return TableInputs(
+            ids=torch.as_tensor(rec.position[:, 0].astype(np.int64)),
             moving=torch.as_tensor(rec.status == MOVING),
         )
 
-    def ego(self, x: SimpleNamespace) -> torch.Tensor:
-        return torch.tensor([self.ego_rows[i] for i in x.ids])
+    def ego(self, x: TableInputs) -> torch.Tensor:
+        return torch.tensor([self.ego_rows[int(i)] for i in x.ids])
 
-    def _alt(self, x: SimpleNamespace, relative: torch.Tensor) -> torch.Tensor:
+    def _alt(self, x: TableInputs, relative: torch.Tensor) -> torch.Tensor:
         self.relatives.append(relative)
-        return torch.tensor([self.alt_rows[i] for i in x.ids])
+        return torch.tensor([self.alt_rows[int(i)] for i in x.ids])
 
 
 def record(ids: list, status: list) -> AgentRecord:

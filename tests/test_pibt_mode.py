@@ -75,6 +75,72 @@ def test_idle_agents_plan_after_moving_ones():
     assert res.actions.tolist() == [RIGHT, STOP]
 
 
+def test_an_idle_agent_keeps_its_cell_unless_pushed():
+    # I (idle) ranks a move into the free cell first; PIBT's idle agents stay: it stops.
+    pos, status, valid, shape = setup(". I . #", statuses={"I": IDLE})
+    rank = rankings([RIGHT, LEFT, STOP])
+    res = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.5]))
+    assert res.actions.tolist() == [STOP]
+    # Pushed, it takes its ranked moves in order: RIGHT first (LEFT would be a swap).
+    pos, status, valid, shape = setup("A I . #", statuses={"I": IDLE})
+    rank = rankings([RIGHT, STOP], [LEFT, RIGHT, STOP])
+    res = resolve_pibt(pos, status, valid, rank, shape, tiebreak=np.array([0.9, 0.1]))
+    assert res.actions.tolist() == [RIGHT, RIGHT]
+
+
+def _lead_case():
+    # A (priority 0.9) and B (0.1) both rank stop first; A's goal is two cells right.
+    pos, status, valid, shape = setup(". A . . B")
+    rank = rankings([STOP, LEFT, RIGHT], [STOP, LEFT, RIGHT])
+    maps = np.full((2, *shape), -1, dtype=np.int16)
+    maps[0, 0] = [3, 2, 1, 0, 1]  # A's goal at (0, 3)
+    maps[1, 0] = [0, 1, 2, 3, 4]  # B's goal at (0, 0)
+    return pos, status, valid, rank, shape, maps
+
+
+def test_pibt_lead_moves_the_first_agent_by_distance():
+    pos, status, valid, rank, shape, maps = _lead_case()
+    tiebreak = np.array([0.9, 0.1])
+    plain = resolve_pibt(pos, status, valid, rank, shape, tiebreak=tiebreak)
+    assert plain.actions.tolist() == [STOP, STOP]
+    lead = resolve_pibt(pos, status, valid, rank, shape, tiebreak=tiebreak, goal_maps=maps)
+    assert lead.actions.tolist() == [RIGHT, STOP]  # only the first agent leaves its ranking
+    swapped = resolve_pibt(pos, status, valid, rank, shape, np.array([0.1, 0.9]), goal_maps=maps)
+    assert swapped.actions.tolist() == [STOP, LEFT]
+
+
+def test_pibt_lead_in_the_env_follows_the_config():
+    inst = instance(
+        """
+        . A . . B
+        """,
+        {"A": (0, 3), "B": (0, 0)},
+    )
+
+    class StopFirst:
+        def act(self, env, obs):
+            values = np.where(obs.valid, 0.0, -np.inf)
+            values[..., STOP] = 1.0
+            return rank_actions(values, obs.valid)
+
+    trails = {}
+    for lead in (False, True):
+        cfg = EnvConfig(
+            height=1, width=5, num_agents=2, conflict_mode="pibt", pibt_lead=lead, max_steps=8
+        )
+        env = WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
+        obs = env.reset(0)
+        first = int(np.argmax(env.tiebreak[0]))
+        start = env.pos[0, first].tolist()
+        obs = env.step(*StopFirst().act(env, obs)).obs
+        trails[lead] = (first, start, env.pos[0, first].tolist())
+    first, start, after = trails[False]
+    assert after == start  # everyone stops
+    first, start, after = trails[True]
+    goal = (0, 3) if first == 0 else (0, 0)
+    assert abs(after[1] - goal[1]) == abs(start[1] - goal[1]) - 1
+
+
 class DistanceGreedy:
     """Ranks by the BFS distance to the goal (load first where valid): a deterministic
     stand-in for a learned ranking."""

@@ -174,6 +174,8 @@ def test_results_md_is_regenerated_from_the_committed_files(
     for f in ARTIFACTS.glob("*.parquet"):
         if f.name in ("episodes.parquet", *OWN_FILE.values()):
             shutil.copy(f, art / f.name)
+    if (ARTIFACTS / "crowds").is_dir():  # the crowd section's rows (evaluation/crowds.py)
+        shutil.copytree(ARTIFACTS / "crowds", art / "crowds")
     stages = [a for k, a in enumerate(argv) if a != "--stage" and argv[k - 1 : k] != ["--stage"]]
     where = ["--root", str(tmp_path / "paper"), "--results", str(tmp_path / "RESULTS.md")]
     where += ["--artifacts", str(art), "--no-maps"]

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from poaql_dist.config import Config, load_config
-from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner import Learner, Outcome
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import size
@@ -50,8 +50,12 @@ class LearnerBenchResult:
     """Group updates per second (every rank takes each one)."""
     samples_per_s: float
     """learners x buffers x batch_per_rank x updates_per_s."""
+    samples_per_s_per_buffer: float
+    """samples_per_s / buffers: what each replay buffer gives per second."""
+    samples_per_s_per_core: float
+    """samples_per_s / (learners x threads): the learner's cost per sample, inverted."""
     speedup: float
-    """samples_per_s over that of one rank (nan when 1 was not measured)."""
+    """samples_per_s over that of one rank at the same batch (nan when 1 was not measured)."""
     agents_per_sample: int
     """Agents in one egoistic sample (VDN's joint samples hold every agent)."""
     device: str
@@ -82,8 +86,11 @@ class ReplayBenchResult:
     seconds: float
 
 
-def _config(method: str, config: str | Path | None) -> Config:
-    return load_config(config or LOCAL, [f"train.method={method}"])
+def _config(method: str, config: str | Path | None, batch: int | None = None) -> Config:
+    overrides = [f"train.method={method}"]
+    if batch is not None:
+        overrides.append(f"train.batch_size={batch}")
+    return load_config(config or LOCAL, overrides)
 
 
 def _chunks(cfg: Config, count: int) -> list[Chunk]:
@@ -129,13 +136,14 @@ def _bench_rank(
     repeats: int,
     fill_chunks: int,
     device: str,
+    batch_size: int | None = None,
 ) -> dict[str, Any]:
     """One rank of `learner_bench` (a spawned process): updates per second, median over the
     repeats. Rank 0 keeps the time and ends each repeat with `Learner.leave`, so every rank
     takes the same number of updates and none waits on a collective."""
     import torch.distributed as dist
 
-    cfg = _config(method, config)
+    cfg = _config(method, config, batch_size)
     replay = _fill(cfg, capacity=50_000, fill_chunks=fill_chunks)
     replay.rng = np.random.default_rng(cfg.train.seed + 1000 * sync.rank)  # own batches
     learner = Learner(cfg, device=torch.device(device), sync=sync)
@@ -151,7 +159,7 @@ def _bench_rank(
             if sync.rank == 0 and time.perf_counter() - start >= seconds:
                 learner.leave()
                 break
-            if "stop" in learner.update(*replay.sample(batch)):
+            if learner.update(*replay.sample(batch)).outcome is Outcome.STOPPED:
                 break
             count += 1
         if device == "cuda":
@@ -175,42 +183,47 @@ def learner_bench(
     fill_chunks: int = 4,
     learners: tuple[int, ...] = (1,),
     device: str = "cpu",
+    batches: tuple[int, ...] | None = None,
 ) -> list[LearnerBenchResult]:
-    """Each (method, N) in a fresh group of N processes: what `runtime.learners=N` ranks do
-    per update (sample from a filled replay, forward, backward, all_reduce, clip, step)."""
+    """Each (method, batch, N) in a fresh group of N processes: what `runtime.learners=N`
+    ranks do per update (sample from a filled replay, forward, backward, all_reduce, clip,
+    step). `batches`: batch sizes per buffer per rank (None: the config's)."""
     from poaql_dist.learning.learner_group import backend_for, run_ranks
 
     backend = backend_for(torch.device(device))
     results = []
     for method in methods:
-        one_rank: float | None = None
-        for n in learners:
-            ranks = run_ranks(
-                n, _bench_rank, method, config, seconds, repeats, fill_chunks, device,
-                backend=backend, timeout_s=120 + 3 * seconds * repeats,
-            )  # fmt: skip
-            r0 = ranks[0]
-            ups = r0["updates_per_s"]
-            samples = n * r0["buffers"] * r0["batch"] * ups
-            if n == 1:
-                one_rank = samples
-            results.append(
-                LearnerBenchResult(
-                    method=method,
-                    learners=n,
-                    batch_per_rank=r0["batch"],
-                    buffers=r0["buffers"],
-                    updates_per_s=ups,
-                    samples_per_s=samples,
-                    speedup=samples / one_rank if one_rank else float("nan"),
-                    agents_per_sample=r0["agents"],
-                    device=device,
-                    backend=backend,
-                    threads=r0["threads"],
-                    repeats=repeats,
-                    seconds=seconds,
+        for batch in batches or (None,):
+            one_rank: float | None = None
+            for n in learners:
+                ranks = run_ranks(
+                    n, _bench_rank, method, config, seconds, repeats, fill_chunks, device,
+                    batch, backend=backend, timeout_s=120 + 3 * seconds * repeats,
+                )  # fmt: skip
+                r0 = ranks[0]
+                ups = r0["updates_per_s"]
+                samples = n * r0["buffers"] * r0["batch"] * ups
+                if n == 1:
+                    one_rank = samples
+                results.append(
+                    LearnerBenchResult(
+                        method=method,
+                        learners=n,
+                        batch_per_rank=r0["batch"],
+                        buffers=r0["buffers"],
+                        updates_per_s=ups,
+                        samples_per_s=samples,
+                        samples_per_s_per_buffer=samples / r0["buffers"],
+                        samples_per_s_per_core=samples / (n * r0["threads"]),
+                        speedup=samples / one_rank if one_rank else float("nan"),
+                        agents_per_sample=r0["agents"],
+                        device=device,
+                        backend=backend,
+                        threads=r0["threads"],
+                        repeats=repeats,
+                        seconds=seconds,
+                    )
                 )
-            )
     return results
 
 

@@ -52,14 +52,22 @@ def _bench_learner(args: argparse.Namespace) -> int:
 
         if not torch.cuda.is_available():
             raise UserError("--device cuda: torch sees no CUDA device on this machine")
+    batches = _int_list(args.batch, "--batch") if args.batch else None
+    if batches is not None and min(batches) < 1:
+        raise UserError(f"--batch expects batch sizes >= 1, got {args.batch!r}")
     learners = learner_bench(
-        seconds=args.seconds or 2.0, repeats=args.repeats, learners=ranks, device=args.device
+        seconds=args.seconds or 2.0,
+        repeats=args.repeats,
+        learners=ranks,
+        device=args.device,
+        batches=batches,
     )
     if not args.json:
         for lr in learners:
             print(
                 f"{lr.method:>6} x{lr.learners}: {lr.updates_per_s:8.1f} updates/s  "
-                f"{lr.samples_per_s:10,.0f} samples/s ({lr.speedup:.2f}x one rank; batch "
+                f"{lr.samples_per_s:10,.0f} samples/s, {lr.samples_per_s_per_core:8,.0f} per "
+                f"core ({lr.speedup:.2f}x one rank; batch "
                 f"{lr.batch_per_rank} x {lr.buffers} buffer(s) per rank, {lr.device}/{lr.backend})"
             )
     print(json.dumps({"benchmark": "learner", "cases": [asdict(r) for r in learners]}))
@@ -204,8 +212,8 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="benchmarks that print JSON figures",
         description="env: agent-steps/s of the batched env with greedy proposals, bans and "
         "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
-        "learner: updates/s and samples/s at batch 64 per buffer on the local config, one "
-        "thread, for poaql and vdn. replay: samples/s through Replay.add of rollout chunks, "
+        "learner: updates/s and samples/s (in all, per buffer and per core) at batch 64 per "
+        "buffer (or each --batch) on the local config, one thread, for poaql and vdn. replay: samples/s through Replay.add of rollout chunks, "
         "sampled batches/s, bytes per stored sample. pipeline: end-to-end training throughput "
         "for each --workers x --learners setting (workers 0 = serial, one learner) at the same "
         "replay ratio, with the serial run's seconds per env step spent acting and learning "
@@ -242,6 +250,12 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--device", default="cpu", choices=["cpu", "cuda"], help="learner: where ranks run (cpu)"
+    )
+    p.add_argument(
+        "--batch",
+        default=None,
+        help="learner: batch sizes per buffer per rank to measure, e.g. 64,128,256,512 "
+        "(default: the config's, 64)",
     )
     p.add_argument(
         "--set",

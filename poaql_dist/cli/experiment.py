@@ -172,6 +172,9 @@ def _crowds(args: argparse.Namespace) -> int:
     if "report" in stages:
         out = crowds.write_report(plan)
         print(f"wrote {out} and {plan.artifacts}/episodes.parquet, unfinished.parquet")
+        results = Path(args.results)
+        if crowds.write_results_section(plan.artifacts, plan.report, results):
+            print(f"wrote the section {crowds.RESULTS_HEADING[3:]!r} of {results}")
     return status
 
 

@@ -318,6 +318,8 @@ class WarehouseEnv:
             self._passes,
             self._cell_scratch,
             self.tiebreak,
+            self._goal_maps,
+            cfg.pibt_lead,
         )
         executed = self._act.astype(np.int8)
         # Action history: shift back one slot, newest first (inactive envs keep theirs).

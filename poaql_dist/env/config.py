@@ -141,7 +141,8 @@ class EnvConfig:
     max_steps: int = 0
     """Truncation horizon; 0 means 10 x width (the paper's episode length)."""
     conflict_mode: str = "bans"
-    """`bans` (the paper's coordination loop) or `penalty` (PRIMAL-style forced stop)."""
+    """`bans` (the paper's coordination loop), `penalty` (PRIMAL-style forced stop) or `pibt`
+    (the CS-PIBT shield: PIBT over each agent's ranking, docs/env.md)."""
     penalty: float = -5.0
     """Reward added once per step to an agent forced to stop in `penalty` mode."""
     penalty_rule: str = "all_stop"
@@ -149,6 +150,11 @@ class EnvConfig:
     paper's text: all of them stop) or `one_mover` (one, drawn by the env's seeded generator,
     goes; the others stop, as in PRIMAL and DHC). Swaps and moves into the cell of an agent
     that stays stop the movers under both. Ignored under `bans`."""
+    pibt_lead: bool = False
+    """Under `pibt`: the moving agent of highest priority takes its cells in order of the
+    BFS distance to its goal instead of its ranking's (PIBT's guarantee that the first agent
+    gets closer every step, so stragglers finish one after another; docs/env.md). Ignored by
+    the other modes."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
     map_file: str = ""

@@ -33,6 +33,8 @@ def _resolve(
     grid_shape: tuple[int, int],
     rng_state: int,
     tiebreak: np.ndarray | None = None,
+    goal_maps: np.ndarray | None = None,
+    lead: bool = False,
 ) -> Resolution:
     pos = np.ascontiguousarray(positions, dtype=np.int64)
     n = pos.shape[0]
@@ -55,6 +57,10 @@ def _resolve(
         penalized,
         scratch,
         np.zeros(n) if tiebreak is None else np.asarray(tiebreak, dtype=np.float64),
+        np.full((n, height * width), -1, dtype=np.int16)
+        if goal_maps is None
+        else np.ascontiguousarray(goal_maps, dtype=np.int16).reshape(n, height * width),
+        lead,
     )
     return Resolution(act, penalized, int(passes), int(state[0]))
 
@@ -105,12 +111,15 @@ def resolve_pibt(
     ranking: np.ndarray,
     grid_shape: tuple[int, int],
     tiebreak: np.ndarray,
+    goal_maps: np.ndarray | None = None,
 ) -> Resolution:
     """CS-PIBT (conflict mode `pibt`, docs/env.md): PIBT with priority inheritance and
     backtracking over each agent's ranking (int [N,6], best first; invalid entries skipped).
     tiebreak float [N] in [0, 1): the priorities (larger plans first; idle agents after the
-    others). Deterministic: no random draw. The proposals are the rankings' first valid
-    actions, so none is passed."""
+    others; an idle agent stays unless pushed). `goal_maps` int [N, H, W] (BFS distances to
+    each agent's goal, -1 unreachable) turns on `env.pibt_lead`: the first moving agent takes
+    its cells by distance. Deterministic: no random draw. The proposals are the rankings'
+    first valid actions, so none is passed."""
     ranking = np.asarray(ranking, dtype=np.int64)
     if not (np.sort(ranking, axis=-1) == np.arange(6)).all():
         raise ValueError("each ranking row must be a permutation of the six actions")
@@ -118,7 +127,10 @@ def resolve_pibt(
     proposed = np.array(
         [next(a for a in row if v[a]) for row, v in zip(ranking, valid, strict=True)]
     )
-    return _resolve(3, positions, statuses, valid, proposed, ranking, grid_shape, 0, tiebreak)
+    return _resolve(
+        3, positions, statuses, valid, proposed, ranking, grid_shape, 0, tiebreak,
+        goal_maps, lead=goal_maps is not None,
+    )  # fmt: skip
 
 
 def find_conflicts(positions: np.ndarray, actions: np.ndarray, grid_shape: tuple[int, int]):

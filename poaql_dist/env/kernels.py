@@ -242,6 +242,8 @@ def resolve_env(
     penalized: np.ndarray,
     scratch: np.ndarray,
     tiebreak: np.ndarray,
+    goal_maps: np.ndarray,
+    lead: bool,
 ) -> int:
     """Conflict resolution of one env (SPEC section 3.2). Writes the resolved actions to `act`
     [N] and, in penalty mode, marks `penalized` [N]. Returns the number of loop passes.
@@ -256,8 +258,8 @@ def resolve_env(
     mode 2 = penalty, rule one_mover: as mode 1, except that a vertex conflict among movers
     only is resolved by letting one of them (drawn from the env's generator) go; see
     `_resolve_penalty_pass`.
-    mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `tiebreak` [N] its priorities; other
-    modes ignore it) makes the joint move; the bans loop then runs on it as a safety net (PIBT
+    mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `tiebreak` [N] its priorities,
+    `goal_maps` and `lead` its first agent's rule; other modes ignore them) makes the joint move; the bans loop then runs on it as a safety net (PIBT
     leaves no conflict, so it makes no pass: `tests/test_pibt_mode.py` checks that).
     Terminates: each bans pass adds a ban or freezes an agent, each penalty pass stops at least
     one mover, and agents staying in place never conflict with each other (starts are distinct).
@@ -272,7 +274,7 @@ def resolve_env(
     banned = np.zeros((n, NUM_ACTIONS), dtype=np.bool_)
     frozen = np.zeros(n, dtype=np.bool_)
     if mode == 3:
-        resolve_pibt(pos, status, valid, ranking, tiebreak, width, act, scratch)
+        resolve_pibt(pos, status, valid, ranking, tiebreak, width, act, scratch, goal_maps, lead)
     else:
         for i in range(n):
             act[i] = proposed[i]
@@ -394,6 +396,27 @@ def pibt_plan(
 
 
 @njit(cache=True)
+def _sort_by_distance(
+    i: int, cand: np.ndarray, cand_act: np.ndarray, ncand: np.ndarray, goal_maps: np.ndarray
+) -> None:
+    """Stable insertion sort of agent i's candidate cells by BFS distance to its goal
+    (unreachable last): equal distances keep the ranking's order."""
+    big = 1 << 30
+    for k in range(1, ncand[i]):
+        v, a = cand[i, k], cand_act[i, k]
+        d = goal_maps[i, v] if goal_maps[i, v] >= 0 else big
+        m = k
+        while m > 0:
+            u = cand[i, m - 1]
+            du = goal_maps[i, u] if goal_maps[i, u] >= 0 else big
+            if du <= d:
+                break
+            cand[i, m], cand_act[i, m] = cand[i, m - 1], cand_act[i, m - 1]
+            m -= 1
+        cand[i, m], cand_act[i, m] = v, a
+
+
+@njit(cache=True)
 def resolve_pibt(
     pos: np.ndarray,
     status: np.ndarray,
@@ -403,6 +426,8 @@ def resolve_pibt(
     width: int,
     act: np.ndarray,
     scratch: np.ndarray,
+    goal_maps: np.ndarray,
+    lead: bool,
 ) -> None:
     """Mode 3 = pibt (CS-PIBT, Veerapaneni et al., ICAPS 2024): every agent's ranking of its
     valid actions is its preference order over cells (a move its target cell, stop and load
@@ -415,7 +440,16 @@ def resolve_pibt(
     been moving since the start, so PIBT's "time since the last goal" is equal for all and the
     order is the per-episode `tiebreak` [N] in [0, 1) drawn by the env's generator (fixed for
     the episode, as PIBT's guarantee needs). An agent that stays executes its best-ranked
-    staying action (stop or load). Writes `act` [N]; `scratch` [2, H*W] of -1 is restored.
+    staying action (stop or load).
+
+    Two rules of PIBT itself (docs/env.md): an idle agent (task done) keeps its cell unless
+    pushed: its own cell is its first candidate, its ranked moves follow (the ways it may be
+    pushed). Left to their rankings, idle agents wandered into the dead ends of mazes and
+    filled them, where nothing can push them out. With `lead` (env.pibt_lead), the moving
+    agent of highest priority that is free to move takes its cells in order of the BFS
+    distance to its goal (`goal_maps` [N, H*W], -1 unreachable; ties in its ranking's order):
+    PIBT's guarantee that the first agent gets closer to its goal every step. Writes `act`
+    [N]; `scratch` [2, H*W] of -1 is restored.
     """
     n = pos.shape[0]
     occ_now, occ_next = scratch[0], scratch[1]
@@ -432,6 +466,11 @@ def resolve_pibt(
     for i in range(n):
         stay_seen = False
         first = -1
+        if status[i] == IDLE:  # hold the cell unless pushed (load is never valid when idle)
+            cand[i, 0] = cur[i]
+            cand_act[i, 0] = STOP
+            ncand[i] = 1
+            stay_seen = True
         for k in range(NUM_ACTIONS):
             a = ranking[i, k]
             if not valid[i, a]:
@@ -453,6 +492,14 @@ def resolve_pibt(
             occ_next[cur[i]] = i
         # Moving agents first (larger tie-break first), then idle ones.
         order_key[i] = (2.0 if status[i] == IDLE else 0.0) - tiebreak[i]
+    if lead:
+        first_agent = -1
+        for i in range(n):
+            if status[i] == MOVING and nxt[i] < 0:
+                if first_agent < 0 or tiebreak[i] > tiebreak[first_agent]:
+                    first_agent = i
+        if first_agent >= 0:
+            _sort_by_distance(first_agent, cand, cand_act, ncand, goal_maps)
     pibt_plan(np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack)
     for i in range(n):
         a = LOAD if status[i] == LOADING else STOP
@@ -489,6 +536,8 @@ def step_kernel(
     passes_out: np.ndarray,
     scratch: np.ndarray,
     tiebreak: np.ndarray,
+    goal_maps: np.ndarray,
+    lead: bool,
 ) -> None:
     """Resolve, execute, update statuses and rewards for every active env (SPEC section 3).
 
@@ -521,6 +570,8 @@ def step_kernel(
             penalized,
             scratch,
             tiebreak[b],
+            goal_maps[b],
+            lead,
         )
         all_idle = True
         for i in range(n):

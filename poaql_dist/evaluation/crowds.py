@@ -31,6 +31,8 @@ REFERENCE = "pibt"
 COMPLETE_GOAL = 0.995
 SOC_FACTOR = 1.15
 BEGIN, END = "<!-- crowds tables: begin -->", "<!-- crowds tables: end -->"
+RESULTS_HEADING = "## Crowds (beyond the paper)"
+RESULTS_BEGIN, RESULTS_END = "<!-- crowds section: begin -->", "<!-- crowds section: end -->"
 
 
 @dataclass(frozen=True)
@@ -301,6 +303,68 @@ def write_report(plan: CrowdPlan) -> Path:
     _, tail = rest.split(END, 1)
     plan.report.write_text(f"{head}{BEGIN}\n{tables}{END}{tail}")
     return plan.report
+
+
+def read_rows(artifacts: Path) -> tuple[Any, Any] | None:
+    """(episode rows, unfinished rows) as `write_report` left them in `artifacts`; None when
+    the folder holds none."""
+    import pyarrow.parquet as pq
+
+    from poaql_dist.evaluation.runner import EPISODE_SCHEMA
+    from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
+
+    if not (artifacts / "episodes.parquet").is_file():
+        return None
+    episodes = pq.read_table(artifacts / "episodes.parquet").cast(EPISODE_SCHEMA)
+    unfinished = pq.read_table(artifacts / "unfinished.parquet").cast(UNFINISHED_SCHEMA)
+    return episodes, unfinished
+
+
+def results_block(artifacts: Path, report: Path, results: Path) -> list[str]:
+    """RESULTS.md's crowd section: the tables of `report` (docs/crowds.md), rebuilt from the
+    rows in `artifacts`, between markers, so both `poaql experiment paper` (which writes
+    RESULTS.md whole) and `poaql experiment crowds` (which replaces only this section) write
+    the same lines. [] when there are no rows."""
+    rows = read_rows(artifacts)
+    if rows is None:
+        return []
+    import os
+
+    link = os.path.relpath(report, results.parent)
+    rel = os.path.relpath(artifacts, results.parent)
+    return [
+        RESULTS_BEGIN,
+        RESULTS_HEADING,
+        "",
+        f"Made by `poaql experiment crowds` (issue 19); what the plays are and what the figures "
+        f"say: [{report.as_posix()}]({link}); the rows: `{rel}/`. Every learned play is a shipped "
+        "checkpoint in its own training env unless a `key=value` says otherwise; PIBT is the "
+        "yardstick.",
+        "",
+        *tables_markdown(*rows).rstrip("\n").splitlines(),
+        RESULTS_END,
+    ]
+
+
+def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
+    """Replace the crowd section of `results` (RESULTS.md) in place, or add it before the
+    notes; False when `results` does not exist or there are no rows."""
+    block = results_block(artifacts, report, results)
+    if not block or not results.is_file():
+        return False
+    text = results.read_text()
+    section = "\n".join(block) + "\n"
+    if RESULTS_BEGIN in text and RESULTS_END in text:
+        head, rest = text.split(RESULTS_BEGIN, 1)
+        _, tail = rest.split(RESULTS_END + "\n", 1)
+        text = head + section + tail
+    elif "\n## Notes\n" in text:
+        head, tail = text.split("\n## Notes\n", 1)
+        text = head + "\n" + section + "\n## Notes\n" + tail
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    results.write_text(text)
+    return True
 
 
 def report_tables(report: Path) -> str:

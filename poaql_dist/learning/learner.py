@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import sys
+from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any
 
 import numpy as np
@@ -25,6 +27,28 @@ def learner_device(cfg: Config) -> torch.device:
         print("learner: runtime.learner_num_gpus > 0 but torch sees no GPU; using the CPU",
               file=sys.stderr)  # fmt: skip
     return torch.device("cpu")
+
+
+class Outcome(Enum):
+    """What one `Learner.update` did."""
+
+    STEPPED = "stepped"
+    """Adam stepped the parameters on the (rank-averaged) gradients."""
+    SKIPPED = "skipped"
+    """The loss or a gradient was not finite (on some rank): nothing changed."""
+    STOPPED = "stopped"
+    """Another rank is leaving the group: nothing was stepped, the loop must end."""
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    outcome: Outcome
+    metrics: Metrics = field(default_factory=dict)
+    """Losses, Q means and (with clipping) the gradient norm; empty unless stepped."""
+
+    @property
+    def stepped(self) -> bool:
+        return self.outcome is Outcome.STEPPED
 
 
 class LearnerDiverged(RuntimeError):
@@ -50,7 +74,9 @@ class Learner:
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
         self.params = list(self.online.parameters())
-        self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr)
+        # fused: one kernel over all parameters. torch's default (foreach) is CUDA-only, so on
+        # the CPU Adam looped over the 40 tensors one op at a time (issue 23, docs/scaling.md).
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr, fused=True)
         self.loss_fn = LOSSES[cfg.train.descriptor.loss]
         self.sync: GradientSync | None = None
         self.buckets: GradientBuckets | None = None
@@ -70,9 +96,9 @@ class Learner:
     def rank(self) -> int:
         return self.sync.rank if self.sync is not None else 0
 
-    def update(self, ego: EgoSamples, alt: AltSamples | None) -> Metrics:
-        """One update on this rank's batch. The metrics say `skipped` (a non-finite update)
-        or `stop` (another rank is leaving: nothing was stepped) when that happened."""
+    def update(self, ego: EgoSamples, alt: AltSamples | None) -> UpdateResult:
+        """One update on this rank's batch: stepped, skipped (non-finite) or stopped (another
+        rank is leaving)."""
         loss, metrics = self.loss_fn(self.online, self.target, ego, alt)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -85,12 +111,12 @@ class Learner:
             self.optimizer.zero_grad(set_to_none=True)
             self._step(torch.zeros((), device=self.device), {}, stop=True)
 
-    def _step(self, loss: torch.Tensor, metrics: Metrics, stop: bool) -> Metrics:
+    def _step(self, loss: torch.Tensor, metrics: Metrics, stop: bool) -> UpdateResult:
         if self.sync is not None:
             loss, stop = self._average(loss, stop)
             if stop:
                 self.optimizer.zero_grad(set_to_none=True)
-                return {"stop": 1.0}
+                return UpdateResult(Outcome.STOPPED)
         # The gradient norm doubles as the finiteness check (inf or NaN in any gradient
         # makes it non-finite); with clipping off, max_norm=inf scales by exactly 1.0.
         clip = self.cfg.train.grad_clip
@@ -105,7 +131,7 @@ class Learner:
                     "gradient; stopping (the parameters and the checkpoints stay those of the "
                     "last good update)"
                 )
-            return {"skipped": 1.0}
+            return UpdateResult(Outcome.SKIPPED)
         self.skipped_in_row = 0
         if clip > 0:
             metrics["grad_norm"] = float(norm)
@@ -114,7 +140,7 @@ class Learner:
         if self.updates % self.cfg.train.target_update == 0:
             self.target.load_state_dict(self.online.state_dict())
         metrics["loss"] = loss.item()
-        return metrics
+        return UpdateResult(Outcome.STEPPED, metrics)
 
     def _average(self, loss: torch.Tensor, stop: bool) -> tuple[torch.Tensor, bool]:
         """The mean over ranks of the gradients (already in flight, see `GradientBuckets`),

@@ -18,7 +18,7 @@ from poaql_dist.learning.targets import (
     independent_target,
     vdn_target,
 )
-from poaql_dist.policies.features import AgentRecord, to_tensor
+from poaql_dist.policies.features import AgentRecord, Inputs, to_tensor
 from poaql_dist.policies.qmodel import QModel
 
 Metrics = dict[str, float]
@@ -40,25 +40,36 @@ def poaql_loss(
     """MSE of Q_e against the egoistic target plus MSE of Q_a against eq. 4 / eq. 5."""
     assert online.alt is not None and target.alt is not None
     dev = online.device
+    with_alt = alt is not None and alt.ret.shape[0] > 0
     x = online.inputs(ego.obs)
     q = _at(online.ego(x), ego.action)
     with torch.no_grad():
         xn = target.inputs(ego.next_obs)
-        qn = _at(target.ego(xn), ego.next_action)
+        if with_alt:
+            assert alt is not None
+            xan = target.inputs(alt.next_obs)
+            # eq. 4 / eq. 5 need Q_e of j at its next observation: one egoistic forward over
+            # both buffers' next observations (rows are independent, the values those of two
+            # forwards) costs less than two on a CPU (issue 23).
+            q_ego_all = target.ego(_cat(xn, xan))
+            q_ego_n, q_ego_an = q_ego_all[: len(ego.ret)], q_ego_all[len(ego.ret) :]
+        else:
+            q_ego_n = target.ego(xn)
+        qn = _at(q_ego_n, ego.next_action)
         y = egoistic_target(_t(ego.ret, dev), _t(ego.discount, dev), qn, xn.moving)
     loss_ego = F.mse_loss(q, y)
     metrics = {"loss_ego": loss_ego.item(), "q_ego": q.mean().item()}
     loss = loss_ego
-    if alt is not None and alt.ret.shape[0]:
+    if with_alt:
+        assert alt is not None
         radius = online.radius
         xa = online.inputs(alt.obs)
         rel = _t(alt.relative, dev).float() / radius
         qa = _at(online.alt(xa, rel), alt.action)
         with torch.no_grad():
-            xan = target.inputs(alt.next_obs)
             rel_n = _t(alt.next_relative, dev).float() / radius
             q_alt_next = _at(target.alt(xan, rel_n), alt.next_action)
-            q_ego_next = _at(target.ego(xan), alt.next_action)
+            q_ego_next = _at(q_ego_an, alt.next_action)
             ya = altruistic_target(
                 _t(alt.ret, dev),
                 _t(alt.discount, dev),
@@ -71,6 +82,11 @@ def poaql_loss(
         loss = loss + loss_alt
         metrics.update(loss_alt=loss_alt.item(), q_alt=qa.mean().item())
     return loss, metrics
+
+
+def _cat(a: Inputs, b: Inputs) -> Inputs:
+    """The rows of `a`, then those of `b`."""
+    return type(a)(*(torch.cat([u, v]) for u, v in zip(a, b, strict=True)))
 
 
 def iql_loss(

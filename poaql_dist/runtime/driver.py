@@ -92,11 +92,11 @@ class SerialParts:
         self.act_s += chunk.act_seconds
         learn_start = time.perf_counter()
         while (batch := self.server.sample(t.batch_size)) is not None:
-            metrics = self.learner.update(*batch)
+            result = self.learner.update(*batch)
             prog.samples_drawn += t.batch_size
-            if "skipped" in metrics:
+            if not result.stepped:  # skipped: a single learner is never stopped by a peer
                 continue
-            prog.metrics.append(metrics)
+            prog.metrics.append(result.metrics)
             prog.updates += 1
             if self.learner.updates % self.cfg.runtime.sync_every == 0:
                 self.rollout.set_weights(*self.learner.weights())

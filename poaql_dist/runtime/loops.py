@@ -19,7 +19,7 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.runtime.wire import encode_chunk
 
@@ -168,7 +168,7 @@ class LearnerLoop:
         batch: int,
         sync_every: int,
         prefetch: int = 2,
-        on_update: Callable[[dict[str, float], float], None] | None = None,
+        on_update: Callable[[UpdateResult, float], None] | None = None,
         lock: AbstractContextManager[Any] | None = None,
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
@@ -223,15 +223,15 @@ class LearnerLoop:
             busy_start = self.clock()
             self.idle_s += busy_start - wait_start
             with self.lock:
-                metrics = self.learner.update(*batch)
-            if "stop" in metrics:
+                result = self.learner.update(*batch)
+            if result.outcome is Outcome.STOPPED:
                 break
             self.busy_s += self.clock() - busy_start
             if self.on_update is not None:
-                self.on_update(metrics, float(self.batch))
+                self.on_update(result, float(self.batch))
             if (
                 self.learner.rank == 0
-                and "skipped" not in metrics
+                and result.stepped
                 and self.learner.updates % self.sync_every == 0
             ):
                 self.publish()

@@ -26,7 +26,7 @@ from ray.actor import ActorClass
 from ray.util import metrics as ray_metrics
 
 from poaql_dist.config import Config, config_from_dict
-from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner import Learner, UpdateResult
 from poaql_dist.learning.learner_group import (
     ProcessGroupSync,
     backend_for,
@@ -201,14 +201,14 @@ class _LearnerRank:
             self.restored_from = state.get("path")
         return self.restored_from
 
-    def _on_update(self, metrics: dict[str, float], drawn: float) -> None:
+    def _on_update(self, result: UpdateResult, drawn: float) -> None:
         with self.lock:
             p = self._pending
-            p["updates"] += 0 if "skipped" in metrics else 1
-            p["skipped"] = p.get("skipped", 0) + (1 if "skipped" in metrics else 0)
+            p["updates"] += 1 if result.stepped else 0
+            p["skipped"] = p.get("skipped", 0) + (0 if result.stepped else 1)
             p["drawn"] += drawn
-            if "skipped" not in metrics:
-                p["metrics"].append(metrics)
+            if result.stepped:
+                p["metrics"].append(result.metrics)
 
     def run(self, coordinator: Any, shards: list[Any]) -> int:
         """Update until the coordinator says stop, two sample requests always in flight."""
