@@ -22,6 +22,7 @@ from poaql_dist.env.config import CASE_FIELDS, EnvConfig
 from poaql_dist.env.instance import InstanceError
 from poaql_dist.env.sources import resolve_env
 from poaql_dist.methods import METHOD_NAMES, POAQL, Method, method_of_name
+from poaql_dist.thresholds import at_least, at_most
 
 # The `train.method` strings, in the one order of poaql_dist.methods.METHODS.
 METHODS = METHOD_NAMES
@@ -261,11 +262,11 @@ class QualityTarget:
     success: float | None = None
 
     def met(self, soc: float, complete: float, success: float) -> bool:
-        # Rates are means over episodes: compare at 4 decimals so 3,960/4,000 meets 0.99.
+        # The same rule as every goal check (thresholds.py): 3,960/4,000 meets 0.99.
         return (
-            (self.soc is None or soc <= self.soc)
-            and (self.complete is None or round(complete, 4) >= self.complete)
-            and (self.success is None or round(success, 4) >= self.success)
+            (self.soc is None or at_most(soc, self.soc))
+            and (self.complete is None or at_least(complete, self.complete))
+            and (self.success is None or at_least(success, self.success))
         )
 
     def describe(self) -> str:

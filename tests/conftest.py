@@ -32,6 +32,14 @@ TINY: tuple[str, ...] = (
 )
 """A 6x6 map, density 0.1, 3 agents, 2 envs: the smallest case every method trains on."""
 
+SMALL_NETS: tuple[str, ...] = (
+    "model.feature_dim=16",
+    "model.conv_channels=4",
+    "model.gru_hidden=16",
+    "model.head_hidden=32",
+)
+"""Networks a few times smaller than the defaults, for tests that train or fuzz many steps."""
+
 
 def tiny_config(*extra: str) -> Config:
     """The resolved default config with `TINY` and then `extra` applied."""

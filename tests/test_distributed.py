@@ -15,19 +15,13 @@ from poaql_dist.config import load_config  # noqa: E402
 from poaql_dist.runtime.checkpoint import save_checkpoint  # noqa: E402
 from poaql_dist.runtime.driver import Counters, Trainer  # noqa: E402
 from poaql_dist.runtime.wire import encode_chunk  # noqa: E402
+from tests import conftest  # noqa: E402
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 TINY = [
-    "env.height=6",
-    "env.width=6",
-    "env.density=0.1",
-    "env.num_agents=3",
-    "model.feature_dim=16",
-    "model.conv_channels=4",
-    "model.gru_hidden=16",
-    "model.head_hidden=32",
-    "train.num_envs=2",
+    *conftest.TINY,
+    *conftest.SMALL_NETS,
     "train.chunk_steps=8",
     "train.replay_capacity=4000",
     "train.learning_starts=100",

@@ -25,23 +25,18 @@ from poaql_dist.learning.learner import Learner, Outcome
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.runtime.services import ReplayServer
 from poaql_dist.runtime.wire import decode_chunk, encode_chunk
+from tests import conftest
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
 
 TINY = [
-    "env.height=6",
-    "env.width=6",
-    "env.num_agents=3",
-    "env.density=0.1",
-    "train.num_envs=2",
+    *conftest.TINY,
     "env.max_steps=12",
     "train.batch_size=8",
     "train.learning_starts=16",
     "train.replay_capacity=400",
     "train.replay_ratio=50.0",  # the gate never holds the sampling back here
-    "model.conv_channels=4",
-    "model.feature_dim=16",
-    "model.gru_hidden=16",
+    *conftest.SMALL_NETS,
     "model.head_hidden=16",
 ]
 H = 6  # map side

@@ -6,8 +6,9 @@ no set of modules may import each other in a cycle; only runtime/ray_actors.py i
 
 The floors, bottom first:
 
-0. bottom: `errors` (the user-error type) and `storage` (fsync, checkpoint files): every
-   floor may raise a user error or read a checkpoint.
+0. bottom: `errors` (the user-error type), `storage` (fsync, checkpoint files) and
+   `thresholds` (the one "meets a threshold" rule): every floor may raise a user error, read a
+   checkpoint or check a goal.
 1. env: `env/*` (rules, instances, the step kernel, the batched env).
 2. config: `config` and `methods` (the `Method` descriptors). `config.Config` composes
    `env.config.EnvConfig`, so config sits just above env and below everything that reads a
@@ -32,7 +33,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "poaql_dist"
 
 FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("bottom", ("errors", "storage")),
+    ("bottom", ("errors", "storage", "thresholds")),
     ("env", ("env",)),
     ("config", ("config", "methods")),
     ("policies", ("policies", "pettingzoo_env", "")),

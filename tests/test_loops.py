@@ -13,19 +13,13 @@ from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.runtime.loops import Done, LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import Coordinator, ReplayServer
+from tests import conftest
 
 torch.set_num_threads(1)
 
 TINY = [
-    "env.height=6",
-    "env.width=6",
-    "env.density=0.1",
-    "env.num_agents=3",
-    "model.feature_dim=16",
-    "model.conv_channels=4",
-    "model.gru_hidden=16",
-    "model.head_hidden=32",
-    "train.num_envs=2",
+    *conftest.TINY,
+    *conftest.SMALL_NETS,
     "train.chunk_steps=4",
     "train.batch_size=16",
     "train.replay_capacity=4000",

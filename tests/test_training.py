@@ -104,7 +104,11 @@ def test_quality_target_strings() -> None:
     target = parse_quality_target("soc=100,success=0.5", "poaql")
     assert target == QualityTarget(soc=100.0, success=0.5)
     assert target.met(100.0, 0.0, 0.5) and not target.met(100.1, 1.0, 1.0)
-    assert QualityTarget(complete=0.99).met(0, 3960 / 4000, 0)  # 0.98999.. rounds to 0.99
+    # Three episodes completing 0.97, 1 and 1 average to 0.98999999999999999: that is 0.99.
+    assert np.mean([0.97, 1.0, 1.0]) < 0.99
+    assert QualityTarget(complete=0.99).met(0, float(np.mean([0.97, 1.0, 1.0])), 0)
+    assert not QualityTarget(complete=0.99).met(0, 0.98995, 0)  # no rounding to 4 decimals
+    assert QualityTarget(soc=100.0).met(100.0 + 1e-12, 1, 1)
     for bad in ("fast", "soc=x", "soc=1,soc=2", "speed=3"):
         with pytest.raises(ConfigError, match=r"train\.quality_target"):
             load_config(None, [f"train.quality_target={bad}"])

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from poaql_dist.evaluation.cases import EvalCase, load_cases
+from poaql_dist.thresholds import at_least, at_most
 
 CASES_FILE = Path("configs/cases/crowds.yaml")
 MODES = ("bans", "pibt")
@@ -240,9 +241,9 @@ def tables_markdown(episodes: Any, unfinished: Any) -> str:
             if ref is None or not same or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
                 continue
             met = [
-                r["complete_rate"] >= COMPLETE_GOAL - 1e-9,
-                r["success_rate"] >= ref["success_rate"] - 1e-9,
-                r["soc"] <= SOC_FACTOR * ref["soc"] + 1e-9,
+                at_least(r["complete_rate"], COMPLETE_GOAL),
+                at_least(r["success_rate"], ref["success_rate"]),
+                at_most(r["soc"], SOC_FACTOR * ref["soc"]),
             ]
             goals.append(
                 [

@@ -22,12 +22,10 @@ from poaql_dist.evaluation.cases import (
     train_case,
 )
 from poaql_dist.methods import IQL_TEAM, POAQL
+from poaql_dist.thresholds import SLACK, at_least, at_most
 
 Summary = Mapping[tuple[str, str], Mapping[str, Any]]
 
-# Means of per-episode rates carry float rounding: 3,960 of 4,000 tasks averages to
-# 0.98999999999999988, which is the 0.99 of the goal. Thresholds are compared with this slack.
-SLACK = 1e-9
 RIVALS = ("greedy", IQL_TEAM.name)
 """Whom POAQL must beat on every criterion of the training case."""
 
@@ -58,14 +56,6 @@ class BeyondGoals:
 
 
 BEYOND_GOALS = BeyondGoals()
-
-
-def at_least(value: float, threshold: float) -> bool:
-    return value >= threshold - SLACK
-
-
-def at_most(value: float, threshold: float) -> bool:
-    return value <= threshold + SLACK
 
 
 def table2_goal() -> tuple[float, float, float]:
