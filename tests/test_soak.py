@@ -29,7 +29,19 @@ def test_growth_counts_from_the_first_full_sample_to_the_last() -> None:
     assert all(math.isnan(v) for v in rss_growth(rows, full_at=math.inf)[:4])
 
 
+def test_growth_of_a_part_of_the_resident_set() -> None:
+    rows = [
+        {"t_s": t, "pid": 1, "role": "d", "rss_mb": 100 + t, "anon_mb": a, "shmem_mb": 90 + t}
+        for t, a in ((0, 10), (30, 10), (60, 11))
+    ]
+    assert rss_growth(rows, full_at=0)[2] == pytest.approx(0.6)  # the shared pages grew
+    assert rss_growth(rows, full_at=0, key="anon_mb")[:3] == (10, 11, pytest.approx(0.1))
+
+
 def test_samples_include_the_driver() -> None:
     rows = sample_rss(0.0)
     mine = [r for r in rows if r["pid"] == os.getpid()]
     assert len(mine) == 1 and mine[0]["role"] == "driver" and mine[0]["rss_mb"] > 10
+    if os.path.exists(f"/proc/{os.getpid()}/status"):  # Linux: the parts add up to the RSS
+        parts = mine[0]["anon_mb"] + mine[0]["file_mb"] + mine[0]["shmem_mb"]
+        assert 10 < mine[0]["anon_mb"] and abs(parts - mine[0]["rss_mb"]) < 0.05 * mine[0]["rss_mb"]

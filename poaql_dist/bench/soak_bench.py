@@ -6,7 +6,8 @@ thread; this thread samples the resident set size of the driver and of every pro
 local Ray instance it started every `sample_s` seconds (psutil) and writes them to `rss.parquet` with a plot,
 `rss.png`. Growth is measured from the first sample at which every replay buffer is full
 (before that the replay's preallocated rings are still being touched, so RSS rises by design)
-to the last sample: for the total and for each process kept alive throughout.
+to the last sample: for the total and for each process kept alive throughout, of the resident
+set and of its private part (RssAnon; the rest is shared memory and mapped files).
 """
 
 from __future__ import annotations
@@ -42,6 +43,16 @@ class SoakResult:
     """(last - at full) / at full, over all sampled processes; nan if never full."""
     worst_process_growth: float
     worst_process: str
+    anon_total_mb_at_full: float
+    """The same for the processes' own memory (RssAnon: what a leak grows; NaN off Linux)."""
+    anon_total_mb_last: float
+    anon_growth: float
+    worst_process_anon_growth: float
+    worst_process_anon: str
+    shmem_total_mb_at_full: float
+    """Shared-memory pages touched (RssShmem, mostly Ray's object store), summed over the
+    processes: each process that reads an object counts its pages again."""
+    shmem_total_mb_last: float
     rejected_chunks: float
     worker_restarts: float
     learner_restarts: float
@@ -72,10 +83,33 @@ def _role(proc: psutil.Process) -> str | None:
     return None
 
 
+# Linux splits the resident set in /proc/PID/status: RssAnon is the process's own memory
+# (heap, stacks, numba's and torch's allocations), RssShmem the pages of shared memory it
+# touched, most of them Ray's object store (plasma, mapped by every process that reads an
+# object: the driver's periodic evaluation reads the published weights), RssFile mapped files.
+RSS_PARTS = {"RssAnon:": "anon_mb", "RssFile:": "file_mb", "RssShmem:": "shmem_mb"}
+
+
+def rss_parts(pid: int) -> dict[str, float]:
+    """{anon_mb, file_mb, shmem_mb} of a process, NaN each where /proc says nothing (not
+    Linux, or the process is gone)."""
+    parts = dict.fromkeys(RSS_PARTS.values(), math.nan)
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                key = line.split(maxsplit=1)[0] if line.strip() else ""
+                if key in RSS_PARTS:
+                    parts[RSS_PARTS[key]] = int(line.split()[1]) / 1024  # kB
+    except OSError:
+        pass
+    return parts
+
+
 def sample_rss(t: float) -> list[dict[str, Any]]:
     """One row per process of this session: this driver and its descendants (the local Ray
     instance it started: GCS, raylet, dashboard, every worker and actor). Other Ray
-    instances on the machine are not counted."""
+    instances on the machine are not counted. `rss_mb` is the resident set; `anon_mb`,
+    `file_mb` and `shmem_mb` split it (`rss_parts`)."""
     rows = []
     me = psutil.Process()
     for proc in [me, *me.children(recursive=True)]:
@@ -86,25 +120,28 @@ def sample_rss(t: float) -> list[dict[str, Any]]:
             rss = proc.memory_info().rss
         except (psutil.NoSuchProcess, psutil.AccessDenied):
             continue
-        rows.append({"t_s": t, "pid": proc.pid, "role": role, "rss_mb": rss / 2**20})
+        rows.append(
+            {"t_s": t, "pid": proc.pid, "role": role, "rss_mb": rss / 2**20, **rss_parts(proc.pid)}
+        )
     return rows
 
 
 def rss_growth(
-    rows: list[dict[str, Any]], full_at: float
+    rows: list[dict[str, Any]], full_at: float, key: str = "rss_mb"
 ) -> tuple[float, float, float, float, str]:
-    """(total at full, total last, total growth, worst per-process growth, its process)."""
+    """(total at full, total last, total growth, worst per-process growth, its process) of
+    `key` (`rss_mb`, or a part such as `anon_mb`)."""
     times = sorted({r["t_s"] for r in rows if r["t_s"] >= full_at})
     if len(times) < 2:
         return math.nan, math.nan, math.nan, math.nan, ""
     first, last = times[0], times[-1]
     at = {r["pid"]: r for r in rows if r["t_s"] == first}
     end = {r["pid"]: r for r in rows if r["t_s"] == last}
-    total0 = sum(r["rss_mb"] for r in at.values())
-    total1 = sum(r["rss_mb"] for r in end.values())
+    total0 = sum(r.get(key, math.nan) for r in at.values())
+    total1 = sum(r.get(key, math.nan) for r in end.values())
     worst, worst_name = -math.inf, ""
     for pid in at.keys() & end.keys():  # processes alive from the start of the window to the end
-        g = (end[pid]["rss_mb"] - at[pid]["rss_mb"]) / max(at[pid]["rss_mb"], 1e-9)
+        g = (end[pid][key] - at[pid][key]) / max(at[pid][key], 1e-9)
         if g > worst:
             worst, worst_name = g, f"{at[pid]['role']} (pid {pid})"
     if not worst_name:
@@ -131,6 +168,13 @@ def _plot(rows: list[dict[str, Any]], full_at: float | None, path: Path) -> None
             totals[t] = totals.get(t, 0.0) + series[t]
     ts = sorted(totals)
     ax.plot([t / 60 for t in ts], [totals[t] for t in ts], "k", lw=2, label="total")
+    private: dict[float, float] = {}
+    for r in rows:
+        private[r["t_s"]] = private.get(r["t_s"], 0.0) + r.get("anon_mb", math.nan)
+    if not any(math.isnan(v) for v in private.values()):
+        ts = sorted(private)
+        ax.plot([t / 60 for t in ts], [private[t] for t in ts], "k--", lw=1.5,
+                label="total private (RssAnon)")  # fmt: skip
     if full_at is not None:
         ax.axvline(full_at / 60, color="grey", ls="--", lw=1, label="replay full")
     ax.set_xlabel("minutes")
@@ -201,9 +245,10 @@ def run_soak(
     _plot(rows, full_at, out / "rss.png")
     if failure:
         raise failure[0]
-    total0, total1, growth, worst, worst_name = rss_growth(
-        rows, full_at if full_at is not None else math.inf
-    )
+    window = full_at if full_at is not None else math.inf
+    total0, total1, growth, worst, worst_name = rss_growth(rows, window)
+    anon0, anon1, anon_growth, anon_worst, anon_worst_name = rss_growth(rows, window, "anon_mb")
+    shm0, shm1, _, _, _ = rss_growth(rows, window, "shmem_mb")
     last = trainer.metrics.rows[-1] if trainer.metrics.rows else {}
     return SoakResult(
         minutes=minutes,
@@ -216,6 +261,13 @@ def run_soak(
         rss_growth=growth,
         worst_process_growth=worst,
         worst_process=worst_name,
+        anon_total_mb_at_full=anon0,
+        anon_total_mb_last=anon1,
+        anon_growth=anon_growth,
+        worst_process_anon_growth=anon_worst,
+        worst_process_anon=anon_worst_name,
+        shmem_total_mb_at_full=shm0,
+        shmem_total_mb_last=shm1,
         rejected_chunks=float(last.get("rejected_chunks") or 0.0),
         worker_restarts=float(last.get("worker_restarts") or 0.0),
         learner_restarts=float(last.get("learner_restarts") or 0.0),

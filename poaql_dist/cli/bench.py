@@ -155,7 +155,10 @@ def _bench_soak(args: argparse.Namespace) -> int:
         print(
             f"RSS {result.rss_total_mb_at_full:,.0f} MiB when the replay was full -> "
             f"{result.rss_total_mb_last:,.0f} MiB at the end ({result.rss_growth:+.1%}); worst "
-            f"process {result.worst_process} {result.worst_process_growth:+.1%}; rejected "
+            f"process {result.worst_process} {result.worst_process_growth:+.1%}; private "
+            f"(RssAnon) {result.anon_total_mb_at_full:,.0f} -> {result.anon_total_mb_last:,.0f} "
+            f"MiB ({result.anon_growth:+.1%}), worst {result.worst_process_anon} "
+            f"{result.worst_process_anon_growth:+.1%}; rejected "
             f"chunks {result.rejected_chunks:.0f}, restarts {result.worker_restarts:.0f} worker / "
             f"{result.learner_restarts:.0f} learner; plot {result.plot}"
         )
