@@ -46,6 +46,7 @@ def test_experiment_crowds_runs_every_play_once_and_reports(
         "experiment", "crowds", "--crowd-cases", str(cases), "--extra", f"mine={tmp_path / 'ck'}",
         "--episodes", "2", "--root", str(tmp_path / "root"), "--crowd-report",
         str(tmp_path / "crowds.md"), "--crowd-artifacts", str(tmp_path / "art"),
+        "--results", str(tmp_path / "RESULTS.md"),
         "--play", "mine@pibt+max_neighbors=1",
     ]  # fmt: skip
     assert main(args) == 0
