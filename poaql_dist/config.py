@@ -102,6 +102,10 @@ class TrainConfig:
     """Samples in the egoistic buffer before the first update."""
     num_envs: int = 8
     """Envs per rollout (B)."""
+    expert_envs: int = 0
+    """Envs of each rollout (of num_envs) whose episodes PIBT plays instead of the policy:
+    expert episodes in the replay (issue 19), stored and learned like the others (their
+    bootstrap action is PIBT's executed one under `bootstrap: taken`). 0 = off."""
     chunk_steps: int = 16
     """Env steps per rollout chunk."""
     replay_ratio: float = 1.0
@@ -219,6 +223,11 @@ class Config:
         for name in ("n_step", "batch_size", "num_envs", "chunk_steps", "target_update"):
             if getattr(t, name) < 1:
                 raise ConfigError(f"train.{name} must be >= 1, got {getattr(t, name)}")
+        if not 0 <= t.expert_envs <= t.num_envs:
+            raise ConfigError(
+                f"train.expert_envs must be in [0, train.num_envs={t.num_envs}], "
+                f"got {t.expert_envs}"
+            )
         if not 0.0 <= t.epsilon_end <= t.epsilon_start <= 1.0:
             raise ConfigError("train.epsilon_* must satisfy 0 <= epsilon_end <= epsilon_start <= 1")
         finite = 0 < t.lr < float("inf") and 0 < t.replay_ratio < float("inf")  # NaN fails too

@@ -10,9 +10,10 @@ import torch
 
 from poaql_dist.config import Config, load_config
 from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
-from poaql_dist.learning.rollout import Rollout
+from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.runtime.loops import Done, LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import Coordinator, ReplayServer
+from poaql_dist.runtime.wire import encode_chunk
 from tests import conftest
 
 torch.set_num_threads(1)
@@ -41,9 +42,10 @@ class LocalShard:
         self.lag_calls = 0
         self.samples = 0
 
-    def add_encoded(self, payload: bytes) -> Done:
+    def add_chunk(self, chunk: Chunk) -> Done:
+        # Through the wire format, as a Ray port sends it: the shard's validation runs too.
         self.adds += 1
-        return Done(self.server.add_encoded(payload))
+        return Done(self.server.add_encoded(encode_chunk(chunk)))
 
     def sample(self, batch: int) -> Done:
         self.samples += 1
@@ -134,7 +136,7 @@ def test_rollout_loop_adopts_weights_also_of_an_older_version(cfg: Config) -> No
 
 
 class LostShard:
-    def add_encoded(self, payload: bytes):
+    def add_chunk(self, chunk: Chunk):
         return self
 
     def result(self):
@@ -196,3 +198,23 @@ def test_learner_loop_skips_bad_updates_without_publishing(cfg: Config) -> None:
     loop.run()
     assert seen and all(r == UpdateResult(Outcome.SKIPPED) for r in seen)
     assert learner.updates == 0 and control.published == [0]
+
+
+def test_serial_parts_run_the_loops(cfg: Config) -> None:
+    """The serial mode publishes through the learner loop every sync_every updates and the
+    rollout loop adopts the newest version before each chunk, as Ray's actors do."""
+    from dataclasses import replace
+
+    from poaql_dist.runtime.driver import Counters, SerialParts
+
+    cfg = replace(cfg, runtime=replace(cfg.runtime, sync_every=3))
+    parts = SerialParts(cfg, Counters())
+    assert parts.coordinator.version == parts.rollout.version == 0  # published at the start
+    versions = []
+    for _ in range(12):
+        parts.step(0.5)
+        versions.append((parts.learner.updates, parts.coordinator.version, parts.rollout.version))
+    updates, published, acting = versions[-1]
+    assert updates > 6 and published == updates - updates % 3
+    for (_, published_before, _), (_, _, acting_now) in zip(versions, versions[1:]):
+        assert acting_now == published_before  # adopted at the start of the next chunk

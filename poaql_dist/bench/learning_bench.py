@@ -175,6 +175,12 @@ def _bench_rank(
     }
 
 
+def _timeout(seconds: float, repeats: int, batch: int | None) -> float:
+    """How long a rank may take: filling the replay, then the repeats; the warm-up updates and
+    the last update of a repeat grow with the batch (VDN at 512 makes one update a second)."""
+    return 120 + 3 * seconds * repeats * max(1.0, (batch or 64) / 64)
+
+
 def learner_bench(
     seconds: float = 2.0,
     repeats: int = 5,
@@ -198,7 +204,7 @@ def learner_bench(
             for n in learners:
                 ranks = run_ranks(
                     n, _bench_rank, method, config, seconds, repeats, fill_chunks, device,
-                    batch, backend=backend, timeout_s=120 + 3 * seconds * repeats,
+                    batch, backend=backend, timeout_s=_timeout(seconds, repeats, batch),
                 )  # fmt: skip
                 r0 = ranks[0]
                 ups = r0["updates_per_s"]

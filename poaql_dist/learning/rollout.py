@@ -14,6 +14,7 @@ from poaql_dist.learning.emitter import SampleEmitter
 from poaql_dist.learning.learner import load_weights
 from poaql_dist.learning.methods import emitter_spec
 from poaql_dist.learning.samples import AltSamples, EgoSamples, concat
+from poaql_dist.policies.pibt import PIBTPolicy
 from poaql_dist.policies.qmodel import LearnedPolicy, QModel
 
 
@@ -43,6 +44,10 @@ class Rollout:
         self.obs = self.env.reset(seed=seed)
         self.emitter = SampleEmitter(emitter_spec(cfg), self.obs)
         self.version = -1
+        # Expert episodes: the first `expert_envs` envs follow PIBT (the planner sees the same
+        # env), the rest the policy; every transition goes to the replay alike.
+        self.experts = cfg.train.expert_envs
+        self.expert = PIBTPolicy(seed=seed) if self.experts else None
 
     def set_weights(self, version: int, arrays: dict[str, np.ndarray]) -> None:
         # Any other version, older included: a learner group rebuilt from a checkpoint
@@ -60,6 +65,11 @@ class Rollout:
             proposed, ranking = self.policy.act(self.env, self.obs)
             greedy = self.policy.last_greedy
             assert greedy is not None  # act() sets it
+            if self.expert is not None:
+                k = self.experts
+                planned, planned_ranking = self.expert.act(self.env, self.obs)
+                proposed, ranking = proposed.copy(), ranking.copy()
+                proposed[:k], ranking[:k] = planned[:k], planned_ranking[:k]
             res = self.env.step(proposed, ranking)
             final_greedy = None
             if res.final_obs is not None:

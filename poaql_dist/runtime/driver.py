@@ -59,12 +59,17 @@ class Progress:
 
 
 class SerialParts:
-    """One rollout, one replay server, one learner, all in this process; `step` runs one
-    chunk, then updates while the replay server's ratio gate admits a batch (the same gate
-    the Ray mode's shards apply: samples drawn <= replay_ratio x egoistic samples inserted)."""
+    """One rollout, one replay server, one learner, all in this process, driven by the same
+    loops as the Ray mode's actors (`runtime/loops.py`) over in-process ports: `step` runs
+    `RolloutLoop.step` (adopt the latest published weights, collect one chunk, push it), then
+    `LearnerLoop.learn` while the replay server's ratio gate admits a batch (the gate the Ray
+    mode's shards apply: samples drawn <= replay_ratio x egoistic samples inserted). What the
+    serial mode has no use for stays out: no backpressure (the learner runs right after the
+    push), no prefetch, no stop flag (the driver stops)."""
 
     def __init__(self, cfg: Config, counters: Counters, run_dir: Path | None = None) -> None:
-        from poaql_dist.runtime.services import ReplayServer
+        from poaql_dist.runtime.loops import LearnerLoop, LocalControl, LocalReplayPort, RolloutLoop
+        from poaql_dist.runtime.services import Coordinator, ReplayServer
 
         self.cfg = cfg
         self.counters = counters
@@ -72,7 +77,19 @@ class SerialParts:
         self.server = ReplayServer(cfg)
         self.replay = self.server.replay
         self.learner = Learner(cfg)
-        self.rollout.set_weights(*self.learner.weights())
+        self.coordinator = Coordinator(cfg)
+        control = LocalControl(self.coordinator)
+        port = LocalReplayPort(self.server)
+        t = cfg.train
+        self.rollout_loop = RolloutLoop(
+            self.rollout, control, [port], worker=0, chunk_steps=t.chunk_steps,
+            max_lag=float("inf"), max_inflight=1,
+        )  # fmt: skip
+        self.learner_loop = LearnerLoop(
+            self.learner, control, [port], t.batch_size, cfg.runtime.sync_every
+        )
+        self.learner_loop.publish()
+        self.rollout_loop.adopt()
         self.act_s = 0.0  # seconds spent acting (rollout) and learning (sample + update)
         self.learn_s = 0.0
 
@@ -80,26 +97,25 @@ class SerialParts:
         self.learner.load_state_dict(learner_state)
         if replay_dir.is_dir():
             self.server.restore(replay_dir)
-        self.rollout.set_weights(*self.learner.weights())
+        self.learner_loop.publish()
+        self.rollout_loop.adopt()  # acts with the restored weights from the first step
 
     def step(self, epsilon: float) -> Progress:
         t = self.cfg.train
-        chunk = self.rollout.collect(t.chunk_steps, epsilon)
-        self.server.add_chunk(chunk)
+        self.coordinator.set_epsilon(epsilon)
+        chunk = self.rollout_loop.step()
+        assert chunk is not None  # nobody stops the in-process coordinator
         self.server.drain()  # the driver counts this chunk from `Progress`
         inserted = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
         prog = Progress(chunk.env_steps, chunk.episodes, samples_inserted=inserted)
         self.act_s += chunk.act_seconds
         learn_start = time.perf_counter()
         while (batch := self.server.sample(t.batch_size)) is not None:
-            result = self.learner.update(*batch)
+            result = self.learner_loop.learn(batch)
             prog.samples_drawn += t.batch_size
-            if not result.stepped:  # skipped: a single learner is never stopped by a peer
-                continue
-            prog.metrics.append(result.metrics)
-            prog.updates += 1
-            if self.learner.updates % self.cfg.runtime.sync_every == 0:
-                self.rollout.set_weights(*self.learner.weights())
+            if result.stepped:  # else skipped: a single learner is never stopped by a peer
+                prog.metrics.append(result.metrics)
+                prog.updates += 1
         self.learn_s += time.perf_counter() - learn_start
         return prog
 

@@ -17,11 +17,13 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
-from poaql_dist.learning.rollout import Rollout
-from poaql_dist.runtime.wire import encode_chunk
+from poaql_dist.learning.rollout import Chunk, Rollout
+
+if TYPE_CHECKING:
+    from poaql_dist.runtime.services import Coordinator, ReplayServer
 
 
 class PartLost(RuntimeError):
@@ -33,7 +35,10 @@ class Pending(Protocol):
 
 
 class ReplayPort(Protocol):
-    def add_encoded(self, payload: bytes) -> Pending: ...
+    def add_chunk(self, chunk: Chunk) -> Pending:
+        """Insert a chunk: a Ray port sends it in the versioned wire format (`wire.py`), an
+        in-process one hands the object over."""
+        ...
 
     def sample(self, batch: int) -> Pending: ...
 
@@ -62,6 +67,42 @@ class Done:
 
     def result(self) -> Any:
         return self.value
+
+
+class LocalReplayPort:
+    """A `ReplayPort` over an in-process `ReplayServer` (the serial mode; tests)."""
+
+    def __init__(self, server: ReplayServer) -> None:
+        self.server = server
+
+    def add_chunk(self, chunk: Chunk) -> Done:
+        return Done(self.server.add_chunk(chunk))
+
+    def sample(self, batch: int) -> Done:
+        return Done(self.server.sample(batch))
+
+    def lag(self) -> float:
+        return self.server.lag()
+
+
+class LocalControl:
+    """A `ControlPort` over an in-process `Coordinator`: weights are handed over as they are."""
+
+    def __init__(self, coordinator: Coordinator) -> None:
+        self.coordinator = coordinator
+
+    def latest(self) -> tuple[int, Any, float, bool]:
+        version, ref, epsilon, stopped = self.coordinator.latest()
+        return version, (ref[0] if ref else None), epsilon, stopped
+
+    def fetch(self, handle: Any) -> dict[str, Any]:
+        return cast("dict[str, Any]", handle)
+
+    def publish(self, version: int, weights: dict[str, Any]) -> None:
+        self.coordinator.publish(version, [weights])
+
+    def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
+        self.coordinator.report_worker(worker, stats)
 
 
 class RolloutLoop:
@@ -96,36 +137,49 @@ class RolloutLoop:
         self.env_steps = 0
         self.pushes = 0
         self.paused_polls = 0
+        self._inflight: deque[tuple[ReplayPort, Pending]] = deque()
+
+    def step(self) -> Chunk | None:
+        """One chunk: adopt the newest weights, collect at the coordinator's epsilon, push it
+        (waiting on the oldest push beyond `max_inflight`). None once the coordinator says
+        stop (nothing collected)."""
+        latest = self.control.latest()
+        if latest[3]:
+            return None
+        self.adopt(latest)
+        chunk = self.rollout.collect(self.chunk_steps, latest[2])
+        shard = self.shards[self.pushes % len(self.shards)]
+        self._inflight.append((shard, shard.add_chunk(chunk)))
+        self.pushes += 1
+        self.env_steps += chunk.env_steps
+        self.control.report_worker(
+            self.worker,
+            {
+                "env_steps": self.env_steps,
+                "policy_version": self.rollout.version,
+                "pid": os.getpid(),
+                "node": self.node,
+            },
+        )
+        while len(self._inflight) >= self.max_inflight:
+            self._settle(*self._inflight.popleft())
+        return chunk
+
+    def adopt(self, latest: tuple[int, Any, float, bool] | None = None) -> None:
+        """Act with the newest published weights (`latest`: a reply of `control.latest()`
+        already at hand)."""
+        version, handle, _, _ = latest or self.control.latest()
+        # `!=`, not `>`: a learner group rebuilt from a checkpoint publishes an older version.
+        if version != self.rollout.version and handle is not None:
+            self.rollout.set_weights(version, self.control.fetch(handle))
 
     def run(self) -> int:
         """Until the coordinator says stop; returns the env steps collected."""
-        inflight: deque[tuple[ReplayPort, Pending]] = deque()
-        while True:
-            version, handle, epsilon, stopped = self.control.latest()
-            if stopped:
-                break
-            # `!=`, not `>`: a learner group rebuilt from a checkpoint publishes an older version.
-            if version != self.rollout.version and handle is not None:
-                self.rollout.set_weights(version, self.control.fetch(handle))
-            chunk = self.rollout.collect(self.chunk_steps, epsilon)
-            shard = self.shards[self.pushes % len(self.shards)]
-            inflight.append((shard, shard.add_encoded(encode_chunk(chunk))))
-            self.pushes += 1
-            self.env_steps += chunk.env_steps
-            self.control.report_worker(
-                self.worker,
-                {
-                    "env_steps": self.env_steps,
-                    "policy_version": self.rollout.version,
-                    "pid": os.getpid(),
-                    "node": self.node,
-                },
-            )
-            while len(inflight) >= self.max_inflight:
-                self._settle(*inflight.popleft())
-        for _, pending in inflight:
+        while self.step() is not None:
+            pass
+        while self._inflight:
             try:
-                pending.result()
+                self._inflight.popleft()[1].result()
             except PartLost:
                 pass
         return self.env_steps
@@ -222,20 +276,27 @@ class LearnerLoop:
                 continue
             busy_start = self.clock()
             self.idle_s += busy_start - wait_start
-            with self.lock:
-                result = self.learner.update(*batch)
-            if result.outcome is Outcome.STOPPED:
+            if self.learn(batch).outcome is Outcome.STOPPED:
                 break
             self.busy_s += self.clock() - busy_start
-            if self.on_update is not None:
-                self.on_update(result, float(self.batch))
-            if (
-                self.learner.rank == 0
-                and result.stepped
-                and self.learner.updates % self.sync_every == 0
-            ):
-                self.publish()
         return self.learner.updates
+
+    def learn(self, batch: tuple[Any, Any]) -> UpdateResult:
+        """One update on a batch: report it, and (rank 0) publish every `sync_every` stepped
+        updates. The serial mode calls this for each batch its replay admits."""
+        with self.lock:
+            result = self.learner.update(*batch)
+        if result.outcome is Outcome.STOPPED:
+            return result
+        if self.on_update is not None:
+            self.on_update(result, float(self.batch))
+        if (
+            self.learner.rank == 0
+            and result.stepped
+            and self.learner.updates % self.sync_every == 0
+        ):
+            self.publish()
+        return result
 
     def _request(self) -> Pending:
         shard = self.shards[self.requests % len(self.shards)]

@@ -32,10 +32,11 @@ from poaql_dist.learning.learner_group import (
     backend_for,
     free_port,
 )
-from poaql_dist.learning.rollout import Rollout
+from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.runtime.dashboard import StatusServer
 from poaql_dist.runtime.loops import LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import Coordinator, ReplayServer
+from poaql_dist.runtime.wire import encode_chunk
 
 log = logging.getLogger("poaql.ray")
 
@@ -76,8 +77,9 @@ class RayReplayPort:
     def __init__(self, shard: Any) -> None:
         self.shard = shard
 
-    def add_encoded(self, payload: bytes) -> RayPending:
-        return RayPending(self.shard.add_encoded.remote(payload))
+    def add_chunk(self, chunk: Chunk) -> RayPending:
+        # Encoded here, in the worker's process: the shard validates what arrives.
+        return RayPending(self.shard.add_encoded.remote(encode_chunk(chunk)))
 
     def sample(self, batch: int) -> RayPending:
         return RayPending(self.shard.sample.remote(batch))
