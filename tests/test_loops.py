@@ -3,6 +3,8 @@ and `Coordinator`, fakes where a test needs to steer lag, stop or failures."""
 
 from __future__ import annotations
 
+import itertools
+
 from typing import Any
 
 import pytest
@@ -214,7 +216,7 @@ def test_serial_parts_run_the_loops(cfg: Config) -> None:
     for _ in range(12):
         parts.step(0.5)
         versions.append((parts.learner.updates, parts.coordinator.version, parts.rollout.version))
-    updates, published, acting = versions[-1]
+    updates, published, _ = versions[-1]
     assert updates > 6 and published == updates - updates % 3
-    for (_, published_before, _), (_, _, acting_now) in zip(versions, versions[1:]):
+    for (_, published_before, _), (_, _, acting_now) in itertools.pairwise(versions):
         assert acting_now == published_before  # adopted at the start of the next chunk
