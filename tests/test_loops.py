@@ -4,7 +4,6 @@ and `Coordinator`, fakes where a test needs to steer lag, stop or failures."""
 from __future__ import annotations
 
 import itertools
-
 from typing import Any
 
 import pytest
