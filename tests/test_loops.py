@@ -12,6 +12,7 @@ import torch
 from poaql_dist.config import Config, load_config
 from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
 from poaql_dist.learning.rollout import Chunk, Rollout
+from poaql_dist.runtime import loops
 from poaql_dist.runtime.loops import Done, LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import Coordinator, ReplayServer
 from poaql_dist.runtime.wire import encode_chunk
@@ -57,12 +58,12 @@ class LocalShard:
         return self.server.lag()
 
 
-class LocalControl:
-    """A `ControlPort` over an in-process `Coordinator` that raises the stop flag once
-    `stop_after` calls of `latest` have been answered (or when told)."""
+class LocalControl(loops.LocalControl):
+    """The runtime's in-process `ControlPort` that raises the stop flag once `stop_after`
+    calls of `latest` have been answered (or when told), and records what was published."""
 
     def __init__(self, coordinator: Coordinator, stop_after: int = 10**9) -> None:
-        self.coordinator = coordinator
+        super().__init__(coordinator)
         self.stop_after = stop_after
         self.calls = 0
         self.published: list[int] = []
@@ -71,18 +72,11 @@ class LocalControl:
         self.calls += 1
         if self.calls > self.stop_after:
             self.coordinator.stop()
-        version, ref, epsilon, stopped = self.coordinator.latest()
-        return version, (ref[0] if ref else None), epsilon, stopped
-
-    def fetch(self, handle: Any) -> dict[str, Any]:
-        return handle
+        return super().latest()
 
     def publish(self, version: int, weights: dict[str, Any]) -> None:
         self.published.append(version)
-        self.coordinator.publish(version, [weights])
-
-    def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
-        self.coordinator.report_worker(worker, stats)
+        super().publish(version, weights)
 
 
 def test_rollout_loop_pushes_chunks_until_stop_and_reports(cfg: Config) -> None:

@@ -137,8 +137,8 @@ def rss_growth(
     first, last = times[0], times[-1]
     at = {r["pid"]: r for r in rows if r["t_s"] == first}
     end = {r["pid"]: r for r in rows if r["t_s"] == last}
-    total0 = sum(r.get(key, math.nan) for r in at.values())
-    total1 = sum(r.get(key, math.nan) for r in end.values())
+    total0 = sum(r[key] for r in at.values())
+    total1 = sum(r[key] for r in end.values())
     worst, worst_name = -math.inf, ""
     for pid in at.keys() & end.keys():  # processes alive from the start of the window to the end
         g = (end[pid][key] - at[pid][key]) / max(at[pid][key], 1e-9)
@@ -170,7 +170,7 @@ def _plot(rows: list[dict[str, Any]], full_at: float | None, path: Path) -> None
     ax.plot([t / 60 for t in ts], [totals[t] for t in ts], "k", lw=2, label="total")
     private: dict[float, float] = {}
     for r in rows:
-        private[r["t_s"]] = private.get(r["t_s"], 0.0) + r.get("anon_mb", math.nan)
+        private[r["t_s"]] = private.get(r["t_s"], 0.0) + r["anon_mb"]
     if not any(math.isnan(v) for v in private.values()):
         ts = sorted(private)
         ax.plot([t / 60 for t in ts], [private[t] for t in ts], "k--", lw=1.5,

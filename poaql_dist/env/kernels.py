@@ -259,8 +259,9 @@ def resolve_env(
     only is resolved by letting one of them (drawn from the env's generator) go; see
     `_resolve_penalty_pass`.
     mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `tiebreak` [N] its priorities,
-    `goal_maps` and `lead` its first agent's rule; other modes ignore them) makes the joint move; the bans loop then runs on it as a safety net (PIBT
-    leaves no conflict, so it makes no pass: `tests/test_pibt_mode.py` checks that).
+    `goal_maps` and `lead` its first agent's rule; other modes ignore them) makes the joint
+    move; the bans loop then runs on it as a safety net (PIBT leaves no conflict, so it makes
+    no pass: `tests/test_pibt_mode.py` checks that).
     Terminates: each bans pass adds a ban or freezes an agent, each penalty pass stops at least
     one mover, and agents staying in place never conflict with each other (starts are distinct).
     """

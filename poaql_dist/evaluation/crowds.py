@@ -300,10 +300,15 @@ def write_report(plan: CrowdPlan) -> Path:
     text = plan.report.read_text() if plan.report.is_file() else f"# Crowds\n\n{BEGIN}\n{END}\n"
     if BEGIN not in text or END not in text:
         text = text.rstrip() + f"\n\n{BEGIN}\n{END}\n"
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    plan.report.write_text(f"{head}{BEGIN}\n{tables}{END}{tail}")
+    plan.report.write_text(_replace_marked(text, BEGIN, END, f"\n{tables}"))
     return plan.report
+
+
+def _replace_marked(text: str, begin: str, end: str, inner: str) -> str:
+    """`text` with what stands between the markers `begin` and `end` replaced by `inner`."""
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}{inner}{end}{tail}"
 
 
 def read_rows(artifacts: Path) -> tuple[Any, Any] | None:
@@ -356,9 +361,8 @@ def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
     text = results.read_text()
     section = "\n".join(block) + "\n"
     if RESULTS_BEGIN in text and RESULTS_END in text:
-        head, rest = text.split(RESULTS_BEGIN, 1)
-        _, tail = rest.split(RESULTS_END + "\n", 1)
-        text = head + section + tail
+        inner = "\n" + "\n".join(block[1:-1]) + "\n"  # the block without its markers
+        text = _replace_marked(text, RESULTS_BEGIN, RESULTS_END, inner)
     elif "\n## Notes\n" in text:
         head, tail = text.split("\n## Notes\n", 1)
         text = head + "\n" + section + "\n## Notes\n" + tail

@@ -40,14 +40,13 @@ def poaql_loss(
     """MSE of Q_e against the egoistic target plus MSE of Q_a against eq. 4 / eq. 5."""
     assert online.alt is not None and target.alt is not None
     dev = online.device
-    with_alt = alt is not None and alt.ret.shape[0] > 0
+    pairs = alt if alt is not None and alt.ret.shape[0] > 0 else None
     x = online.inputs(ego.obs)
     q = _at(online.ego(x), ego.action)
     with torch.no_grad():
         xn = target.inputs(ego.next_obs)
-        if with_alt:
-            assert alt is not None
-            xan = target.inputs(alt.next_obs)
+        if pairs is not None:
+            xan = target.inputs(pairs.next_obs)
             # eq. 4 / eq. 5 need Q_e of j at its next observation: one egoistic forward over
             # both buffers' next observations (rows are independent, the values those of two
             # forwards) costs less than two on a CPU (issue 23).
@@ -60,22 +59,21 @@ def poaql_loss(
     loss_ego = F.mse_loss(q, y)
     metrics = {"loss_ego": loss_ego.item(), "q_ego": q.mean().item()}
     loss = loss_ego
-    if with_alt:
-        assert alt is not None
+    if pairs is not None:
         radius = online.radius
-        xa = online.inputs(alt.obs)
-        rel = _t(alt.relative, dev).float() / radius
-        qa = _at(online.alt(xa, rel), alt.action)
+        xa = online.inputs(pairs.obs)
+        rel = _t(pairs.relative, dev).float() / radius
+        qa = _at(online.alt(xa, rel), pairs.action)
         with torch.no_grad():
-            rel_n = _t(alt.next_relative, dev).float() / radius
-            q_alt_next = _at(target.alt(xan, rel_n), alt.next_action)
-            q_ego_next = _at(q_ego_an, alt.next_action)
+            rel_n = _t(pairs.next_relative, dev).float() / radius
+            q_alt_next = _at(target.alt(xan, rel_n), pairs.next_action)
+            q_ego_next = _at(q_ego_an, pairs.next_action)
             ya = altruistic_target(
-                _t(alt.ret, dev),
-                _t(alt.discount, dev),
+                _t(pairs.ret, dev),
+                _t(pairs.discount, dev),
                 q_alt_next,
                 q_ego_next,
-                _t(alt.observed, dev),
+                _t(pairs.observed, dev),
                 xan.moving,
             )
         loss_alt = F.mse_loss(qa, ya)

@@ -88,8 +88,7 @@ class SerialParts:
         self.learner_loop = LearnerLoop(
             self.learner, control, [port], t.batch_size, cfg.runtime.sync_every
         )
-        self.learner_loop.publish()
-        self.rollout_loop.adopt()
+        self._sync_weights()
         self.act_s = 0.0  # seconds spent acting (rollout) and learning (sample + update)
         self.learn_s = 0.0
 
@@ -97,8 +96,12 @@ class SerialParts:
         self.learner.load_state_dict(learner_state)
         if replay_dir.is_dir():
             self.server.restore(replay_dir)
+        self._sync_weights()  # the rollout acts with the restored weights from the first step
+
+    def _sync_weights(self) -> None:
+        """Publish the learner's weights and have the rollout adopt them now."""
         self.learner_loop.publish()
-        self.rollout_loop.adopt()  # acts with the restored weights from the first step
+        self.rollout_loop.adopt()
 
     def step(self, epsilon: float) -> Progress:
         t = self.cfg.train
