@@ -50,14 +50,16 @@ def check_penalty_invariants(env: WarehouseEnv, live: np.ndarray, res) -> None:
     assert np.array_equal(res.rewards[live], expected.astype(np.float32))
 
 
-# (conflict_mode, penalty_rule, pibt_lead) settings the env supports; the rule only matters
-# under penalty, the lead only under pibt.
+# (conflict_mode, penalty_rule, PIBT rules) settings the env supports; the rule only matters
+# under penalty, the PIBT rules (EnvConfig flags) only under pibt.
 MODES = [
-    ("bans", "all_stop", False),
-    ("penalty", "all_stop", False),
-    ("penalty", "one_mover", False),
-    ("pibt", "all_stop", False),
-    ("pibt", "all_stop", True),
+    ("bans", "all_stop", {}),
+    ("penalty", "all_stop", {}),
+    ("penalty", "one_mover", {}),
+    ("pibt", "all_stop", {}),
+    ("pibt", "all_stop", {"pibt_lead": True}),
+    ("pibt", "all_stop", {"pibt_swap": True}),
+    ("pibt", "all_stop", {"pibt_lead": True, "pibt_swap": True}),
 ]
 
 
@@ -71,9 +73,9 @@ MODES = [
 )
 def test_random_proposals_never_break_the_rules(size, density, agents_frac, mode_rule, seed):
     agents = max(1, int(size * size * (1 - density) * agents_frac * 0.5))
-    mode, rule, lead = mode_rule
+    mode, rule, pibt_flags = mode_rule
     cfg = EnvConfig(
-        pibt_lead=lead,
+        **pibt_flags,
         height=size,
         width=size,
         density=density,
@@ -119,10 +121,10 @@ def run_batched(cfg: EnvConfig, seeds: list[int], steps: int, policy_seed: int):
     return trace, values
 
 
-@pytest.mark.parametrize(("mode", "rule", "lead"), MODES)
-def test_batched_env_equals_a_loop_over_single_envs(mode, rule, lead):
+@pytest.mark.parametrize(("mode", "rule", "pibt_flags"), MODES)
+def test_batched_env_equals_a_loop_over_single_envs(mode, rule, pibt_flags):
     cfg = EnvConfig(
-        pibt_lead=lead,
+        **pibt_flags,
         height=8,
         width=8,
         density=0.2,

@@ -9,7 +9,7 @@ import pytest
 from poaql_dist.env.batched import WarehouseEnv, fixed_source
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.conflicts import find_conflicts, resolve_bans, resolve_pibt
-from poaql_dist.env.rules import DOWN, IDLE, LEFT, LOAD, LOADING, RIGHT, STOP
+from poaql_dist.env.rules import DOWN, IDLE, LEFT, LOAD, LOADING, MOVING, RIGHT, STOP, UP
 from poaql_dist.policies.selection import rank_actions
 from tests.drawing import instance
 from tests.test_conflicts import rankings, setup
@@ -103,9 +103,13 @@ def test_pibt_lead_moves_the_first_agent_by_distance():
     tiebreak = np.array([0.9, 0.1])
     plain = resolve_pibt(pos, status, valid, rank, shape, tiebreak=tiebreak)
     assert plain.actions.tolist() == [STOP, STOP]
-    lead = resolve_pibt(pos, status, valid, rank, shape, tiebreak=tiebreak, goal_maps=maps)
+    lead = resolve_pibt(
+        pos, status, valid, rank, shape, tiebreak=tiebreak, goal_maps=maps, lead=True
+    )
     assert lead.actions.tolist() == [RIGHT, STOP]  # only the first agent leaves its ranking
-    swapped = resolve_pibt(pos, status, valid, rank, shape, np.array([0.1, 0.9]), goal_maps=maps)
+    swapped = resolve_pibt(
+        pos, status, valid, rank, shape, np.array([0.1, 0.9]), goal_maps=maps, lead=True
+    )
     assert swapped.actions.tolist() == [STOP, LEFT]
 
 
@@ -153,7 +157,7 @@ class DistanceGreedy:
         return rank_actions(values, obs.valid)
 
 
-def play(picture: str, goals: dict, mode: str, steps: int, seed: int = 0):
+def play(picture: str, goals: dict, mode: str, steps: int, seed: int = 0, **pibt_flags):
     inst = instance(picture, goals)
     cfg = EnvConfig(
         height=inst.height,
@@ -161,6 +165,7 @@ def play(picture: str, goals: dict, mode: str, steps: int, seed: int = 0):
         num_agents=inst.num_agents,
         conflict_mode=mode,
         max_steps=steps,
+        **pibt_flags,
     )
     env = WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
     obs = env.reset(seed)
@@ -256,6 +261,117 @@ def test_swap_through_a_side_cell_pibt_rewards():
     # (0, loading, then idle); B goes round (-1, -1) and starts loading at step 4 (0).
     assert rewards[:4] == [[-1.0, -1.0], [0.0, -1.0], [0.0, -1.0], [0.0, 0.0]]
     assert env.status[0].tolist() == [IDLE, IDLE]
+
+
+# PIBT with swap (env.pibt_swap). A junction at (1, 1) with a dead end at (1, 2), A's goal.
+POCKET = """
+# . # #
+. A B #
+# . # #
+"""
+# BFS distances to (1, 2) (A's goal) and to (1, 0) (B's, when B is moving).
+TO_POCKET = [[-1, 2, -1, -1], [2, 1, 0, -1], [-1, 2, -1, -1]]
+TO_EXIT = [[-1, 2, -1, -1], [0, 1, 2, -1], [-1, 2, -1, -1]]
+
+
+@pytest.mark.parametrize("b_status", ["idle", "moving"])
+def test_pibt_swap_steps_back_and_pulls_the_agent_out_of_a_dead_end(b_status):
+    # A ranks its goal first; B stands on it, in a dead end, idle or moving out (it ranks the
+    # exit, A's cell, first). Plain PIBT: B cannot leave (the only exit is a swap with A), so
+    # A backtracks to its next choice, stop, every step: nobody ever moves. With the swap, A
+    # steps back from its goal (its cells farthest from the goal first: up, down and left tie
+    # at 2, in its ranking's order) and pulls B after it into the junction.
+    pos, status, valid, shape = setup(POCKET, statuses={"B": IDLE} if b_status == "idle" else {})
+    rank = rankings([RIGHT, STOP, UP, DOWN, LEFT], [LEFT, STOP])
+    maps = np.array([TO_POCKET, TO_POCKET if b_status == "idle" else TO_EXIT], dtype=np.int16)
+    tiebreak = np.array([0.9, 0.1])
+    plain = resolve_pibt(pos, status, valid, rank, shape, tiebreak, goal_maps=maps)
+    assert plain.actions.tolist() == [STOP, STOP]
+    swap = resolve_pibt(pos, status, valid, rank, shape, tiebreak, goal_maps=maps, swap=True)
+    assert swap.actions.tolist() == [UP, LEFT]
+    assert swap.passes == 0 and find_conflicts(pos, swap.actions, shape) == []
+
+
+def test_pibt_swap_no_swap_where_the_corridor_has_room():
+    # The same, except the corridor goes on past B: pushing B ahead works, no step back.
+    pos, status, valid, shape = setup(
+        """
+        # . # # #
+        . A B . #
+        # . # # #
+        """,
+        statuses={"B": IDLE},
+    )
+    rank = rankings([RIGHT, STOP, UP, DOWN, LEFT], [STOP, RIGHT, LEFT])
+    to_goal = [[-1, 2, -1, -1, -1], [2, 1, 0, 1, -1], [-1, 2, -1, -1, -1]]
+    maps = np.array([to_goal, to_goal], dtype=np.int16)
+    res = resolve_pibt(pos, status, valid, rank, shape, np.array([0.9, 0.1]), maps, swap=True)
+    assert res.actions.tolist() == [RIGHT, RIGHT]
+
+
+def test_pibt_swap_a_pushed_idle_agent_steps_out_of_the_way():
+    # A (moving, bound for (1, 3)) pushes the idle B, which ranks right (ahead of A) first.
+    # Plain PIBT: B takes its ranking's move and runs ahead of A. With the swap rule's make-way
+    # an idle agent pushed by a moving one takes its cells farthest from that agent's goal
+    # first: up, into the side cell (3 from A's goal, where right is 1).
+    pos, status, valid, shape = setup(
+        """
+        # . # #
+        A B . .
+        """,
+        statuses={"B": IDLE},
+    )
+    rank = rankings([RIGHT, STOP], [RIGHT, UP, STOP])
+    to_goal = [[-1, 3, -1, -1], [3, 2, 1, 0]]
+    maps = np.array([to_goal, to_goal], dtype=np.int16)
+    tiebreak = np.array([0.9, 0.1])
+    plain = resolve_pibt(pos, status, valid, rank, shape, tiebreak, goal_maps=maps)
+    assert plain.actions.tolist() == [RIGHT, RIGHT]
+    swap = resolve_pibt(pos, status, valid, rank, shape, tiebreak, goal_maps=maps, swap=True)
+    assert swap.actions.tolist() == [RIGHT, UP]
+
+
+def test_pibt_swap_needs_the_goal_maps():
+    pos, status, valid, shape = setup(". A")
+    with pytest.raises(ValueError, match="goal_maps"):
+        resolve_pibt(pos, status, valid, rankings([STOP]), shape, np.array([0.5]), swap=True)
+
+
+# B finishes next to its start, inside the dead end (1, 3)-(1, 4) that A is bound for. A
+# pushes the idle B deeper, onto A's goal, where plain PIBT leaves them forever.
+DEAD_END = """
+# # . # #
+A . . . B
+# # . # #
+"""
+DEAD_END_GOALS = {"A": (1, 4), "B": (1, 3)}
+# With the swap: B walks onto its goal and loads (steps 1-4, A waits at the junction from
+# step 2); A steps back up (5) pulling B into the junction, comes down pushing B aside (6:
+# B takes the cell farthest from A's goal, down), and walks in (7, 8).
+PULLED_OUT = [
+    [[1, 0], [1, 4]],
+    [[1, 1], [1, 3]],
+    [[1, 2], [1, 3]],
+    [[1, 2], [1, 3]],
+    [[1, 2], [1, 3]],
+    [[0, 2], [1, 2]],
+    [[1, 2], [2, 2]],
+    [[1, 3], [2, 2]],
+    [[1, 4], [2, 2]],
+]
+
+
+def test_pibt_swap_clears_a_dead_end_plain_pibt_never_does():
+    env, trail, _ = play(DEAD_END, DEAD_END_GOALS, "pibt", 30)
+    assert trail[5] == [[1, 3], [1, 4]]  # B pushed onto A's goal, A in front of it ...
+    assert trail[-1] == trail[5] and env.status[0].tolist() == [MOVING, IDLE]  # ... forever
+    assert int(env.t[0]) == 30  # the horizon
+    env, trail, rewards = play(DEAD_END, DEAD_END_GOALS, "pibt", 30, pibt_swap=True)
+    assert trail[: len(PULLED_OUT)] == PULLED_OUT
+    assert env.status[0].tolist() == [IDLE, IDLE]
+    assert int(env.t[0]) == 11 and env.cost[0].tolist() == [8, 1]
+    # A pays -1 for every step it is moving after it, the step back and the wait included.
+    assert [r[0] for r in rewards] == [-1.0] * 8 + [0.0] * 3
 
 
 def test_tiebreaks_are_drawn_only_under_pibt():

@@ -12,6 +12,7 @@ from poaql_dist.env import kernels
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.distances import distance_maps, lower_bound
 from poaql_dist.env.instance import Instance, InstanceError
+from poaql_dist.env.pibt_kernels import pibt_rules
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, NUM_ACTIONS
 
 # InstanceSource (draws env `index`'s next instance from its generator) and random_source live
@@ -319,7 +320,7 @@ class WarehouseEnv:
             self._cell_scratch,
             self.tiebreak,
             self._goal_maps,
-            cfg.pibt_lead,
+            pibt_rules(cfg.pibt_lead, cfg.pibt_swap),
         )
         executed = self._act.astype(np.int8)
         # Action history: shift back one slot, newest first (inactive envs keep theirs).

@@ -155,6 +155,11 @@ class EnvConfig:
     BFS distance to its goal instead of its ranking's (PIBT's guarantee that the first agent
     gets closer every step, so stragglers finish one after another; docs/env.md). Ignored by
     the other modes."""
+    pibt_swap: bool = False
+    """Under `pibt`: PIBT with swap (after LaCAM*'s engineering): where pushing an agent ahead
+    would trap it in a dead end, the pusher steps back and pulls it out instead, and an idle
+    agent pushed by a moving one steps out of that agent's way (docs/env.md). Ignored by the
+    other modes."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
     map_file: str = ""

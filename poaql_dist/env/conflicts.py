@@ -11,6 +11,7 @@ from typing import NamedTuple
 import numpy as np
 
 from poaql_dist.env import kernels
+from poaql_dist.env.pibt_kernels import pibt_rules
 
 
 class Resolution(NamedTuple):
@@ -34,7 +35,7 @@ def _resolve(
     rng_state: int,
     tiebreak: np.ndarray | None = None,
     goal_maps: np.ndarray | None = None,
-    lead: bool = False,
+    rules: int = 0,
 ) -> Resolution:
     pos = np.ascontiguousarray(positions, dtype=np.int64)
     n = pos.shape[0]
@@ -60,7 +61,7 @@ def _resolve(
         np.full((n, height * width), -1, dtype=np.int16)
         if goal_maps is None
         else np.ascontiguousarray(goal_maps, dtype=np.int16).reshape(n, height * width),
-        lead,
+        rules,
     )
     return Resolution(act, penalized, int(passes), int(state[0]))
 
@@ -112,14 +113,19 @@ def resolve_pibt(
     grid_shape: tuple[int, int],
     tiebreak: np.ndarray,
     goal_maps: np.ndarray | None = None,
+    lead: bool = False,
+    swap: bool = False,
 ) -> Resolution:
     """CS-PIBT (conflict mode `pibt`, docs/env.md): PIBT with priority inheritance and
     backtracking over each agent's ranking (int [N,6], best first; invalid entries skipped).
     tiebreak float [N] in [0, 1): the priorities (larger plans first; idle agents after the
-    others; an idle agent stays unless pushed). `goal_maps` int [N, H, W] (BFS distances to
-    each agent's goal, -1 unreachable) turns on `env.pibt_lead`: the first moving agent takes
-    its cells by distance. Deterministic: no random draw. The proposals are the rankings'
+    others; an idle agent stays unless pushed). `lead` and `swap` turn on `env.pibt_lead` (the
+    first moving agent takes its cells by distance) and `env.pibt_swap` (PIBT with swap); both
+    need `goal_maps` int [N, H, W] (BFS distances to each agent's goal, -1 unreachable).
+    Deterministic: no random draw. The proposals are the rankings'
     first valid actions, so none is passed."""
+    if (lead or swap) and goal_maps is None:
+        raise ValueError("pibt_lead and pibt_swap need each agent's goal_maps")
     ranking = np.asarray(ranking, dtype=np.int64)
     if not (np.sort(ranking, axis=-1) == np.arange(6)).all():
         raise ValueError("each ranking row must be a permutation of the six actions")
@@ -129,7 +135,7 @@ def resolve_pibt(
     )
     return _resolve(
         3, positions, statuses, valid, proposed, ranking, grid_shape, 0, tiebreak,
-        goal_maps, lead=goal_maps is not None,
+        goal_maps, pibt_rules(lead, swap),
     )  # fmt: skip
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from poaql_dist.env.pibt_kernels import resolve_pibt
 from poaql_dist.env.rules import (
     ACTION_DELTAS,
     CELL_EMPTY,
@@ -243,7 +244,7 @@ def resolve_env(
     scratch: np.ndarray,
     tiebreak: np.ndarray,
     goal_maps: np.ndarray,
-    lead: bool,
+    rules: int,
 ) -> int:
     """Conflict resolution of one env (SPEC section 3.2). Writes the resolved actions to `act`
     [N] and, in penalty mode, marks `penalized` [N]. Returns the number of loop passes.
@@ -259,8 +260,8 @@ def resolve_env(
     only is resolved by letting one of them (drawn from the env's generator) go; see
     `_resolve_penalty_pass`.
     mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `tiebreak` [N] its priorities,
-    `goal_maps` and `lead` its first agent's rule; other modes ignore them) makes the joint
-    move; the bans loop then runs on it as a safety net (PIBT leaves no conflict, so it makes
+    `goal_maps` and `rules` its optional rules, pibt_kernels.py; other modes ignore them)
+    makes the joint move; the bans loop then runs on it as a safety net (PIBT leaves no conflict, so it makes
     no pass: `tests/test_pibt_mode.py` checks that).
     Terminates: each bans pass adds a ban or freezes an agent, each penalty pass stops at least
     one mover, and agents staying in place never conflict with each other (starts are distinct).
@@ -275,7 +276,7 @@ def resolve_env(
     banned = np.zeros((n, NUM_ACTIONS), dtype=np.bool_)
     frozen = np.zeros(n, dtype=np.bool_)
     if mode == 3:
-        resolve_pibt(pos, status, valid, ranking, tiebreak, width, act, scratch, goal_maps, lead)
+        resolve_pibt(pos, status, valid, ranking, tiebreak, width, act, scratch, goal_maps, rules)
     else:
         for i in range(n):
             act[i] = proposed[i]
@@ -313,206 +314,6 @@ def resolve_env(
 
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
-def pibt_search(
-    root: int,
-    cur: np.ndarray,
-    cand: np.ndarray,
-    ncand: np.ndarray,
-    occ_now: np.ndarray,
-    occ_next: np.ndarray,
-    nxt: np.ndarray,
-    stack: np.ndarray,
-) -> None:
-    """PIBT(root, none) with an explicit stack instead of recursion (Okumura et al., IJCAI
-    2019). Shared by the `pibt` conflict mode (`resolve_pibt`) and the PIBT reference policy
-    (policies/pibt.py). cur [N] flat cells; cand [N, <=5] candidate cells of each agent, best
-    first, ncand [N] how many; occ_now / occ_next [H*W] who stands / will stand on a cell
-    (-1 none); nxt [N] the planned cell (-1 unplanned); stack [N, 3] scratch.
-
-    Numba's on-disk cache of recursive functions segfaults (numba issue #6061), so the
-    recursion PIBT(i, parent) is unrolled: a frame is (agent, parent, candidate index) in
-    `stack` [N, 3]. Each agent is on the stack at most once (it reserves a cell before it
-    pushes anyone, and only unplanned agents are pushed), so depth <= N.
-    """
-    stack[0, 0], stack[0, 1], stack[0, 2] = root, -1, 0
-    depth = 1
-    ret = -1  # what the frame just popped returned: -1 nothing, 0 failed, 1 succeeded
-    while depth > 0:
-        t = depth - 1
-        i, parent = stack[t, 0], stack[t, 1]
-        if ret == 1:
-            depth -= 1  # a child succeeded, so this agent keeps its reservation: success
-            continue
-        if ret == 0:
-            stack[t, 2] += 1  # the child could not leave (it now holds the cell): next one
-        ret = -1
-        pushed = False
-        while stack[t, 2] < ncand[i]:
-            v = cand[i, stack[t, 2]]
-            if occ_next[v] >= 0 or (parent >= 0 and v == cur[parent]):
-                stack[t, 2] += 1  # reserved, or a swap with the agent pushing i
-                continue
-            occ_next[v] = i
-            nxt[i] = v
-            j = occ_now[v]
-            if j >= 0 and j != i and nxt[j] < 0:
-                stack[depth, 0], stack[depth, 1], stack[depth, 2] = j, i, 0
-                depth += 1
-                pushed = True
-            else:
-                ret = 1
-            break
-        if pushed:
-            continue
-        if ret != 1:  # no candidate left: stay put
-            occ_next[cur[i]] = i
-            nxt[i] = cur[i]
-            ret = 0
-        depth -= 1
-
-
-@njit(cache=True)
-def pibt_plan(
-    order: np.ndarray,
-    cur: np.ndarray,
-    cand: np.ndarray,
-    ncand: np.ndarray,
-    occ_now: np.ndarray,
-    occ_next: np.ndarray,
-    nxt: np.ndarray,
-    stack: np.ndarray,
-) -> None:
-    """Run `pibt_search` from every agent not yet planned, in `order` (highest priority
-    first), then return the scratch `occ_now` / `occ_next` to -1 (the cells of `cur` and
-    `cand` are the only ones the search writes)."""
-    for k in range(order.shape[0]):
-        i = order[k]
-        if nxt[i] < 0:
-            pibt_search(i, cur, cand, ncand, occ_now, occ_next, nxt, stack)
-    for i in range(cur.shape[0]):
-        occ_now[cur[i]] = -1
-        occ_next[cur[i]] = -1
-        for k in range(ncand[i]):
-            occ_next[cand[i, k]] = -1
-
-
-@njit(cache=True)
-def _sort_by_distance(
-    i: int, cand: np.ndarray, cand_act: np.ndarray, ncand: np.ndarray, goal_maps: np.ndarray
-) -> None:
-    """Stable insertion sort of agent i's candidate cells by BFS distance to its goal
-    (unreachable last): equal distances keep the ranking's order."""
-    big = 1 << 30
-    for k in range(1, ncand[i]):
-        v, a = cand[i, k], cand_act[i, k]
-        d = goal_maps[i, v] if goal_maps[i, v] >= 0 else big
-        m = k
-        while m > 0:
-            u = cand[i, m - 1]
-            du = goal_maps[i, u] if goal_maps[i, u] >= 0 else big
-            if du <= d:
-                break
-            cand[i, m], cand_act[i, m] = cand[i, m - 1], cand_act[i, m - 1]
-            m -= 1
-        cand[i, m], cand_act[i, m] = v, a
-
-
-@njit(cache=True)
-def resolve_pibt(
-    pos: np.ndarray,
-    status: np.ndarray,
-    valid: np.ndarray,
-    ranking: np.ndarray,
-    tiebreak: np.ndarray,
-    width: int,
-    act: np.ndarray,
-    scratch: np.ndarray,
-    goal_maps: np.ndarray,
-    lead: bool,
-) -> None:
-    """Mode 3 = pibt (CS-PIBT, Veerapaneni et al., ICAPS 2024): every agent's ranking of its
-    valid actions is its preference order over cells (a move its target cell, stop and load
-    its own cell, the first of the two it ranks), and PIBT's priority inheritance with
-    backtracking turns them into a joint move with no vertex and no swap conflict.
-
-    Fixed before planning (they cannot be pushed): loading agents, and moving agents whose
-    best-ranked valid action is load (on their goal, about to start it). Then moving agents
-    plan in decreasing priority, then idle agents: in one-shot episodes every moving agent has
-    been moving since the start, so PIBT's "time since the last goal" is equal for all and the
-    order is the per-episode `tiebreak` [N] in [0, 1) drawn by the env's generator (fixed for
-    the episode, as PIBT's guarantee needs). An agent that stays executes its best-ranked
-    staying action (stop or load).
-
-    Two rules of PIBT itself (docs/env.md): an idle agent (task done) keeps its cell unless
-    pushed: its own cell is its first candidate, its ranked moves follow (the ways it may be
-    pushed). Left to their rankings, idle agents wandered into the dead ends of mazes and
-    filled them, where nothing can push them out. With `lead` (env.pibt_lead), the moving
-    agent of highest priority that is free to move takes its cells in order of the BFS
-    distance to its goal (`goal_maps` [N, H*W], -1 unreachable; ties in its ranking's order):
-    PIBT's guarantee that the first agent gets closer to its goal every step. Writes `act`
-    [N]; `scratch` [2, H*W] of -1 is restored.
-    """
-    n = pos.shape[0]
-    occ_now, occ_next = scratch[0], scratch[1]
-    cur = np.empty(n, dtype=np.int64)
-    nxt = np.full(n, -1, dtype=np.int64)
-    cand = np.empty((n, 5), dtype=np.int64)
-    cand_act = np.empty((n, 5), dtype=np.int64)
-    ncand = np.zeros(n, dtype=np.int64)
-    stack = np.empty((n, 3), dtype=np.int64)
-    order_key = np.empty(n, dtype=np.float64)
-    for i in range(n):
-        cur[i] = pos[i, 0] * width + pos[i, 1]
-        occ_now[cur[i]] = i
-    for i in range(n):
-        stay_seen = False
-        first = -1
-        if status[i] == IDLE:  # hold the cell unless pushed (load is never valid when idle)
-            cand[i, 0] = cur[i]
-            cand_act[i, 0] = STOP
-            ncand[i] = 1
-            stay_seen = True
-        for k in range(NUM_ACTIONS):
-            a = ranking[i, k]
-            if not valid[i, a]:
-                continue
-            if first < 0:
-                first = a
-            if a == STOP or a == LOAD:
-                if stay_seen:
-                    continue
-                stay_seen = True
-                v = cur[i]
-            else:
-                v = (pos[i, 0] + _DELTAS[a, 0]) * width + pos[i, 1] + _DELTAS[a, 1]
-            cand[i, ncand[i]] = v
-            cand_act[i, ncand[i]] = a
-            ncand[i] += 1
-        if status[i] == LOADING or first == LOAD:
-            nxt[i] = cur[i]
-            occ_next[cur[i]] = i
-        # Moving agents first (larger tie-break first), then idle ones.
-        order_key[i] = (2.0 if status[i] == IDLE else 0.0) - tiebreak[i]
-    if lead:
-        first_agent = -1
-        for i in range(n):
-            if status[i] == MOVING and nxt[i] < 0:
-                if first_agent < 0 or tiebreak[i] > tiebreak[first_agent]:
-                    first_agent = i
-        if first_agent >= 0:
-            _sort_by_distance(first_agent, cand, cand_act, ncand, goal_maps)
-    pibt_plan(np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack)
-    for i in range(n):
-        a = LOAD if status[i] == LOADING else STOP
-        for k in range(ncand[i]):
-            if cand[i, k] == nxt[i]:
-                a = cand_act[i, k]
-                break
-        act[i] = a
-
-
-# --------------------------------------------------------------------------------------------
-@njit(cache=True)
 def step_kernel(
     mode: int,
     loading_steps: int,
@@ -538,7 +339,7 @@ def step_kernel(
     scratch: np.ndarray,
     tiebreak: np.ndarray,
     goal_maps: np.ndarray,
-    lead: bool,
+    rules: int,
 ) -> None:
     """Resolve, execute, update statuses and rewards for every active env (SPEC section 3).
 
@@ -572,7 +373,7 @@ def step_kernel(
             scratch,
             tiebreak[b],
             goal_maps[b],
-            lead,
+            rules,
         )
         all_idle = True
         for i in range(n):

@@ -34,7 +34,7 @@ from numba import njit
 
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
 from poaql_dist.env.distances import distance_maps
-from poaql_dist.env.kernels import pibt_plan
+from poaql_dist.env.pibt_kernels import pibt_plan
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, LOAD, LOADING, MOVING, STOP
 from poaql_dist.policies.selection import rank_actions
 
@@ -76,6 +76,8 @@ def pibt_kernel(
     keys = np.empty(5, dtype=np.float64)
     order_key = np.empty(n, dtype=np.float64)
     stack = np.empty((n, 3), dtype=np.int64)
+    no_status = np.zeros(n, dtype=np.int8)  # plain PIBT: the shield's rules are off
+    no_maps = np.zeros((1, 1), dtype=np.int16)
     for b in range(nb):
         for i in range(n):
             for a in range(6):
@@ -125,7 +127,10 @@ def pibt_kernel(
                 order_key[i] = 1.0 + noise[b, i, 4]
             else:
                 order_key[i] = -priority[b, i]
-        pibt_plan(np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack)
+        pibt_plan(
+            np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack,
+            0, no_status, no_maps, w,
+        )  # fmt: skip
         for i in range(n):
             a = LOAD
             for k in range(ncand[i]):

@@ -1,0 +1,384 @@
+"""Numba kernels of PIBT: the search shared by the `pibt` conflict mode (the CS-PIBT shield,
+`resolve_pibt`) and the PIBT reference policy (policies/pibt.py), and the shield's rules.
+
+PIBT is Okumura et al., IJCAI 2019 / AIJ 2022. The shield's optional rules (docs/env.md, PIBT
+mode) are bits of one `rules` integer, so the step kernel carries one argument for all:
+- `PIBT_LEAD` (env.pibt_lead): the first moving agent takes its cells by BFS distance.
+- `PIBT_SWAP` (env.pibt_swap): PIBT with swap (Okumura, "Engineering LaCAM*", AAMAS 2024),
+  for the dead ends where plain PIBT leaves a pushed agent trapped, adapted to idle agents.
+
+Cells are flat indices r * width + c; `goal_maps` [N, H*W] are BFS distances to each agent's
+goal over obstacles only (-1: obstacle or another component).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from poaql_dist.env.rules import ACTION_DELTAS, IDLE, LOAD, LOADING, MOVING, NUM_ACTIONS, STOP
+
+_DELTAS = ACTION_DELTAS.copy()
+
+PIBT_LEAD = 1
+PIBT_SWAP = 2
+
+
+def pibt_rules(lead: bool, swap: bool) -> int:
+    """The `rules` bits of the shield from the config's flags."""
+    return (PIBT_LEAD if lead else 0) | (PIBT_SWAP if swap else 0)
+
+
+# --------------------------------------------------------------------------------------------
+# The swap rule's geometry (PIBT with swap). Two agents face each other: the pusher i wants
+# the cell of the puller j. If pushing j along i's way ends in a dead end, PIBT fails forever
+# (j cannot leave, i cannot pass); instead i steps back and pulls j after it until the pair
+# reaches a cell with room to pass, where the usual push lets them by.
+@njit(cache=True)
+def _neighbor(v: int, a: int, width: int, size: int) -> int:
+    """The cell that move `a` (0-3) leads to from v, or -1 outside the grid."""
+    r, c = v // width + _DELTAS[a, 0], v % width + _DELTAS[a, 1]
+    if r < 0 or c < 0 or c >= width or r * width >= size:
+        return -1
+    return r * width + c
+
+
+@njit(cache=True)
+def _degree(v: int, free: np.ndarray, width: int) -> int:
+    n = 0
+    for a in range(4):
+        u = _neighbor(v, a, width, free.shape[0])
+        if u >= 0 and free[u] >= 0:
+            n += 1
+    return n
+
+
+@njit(cache=True)
+def _room(
+    v: int, came_from: int, free: np.ndarray, occ_now: np.ndarray, status: np.ndarray, width: int
+) -> tuple[int, int]:
+    """How many cells a pair passing through v could step into (its free neighbours other than
+    `came_from`, not counting a dead end held by an agent that is not moving: nobody will
+    push that one out), and one of them (the last seen)."""
+    n, other = 0, -1
+    for a in range(4):
+        u = _neighbor(v, a, width, free.shape[0])
+        if u < 0 or u == came_from or free[u] < 0:
+            continue
+        j = occ_now[u]
+        if j >= 0 and status[j] != MOVING and _degree(u, free, width) == 1:
+            continue
+        n += 1
+        other = u
+    return n, other
+
+
+@njit(cache=True)
+def _swap_required(
+    i: int,
+    j: int,
+    cur: np.ndarray,
+    goal_maps: np.ndarray,
+    occ_now: np.ndarray,
+    status: np.ndarray,
+    width: int,
+) -> bool:
+    """Would pushing j along i's shortest way leave no room for either to pass? Walks the
+    corridor ahead while i gets closer to its goal: a cell with two exits means j can step
+    aside (no swap); a dead end means it cannot. A moving j must also want to come i's way
+    (LaCAM*'s test); an idle j has no way of its own, so the dead end decides."""
+    di = goal_maps[i]
+    pusher, puller = cur[i], cur[j]
+    dead_end = False
+    while di[puller] < di[pusher]:
+        n, other = _room(puller, pusher, di, occ_now, status, width)
+        if n >= 2:
+            return False
+        if n <= 0:
+            dead_end = True
+            break
+        pusher, puller = puller, other
+    if status[j] != MOVING:
+        return dead_end
+    dj = goal_maps[j]
+    return dj[pusher] < dj[puller] and (di[pusher] == 0 or di[puller] < di[pusher])
+
+
+@njit(cache=True)
+def _swap_possible(
+    i: int, j: int, cur: np.ndarray, free: np.ndarray, occ_now: np.ndarray, status, width: int
+) -> bool:
+    """Could i, stepping back with j pulled after it, reach a cell with room for both? Walks
+    back from i's cell, away from j, until a cell with two exits (yes) or a dead end (no)."""
+    pusher, puller = cur[j], cur[i]
+    while puller != cur[j]:  # a ring of corridor cells leads back to j: no
+        n, other = _room(puller, pusher, free, occ_now, status, width)
+        if n >= 2:
+            return True
+        if n <= 0:
+            return False
+        pusher, puller = puller, other
+    return False
+
+
+@njit(cache=True)
+def _sort_by_distance(i: int, cand: np.ndarray, ncand: np.ndarray, dist: np.ndarray, far_first):
+    """Stable insertion sort of agent i's candidate cells by `dist` [H*W] (-1 unreachable:
+    last), nearest first, or farthest first with `far_first`; equal distances keep their
+    order (the ranking's)."""
+    big = 1 << 30
+    for k in range(1, ncand[i]):
+        v = cand[i, k]
+        d = dist[v] if dist[v] >= 0 else (-1 if far_first else big)
+        m = k
+        while m > 0:
+            u = cand[i, m - 1]
+            du = dist[u] if dist[u] >= 0 else (-1 if far_first else big)
+            if (du >= d) if far_first else (du <= d):
+                break
+            cand[i, m] = cand[i, m - 1]
+            m -= 1
+        cand[i, m] = v
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def pibt_search(
+    root: int,
+    cur: np.ndarray,
+    cand: np.ndarray,
+    ncand: np.ndarray,
+    occ_now: np.ndarray,
+    occ_next: np.ndarray,
+    nxt: np.ndarray,
+    stack: np.ndarray,
+    rules: int,
+    status: np.ndarray,
+    goal_maps: np.ndarray,
+    width: int,
+    partner: np.ndarray,
+    way: np.ndarray,
+) -> None:
+    """PIBT(root, none) with an explicit stack instead of recursion. cur [N] flat cells; cand
+    [N, <=5] candidate cells of each agent, best first, ncand [N] how many; occ_now / occ_next
+    [H*W] who stands / will stand on a cell (-1 none); nxt [N] the planned cell (-1
+    unplanned); stack [N, 3] scratch.
+
+    Numba's on-disk cache of recursive functions segfaults (numba issue #6061), so the
+    recursion PIBT(i, parent) is unrolled: a frame is (agent, parent, candidate index) in
+    `stack` [N, 3]. Each agent is on the stack at most once (it reserves a cell before it
+    pushes anyone, and only unplanned agents are pushed), so depth <= N.
+
+    With `rules & PIBT_SWAP` (status [N], goal_maps [N, H*W], partner [N] and way [N] of -1,
+    written), two additions, both at the moment an agent's frame opens:
+    - a moving agent i whose best cell holds an unplanned j where a swap is required and
+      possible (`_swap_required`, `_swap_possible`) orders its cells farthest from its goal
+      first, and if it then takes its first one, j is pulled into i's cell (partner[i] = j);
+    - an idle agent pushed on behalf of a moving agent m (way = m) orders its cells farthest
+      from m's goal first: it steps out of m's way instead of running ahead of it.
+    Without the bit, the other arguments are not read (the reference policy passes dummies).
+    """
+    swap = (rules & PIBT_SWAP) != 0
+    stack[0, 0], stack[0, 1], stack[0, 2] = root, -1, 0
+    depth = 1
+    ret = -1  # what the frame just popped returned: -1 nothing, 0 failed, 1 succeeded
+    while depth > 0:
+        t = depth - 1
+        i, parent = stack[t, 0], stack[t, 1]
+        if ret == 1:
+            if swap:
+                _pull(i, stack[t, 2], cur, occ_next, nxt, partner)
+            depth -= 1  # a child succeeded, so this agent keeps its reservation: success
+            continue
+        if ret == 0:
+            stack[t, 2] += 1  # the child could not leave (it now holds the cell): next one
+        elif swap and status[i] == MOVING and ncand[i] > 0 and cand[i, 0] != cur[i]:
+            j = occ_now[cand[i, 0]]
+            if (
+                j >= 0
+                and nxt[j] < 0
+                and _swap_required(i, j, cur, goal_maps, occ_now, status, width)
+                and _swap_possible(i, j, cur, goal_maps[i], occ_now, status, width)
+            ):
+                partner[i] = j
+                _sort_by_distance(i, cand, ncand, goal_maps[i], True)
+        ret = -1
+        pushed = False
+        while stack[t, 2] < ncand[i]:
+            v = cand[i, stack[t, 2]]
+            if occ_next[v] >= 0 or (parent >= 0 and v == cur[parent]):
+                stack[t, 2] += 1  # reserved, or a swap with the agent pushing i
+                continue
+            occ_next[v] = i
+            nxt[i] = v
+            j = occ_now[v]
+            if j >= 0 and j != i and nxt[j] < 0:
+                stack[depth, 0], stack[depth, 1], stack[depth, 2] = j, i, 0
+                depth += 1
+                pushed = True
+                if swap and status[j] == IDLE:
+                    way[j] = i if status[i] == MOVING else way[i]
+                    if way[j] >= 0:
+                        _sort_by_distance(j, cand, ncand, goal_maps[way[j]], True)
+            else:
+                ret = 1
+            break
+        if pushed:
+            continue
+        if ret != 1:  # no candidate left: stay put
+            occ_next[cur[i]] = i
+            nxt[i] = cur[i]
+            ret = 0
+        elif swap:
+            _pull(i, stack[t, 2], cur, occ_next, nxt, partner)
+        depth -= 1
+
+
+@njit(cache=True)
+def _pull(
+    i: int, k: int, cur: np.ndarray, occ_next: np.ndarray, nxt: np.ndarray, partner: np.ndarray
+) -> None:
+    """After agent i secured its k-th cell: if it took its first (the step back of a swap),
+    its partner, still unplanned, follows into i's cell, unless someone reserved it or that
+    would be a swap of the two."""
+    j = partner[i]
+    if j < 0 or k != 0 or nxt[j] >= 0 or occ_next[cur[i]] >= 0 or nxt[i] == cur[j]:
+        return
+    nxt[j] = cur[i]
+    occ_next[cur[i]] = j
+
+
+@njit(cache=True)
+def pibt_plan(
+    order: np.ndarray,
+    cur: np.ndarray,
+    cand: np.ndarray,
+    ncand: np.ndarray,
+    occ_now: np.ndarray,
+    occ_next: np.ndarray,
+    nxt: np.ndarray,
+    stack: np.ndarray,
+    rules: int,
+    status: np.ndarray,
+    goal_maps: np.ndarray,
+    width: int,
+) -> None:
+    """Run `pibt_search` from every agent not yet planned, in `order` (highest priority
+    first), then return the scratch `occ_now` / `occ_next` to -1 (the cells of `cur`, `nxt`
+    and `cand` are the only ones the search writes)."""
+    n = cur.shape[0]
+    partner = np.full(n, -1, dtype=np.int64)
+    way = np.full(n, -1, dtype=np.int64)
+    for k in range(order.shape[0]):
+        i = order[k]
+        if nxt[i] < 0:
+            pibt_search(
+                i, cur, cand, ncand, occ_now, occ_next, nxt, stack,
+                rules, status, goal_maps, width, partner, way,
+            )  # fmt: skip
+    for i in range(n):
+        occ_now[cur[i]] = -1
+        occ_next[cur[i]] = -1
+        for k in range(ncand[i]):
+            occ_next[cand[i, k]] = -1
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def resolve_pibt(
+    pos: np.ndarray,
+    status: np.ndarray,
+    valid: np.ndarray,
+    ranking: np.ndarray,
+    tiebreak: np.ndarray,
+    width: int,
+    act: np.ndarray,
+    scratch: np.ndarray,
+    goal_maps: np.ndarray,
+    rules: int,
+) -> None:
+    """Mode 3 = pibt (CS-PIBT, Veerapaneni et al., ICAPS 2024): every agent's ranking of its
+    valid actions is its preference order over cells (a move its target cell, stop and load
+    its own cell, the first of the two it ranks), and PIBT's priority inheritance with
+    backtracking turns them into a joint move with no vertex and no swap conflict.
+
+    Fixed before planning (they cannot be pushed): loading agents, and moving agents whose
+    best-ranked valid action is load (on their goal, about to start it). Then moving agents
+    plan in decreasing priority, then idle agents: in one-shot episodes every moving agent has
+    been moving since the start, so PIBT's "time since the last goal" is equal for all and the
+    order is the per-episode `tiebreak` [N] in [0, 1) drawn by the env's generator (fixed for
+    the episode, as PIBT's guarantee needs). An agent that stays executes its best-ranked
+    staying action (stop or load).
+
+    Rules of PIBT itself (docs/env.md): an idle agent (task done) keeps its cell unless
+    pushed: its own cell is its first candidate, its ranked moves follow (the ways it may be
+    pushed). Left to their rankings, idle agents wandered into the dead ends of mazes and
+    filled them, where nothing can push them out. With `rules & PIBT_LEAD` (env.pibt_lead),
+    the moving agent of highest priority that is free to move takes its cells in order of the
+    BFS distance to its goal (`goal_maps` [N, H*W], -1 unreachable; ties in its ranking's
+    order): PIBT's guarantee that the first agent gets closer to its goal every step. With
+    `rules & PIBT_SWAP` (env.pibt_swap): `pibt_search`'s swap and make-way rules. Writes
+    `act` [N]; `scratch` [2, H*W] of -1 is restored.
+    """
+    n = pos.shape[0]
+    occ_now, occ_next = scratch[0], scratch[1]
+    cur = np.empty(n, dtype=np.int64)
+    nxt = np.full(n, -1, dtype=np.int64)
+    cand = np.empty((n, 5), dtype=np.int64)
+    ncand = np.zeros(n, dtype=np.int64)
+    stay = np.empty(n, dtype=np.int64)  # the staying action an agent executes if it stays
+    stack = np.empty((n, 3), dtype=np.int64)
+    order_key = np.empty(n, dtype=np.float64)
+    for i in range(n):
+        cur[i] = pos[i, 0] * width + pos[i, 1]
+        occ_now[cur[i]] = i
+    for i in range(n):
+        stay[i] = LOAD if status[i] == LOADING else STOP
+        stay_seen = False
+        first = -1
+        if status[i] == IDLE:  # hold the cell unless pushed (load is never valid when idle)
+            cand[i, 0] = cur[i]
+            ncand[i] = 1
+            stay_seen = True
+        for k in range(NUM_ACTIONS):
+            a = ranking[i, k]
+            if not valid[i, a]:
+                continue
+            if first < 0:
+                first = a
+            if a == STOP or a == LOAD:
+                if stay_seen:
+                    continue
+                stay_seen = True
+                stay[i] = a
+                v = cur[i]
+            else:
+                v = (pos[i, 0] + _DELTAS[a, 0]) * width + pos[i, 1] + _DELTAS[a, 1]
+            cand[i, ncand[i]] = v
+            ncand[i] += 1
+        if status[i] == LOADING or first == LOAD:
+            nxt[i] = cur[i]
+            occ_next[cur[i]] = i
+        # Moving agents first (larger tie-break first), then idle ones.
+        order_key[i] = (2.0 if status[i] == IDLE else 0.0) - tiebreak[i]
+    if rules & PIBT_LEAD:
+        first_agent = -1
+        for i in range(n):
+            if status[i] == MOVING and nxt[i] < 0:
+                if first_agent < 0 or tiebreak[i] > tiebreak[first_agent]:
+                    first_agent = i
+        if first_agent >= 0:
+            _sort_by_distance(first_agent, cand, ncand, goal_maps[first_agent], False)
+    pibt_plan(
+        np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack,
+        rules, status, goal_maps, width,
+    )  # fmt: skip
+    for i in range(n):
+        # The executed action is the move onto the planned cell (the swap rule may reorder an
+        # agent's cells, so they are read back by geometry, not by position in its list).
+        act[i] = stay[i]
+        if nxt[i] != cur[i]:
+            for a in range(4):
+                v = (pos[i, 0] + _DELTAS[a, 0]) * width + pos[i, 1] + _DELTAS[a, 1]
+                if valid[i, a] and v == nxt[i]:
+                    act[i] = a
