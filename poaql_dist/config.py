@@ -220,6 +220,13 @@ class Config:
                 f"train.method {t.method} needs env.conflict_mode="
                 f"{' or '.join(allowed)}, got {self.env.conflict_mode}"
             )
+        if method_of_name(t.method).joint and self.env.varies_agents:
+            # A joint sample is one row of N agents; empty slots would need a mask in VDN's
+            # sum and on the wire, which this project does not have.
+            raise ConfigError(
+                f"train.method {t.method} learns joint samples of env.num_agents agents: "
+                f"env.instances cannot vary the agent count (an agents range)"
+            )
         for name in ("n_step", "batch_size", "num_envs", "chunk_steps", "target_update"):
             if getattr(t, name) < 1:
                 raise ConfigError(f"train.{name} must be >= 1, got {getattr(t, name)}")

@@ -125,7 +125,8 @@ class WarehouseParallelEnv(ParallelEnv[AgentID, Obs, Any]):
             episode_seed = int(self._seed_rng.integers(_SEED_BOUND))
         self._obs = self.env.reset(episode_seed)
         self._ended = False
-        self.agents = list(self.possible_agents)
+        # An episode of a source with an `agents` range may use fewer than the slots.
+        self.agents = self.possible_agents[: int(self.env.count[0])]
         observations = self._observations(self._obs)
         infos = {a: self._info(observations[a]) for a in self.agents}
         return observations, infos
@@ -210,7 +211,7 @@ class WarehouseParallelEnv(ParallelEnv[AgentID, Obs, Any]):
                 "status": int(obs.status[0, i]),
                 "action_mask": mask[i],
             }
-            for i, a in enumerate(self.possible_agents)
+            for i, a in enumerate(self.possible_agents[: int(self.env.count[0])])
         }
 
     @staticmethod

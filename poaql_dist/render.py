@@ -111,13 +111,16 @@ def _rollout(env: WarehouseEnv, act_fn: ActFn, seed: int) -> list[Frame]:
     if env.batch != 1:
         raise ValueError(f"rendering runs one env; got a batch of {env.batch}")
     obs = env.reset(seed=seed)
-    frames = [Frame(env.pos[0].copy(), env.status[0].copy(), 0)]
+    k = int(env.count[0])  # the episode's agents (the env's slots above it are empty)
+    frames = [Frame(env.pos[0, :k].copy(), env.status[0, :k].copy(), 0)]
     while True:
         proposed, ranking = act_fn(env, obs)
         res = env.step(proposed, ranking)
         # final_obs holds the end state even when the env auto-resets inside the step.
         last = res.final_obs if res.final_obs is not None else res.obs
-        frames.append(Frame(last.position[0].astype(np.int64), last.status[0].copy(), len(frames)))
+        frames.append(
+            Frame(last.position[0, :k].astype(np.int64), last.status[0, :k].copy(), len(frames))
+        )
         if res.episodes:
             return frames
         obs = res.obs

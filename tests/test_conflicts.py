@@ -26,7 +26,8 @@ def setup(picture: str, statuses: dict[str, int] | None = None, on_goal: str = "
         if ch in on_goal:
             goals[k] = pos[k]
     valid = np.zeros((1, len(letters), 6), dtype=bool)
-    kernels.valid_masks(obstacles[None], pos[None], goals[None], status[None], valid)
+    count = np.array([len(letters)])
+    kernels.valid_masks(obstacles[None], count, pos[None], goals[None], status[None], valid)
     return pos, status, valid[0], obstacles.shape
 
 

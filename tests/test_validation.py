@@ -461,7 +461,7 @@ def test_the_worker_id_travels_with_a_rejection(poaql) -> None:
 
 def _episode(**edit: Any) -> dict[str, Any]:
     e = {"env_index": 1, "length": 12, "soc": 20, "complete_rate": 2 / 3, "success": False,
-         "makespan": 12, "lower_bound": 9, "terminated": False}  # fmt: skip
+         "makespan": 12, "lower_bound": 9, "terminated": False, "agents": 3}  # fmt: skip
     e.update(edit)
     return e
 
@@ -478,6 +478,10 @@ def _episode(**edit: Any) -> dict[str, Any]:
         _episode(complete_rate=1.0, success=True),  # success without termination
         _episode(terminated=True, length=5),  # terminated without success
         _episode(soc=37),  # more than 3 agents x 12 steps
+        _episode(agents=2, soc=25),  # more than its 2 agents x 12 steps
+        _episode(agents=2),  # 2/3 is not a whole number of 2 agents
+        _episode(agents=4),  # more than the env's 3 slots
+        _episode(agents=0),
         _episode(makespan=13),
         _episode(env_index=2),  # 2 envs
         _episode(soc="20"),

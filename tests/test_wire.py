@@ -228,8 +228,8 @@ def test_truncated_messages_are_rejected(chunks, method: str) -> None:
 
 def test_wrong_schema_version_is_rejected(chunks) -> None:
     cfg, chunk = chunks["poaql"]
-    assert SCHEMA_VERSION == 2  # 2 added the records' goal_dist
-    for version in (0, 1, SCHEMA_VERSION + 1, "2", None, 1.5, 2.0, True):
+    assert SCHEMA_VERSION == 3  # 2 added the records' goal_dist, 3 the episodes' agents
+    for version in (0, 1, 2, SCHEMA_VERSION + 1, "3", None, 2.5, 3.0, True):
         message = _message(encode_chunk(chunk))
         message["schema"] = version
         with pytest.raises(WireError, match="schema"):
@@ -262,7 +262,7 @@ def test_a_version_1_message_is_rejected_as_schema(chunks) -> None:
     assert len(old["ego"]["arrays"]) == len(message["ego"]["arrays"]) - 2
     with pytest.raises(WireError) as info:
         decode_chunk(cfg, _pack(old))
-    assert info.value.reason == "schema" and "expected 2" in str(info.value)
+    assert info.value.reason == "schema" and "expected 3" in str(info.value)
     # Relabelled as version 2, the old layout still fails: its arrays are one record field short.
     old["schema"] = SCHEMA_VERSION
     with pytest.raises(WireError) as info:

@@ -13,7 +13,7 @@ from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.distances import distance_maps, lower_bound
 from poaql_dist.env.instance import Instance, InstanceError
 from poaql_dist.env.pibt_kernels import pibt_rules
-from poaql_dist.env.rules import ACTION_DELTAS, IDLE, NUM_ACTIONS
+from poaql_dist.env.rules import ACTION_DELTAS, IDLE, MOVING, NUM_ACTIONS
 
 # InstanceSource (draws env `index`'s next instance from its generator) and random_source live
 # in env/sources.py beside the map-file and mix sources; both are re-exported from here.
@@ -74,6 +74,8 @@ class EpisodeStats:
     makespan: int
     lower_bound: int
     terminated: bool
+    agents: int = 0
+    """The episode's agent count (0 in records from before agent slots: the env's N)."""
 
     @property
     def soc_over_lb(self) -> float:
@@ -145,6 +147,9 @@ class WarehouseEnv:
         self.cost = np.zeros((b, n), dtype=np.int64)
         self.lower_bounds = np.zeros(b, dtype=np.int64)
         self.active = np.ones(b, dtype=np.bool_)
+        # Agents of each env's episode: slots 0..count-1 hold them, the rest are empty
+        # (docs/env.md, "Agent slots"): position and goal (-1, -1), idle, never stepped.
+        self.count = np.full(b, n, dtype=np.int64)
         self.rng_state = np.zeros(b, dtype=np.uint64)
         # Conflict mode pibt: each agent's priority tie-break in [0, 1), drawn per episode.
         self.tiebreak = np.zeros((b, n), dtype=np.float64)
@@ -194,23 +199,29 @@ class WarehouseEnv:
     def _start_episode(self, b: int) -> None:
         cfg = self.config
         inst = self.source(b, self.generators[b])
-        if inst.obstacles.shape != (cfg.height, cfg.width) or inst.num_agents != cfg.num_agents:
+        k = inst.num_agents
+        if inst.obstacles.shape != (cfg.height, cfg.width) or not 1 <= k <= cfg.num_agents:
             raise InstanceError(
-                f"instance {inst.name!r} is {inst.height}x{inst.width} with {inst.num_agents} "
-                f"agents; this env is {cfg.height}x{cfg.width} with {cfg.num_agents}"
+                f"instance {inst.name!r} is {inst.height}x{inst.width} with {k} agents; this "
+                f"env is {cfg.height}x{cfg.width} with {cfg.num_agents} agent slots"
             )
         self.instances[b] = inst
         self.obstacles[b] = inst.obstacles
-        self.pos[b] = inst.starts
-        self.goals[b] = inst.goals
-        self.status[b] = 0
+        self.count[b] = k
+        self.pos[b, :k] = inst.starts
+        self.goals[b, :k] = inst.goals
+        self.pos[b, k:] = -1
+        self.goals[b, k:] = -1
+        self.status[b, :k] = MOVING
+        self.status[b, k:] = IDLE
         self.load_count[b] = 0
         self.t[b] = 0
         self.cost[b] = 0
         self.active[b] = True
         self.lower_bounds[b] = lower_bound(inst.obstacles, inst.starts, inst.goals)
-        maps = distance_maps(inst.obstacles, inst.goals).reshape(cfg.num_agents, -1)
-        self._goal_maps[b] = np.minimum(maps, np.iinfo(np.int16).max)
+        maps = distance_maps(inst.obstacles, inst.goals).reshape(k, -1)
+        self._goal_maps[b, :k] = np.minimum(maps, np.iinfo(np.int16).max)
+        self._goal_maps[b, k:] = -1
         self.rng_state[b] = np.uint64(self.generators[b].integers(0, 2**63))
         if cfg.conflict_mode == "pibt":  # drawn only here: the other modes' streams unchanged
             self.tiebreak[b] = self.generators[b].random(cfg.num_agents)
@@ -223,6 +234,7 @@ class WarehouseEnv:
             self._neighbors.shape[2],
             envs,
             self.obstacles,
+            self.count,
             self.pos,
             self.status,
             self._view,
@@ -232,7 +244,9 @@ class WarehouseEnv:
             self._num_neighbors,
             self._grid_scratch,
         )
-        kernels.valid_masks(self.obstacles, self.pos, self.goals, self.status, self._valid)
+        kernels.valid_masks(
+            self.obstacles, self.count, self.pos, self.goals, self.status, self._valid
+        )
 
     def _obs(self) -> AgentObs:
         return AgentObs(
@@ -301,6 +315,7 @@ class WarehouseEnv:
             cfg.horizon,
             float(cfg.penalty),
             self.obstacles,
+            self.count,
             self.pos,
             self.goals,
             self.status,
@@ -361,8 +376,9 @@ class WarehouseEnv:
         return np.argsort(key, axis=2, kind="stable")
 
     def _episode_stats(self, b: int) -> EpisodeStats:
-        done = self.status[b] == IDLE
-        cost = self.cost[b]
+        k = int(self.count[b])
+        done = self.status[b, :k] == IDLE
+        cost = self.cost[b, :k]
         return EpisodeStats(
             env_index=b,
             length=int(self.t[b]),
@@ -372,4 +388,5 @@ class WarehouseEnv:
             makespan=int(cost.max()),
             lower_bound=int(self.lower_bounds[b]),
             terminated=bool(self._term[b]),
+            agents=k,
         )

@@ -14,7 +14,7 @@ from poaql_dist.env.rules import CONFLICT_MODES
 PENALTY_RULES = ("all_stop", "one_mover")
 
 # The keys of one `env.instances` entry.
-SOURCE_KEYS = ("weight", "map_file", "size", "density")
+SOURCE_KEYS = ("weight", "map_file", "size", "density", "agents")
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,9 @@ class SourceSpec:
     """Random source: range of the square side (an integer side is drawn uniformly)."""
     density: tuple[float, float] | None = None
     """Random source: range of the obstacle density; None uses `env.density`."""
+    agents: tuple[int, int] | None = None
+    """Agents per episode: a range [low, high] drawn uniformly (inclusive) each episode, with
+    high <= env.num_agents (the env's agent slots; the rest stay empty); None: env.num_agents."""
 
 
 def _number(value: Any) -> float | None:
@@ -76,6 +79,7 @@ def parse_source(entry: Any, where: str, num_agents: int) -> SourceSpec:
     if weight is None or not 0.0 < weight < math.inf:  # NaN fails too
         raise ValueError(f"{where}.weight must be a number > 0, got {raw_weight!r}")
     map_file, size, density = (entry.get(k) for k in ("map_file", "size", "density"))
+    agents = _agent_range(entry.get("agents"), where, num_agents)
     if map_file is not None:
         if size is not None or density is not None:
             raise ValueError(
@@ -83,7 +87,7 @@ def parse_source(entry: Any, where: str, num_agents: int) -> SourceSpec:
             )
         if not isinstance(map_file, str) or not map_file:
             raise ValueError(f"{where}.map_file must be a file name, got {map_file!r}")
-        return SourceSpec(weight=weight, map_file=map_file)
+        return SourceSpec(weight=weight, map_file=map_file, agents=agents)
     if size is None:
         raise ValueError(f"{where}: give map_file (a .map file) or size (a random grid)")
     sides = _range(size)
@@ -99,12 +103,13 @@ def parse_source(entry: Any, where: str, num_agents: int) -> SourceSpec:
     lo_side, hi_side = int(sides[0]), int(sides[1])
     from poaql_dist.env.instances import cells_needed  # here: it imports numba, this module not
 
-    need = cells_needed(num_agents)
+    most = agents[1] if agents else num_agents
+    need = cells_needed(most)
     if lo_side * lo_side < need:
-        agents = "1 agent needs" if num_agents == 1 else f"{num_agents} agents need"
+        who = "1 agent needs" if most == 1 else f"{most} agents need"
         raise ValueError(
             f"{where}: a {lo_side}x{lo_side} grid (the smallest of size {size!r}) has "
-            f"{lo_side * lo_side} cells, fewer than the {need} that {agents}"
+            f"{lo_side * lo_side} cells, fewer than the {need} that {who}"
         )
     densities: tuple[float, float] | None = None
     if density is not None:
@@ -117,7 +122,25 @@ def parse_source(entry: Any, where: str, num_agents: int) -> SourceSpec:
                 f"0 <= low <= high < 1, got {density!r}"
             )
         densities = (lo, hi)
-    return SourceSpec(weight=weight, size=(lo_side, hi_side), density=densities)
+    return SourceSpec(weight=weight, size=(lo_side, hi_side), density=densities, agents=agents)
+
+
+def _agent_range(value: Any, where: str, num_agents: int) -> tuple[int, int] | None:
+    """A source's `agents`: None, a count or [low, high] with 1 <= low <= high <= the env's
+    agent slots (env.num_agents)."""
+    if value is None:
+        return None
+    pair = _range(value)
+    if (
+        pair is None
+        or not all(isinstance(a, int) and not isinstance(a, bool) for a in pair)
+        or not 1 <= pair[0] <= pair[1] <= num_agents
+    ):
+        raise ValueError(
+            f"{where}.agents must be a count or a range [low, high] with 1 <= low <= high <= "
+            f"env.num_agents ({num_agents}, the env's agent slots), got {value!r}"
+        )
+    return (int(pair[0]), int(pair[1]))
 
 
 @dataclass(frozen=True)
@@ -131,7 +154,8 @@ class EnvConfig:
     density: float = 0.2
     """Obstacle probability per cell for random instances, in [0, 1)."""
     num_agents: int = 10
-    """Agents per env, each with one task."""
+    """Agents per env, each with one task. With `agents` ranges in env.instances: the agent
+    slots, the largest count (an episode with fewer leaves the last slots empty)."""
     fov: int = 9
     """Side of the square local view (odd)."""
     history: int = 10
@@ -219,6 +243,14 @@ class EnvConfig:
             # Normalised in place (frozen: hence object.__setattr__) so that YAML lists of
             # mappings, saved configs and SourceSpec tuples all end as one hashable value.
             object.__setattr__(self, "instances", specs)
+
+    @property
+    def varies_agents(self) -> bool:
+        """Whether episodes may have fewer agents than env.num_agents (a source's `agents`)."""
+        return any(
+            s.agents is not None and s.agents != (self.num_agents, self.num_agents)
+            for s in self.instances or ()
+        )
 
     @property
     def horizon(self) -> int:

@@ -77,14 +77,23 @@ def conflict_mode_code(conflict_mode: str, penalty_rule: str = "all_stop") -> in
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
 def valid_masks(
-    obstacles: np.ndarray, pos: np.ndarray, goals: np.ndarray, status: np.ndarray, out: np.ndarray
+    obstacles: np.ndarray,
+    count: np.ndarray,
+    pos: np.ndarray,
+    goals: np.ndarray,
+    status: np.ndarray,
+    out: np.ndarray,
 ) -> None:
-    """Valid-action masks (SPEC section 2). obstacles [B,H,W] bool, pos/goals [B,N,2],
-    status [B,N], out [B,N,6] bool (written)."""
+    """Valid-action masks (SPEC section 2). obstacles [B,H,W] bool, count [B] agents per env
+    (the empty slots above it get stop only), pos/goals [B,N,2], status [B,N], out [B,N,6]
+    bool (written)."""
     nb, n = pos.shape[0], pos.shape[1]
     h, w = obstacles.shape[1], obstacles.shape[2]
     for b in range(nb):
-        for i in range(n):
+        for i in range(count[b], n):
+            for a in range(NUM_ACTIONS):
+                out[b, i, a] = a == STOP
+        for i in range(count[b]):
             s = status[b, i]
             r, c = pos[b, i, 0], pos[b, i, 1]
             if s == LOADING:
@@ -320,6 +329,7 @@ def step_kernel(
     max_steps: int,
     penalty: float,
     obstacles: np.ndarray,
+    count: np.ndarray,
     pos: np.ndarray,
     goals: np.ndarray,
     status: np.ndarray,
@@ -344,7 +354,8 @@ def step_kernel(
     """Resolve, execute, update statuses and rewards for every active env (SPEC section 3).
 
     `valid` must hold the masks of the current state. Inactive envs are left untouched (their
-    actions read as stop, rewards 0, flags False).
+    actions read as stop, rewards 0, flags False). Only the first count[b] agents of env b
+    exist: the conflict rules see those alone, and an empty slot stops with reward 0.
     """
     nb, n = pos.shape[0], pos.shape[1]
     width = obstacles.shape[2]
@@ -352,31 +363,32 @@ def step_kernel(
     for b in range(nb):
         terminated[b] = False
         truncated[b] = False
+        k = count[b] if active[b] else 0
+        for i in range(k, n):
+            act_out[b, i] = STOP
+            reward_out[b, i] = 0.0
         if not active[b]:
-            for i in range(n):
-                act_out[b, i] = STOP
-                reward_out[b, i] = 0.0
             passes_out[b] = 0
             continue
         passes_out[b] = resolve_env(
             mode,
-            pos[b],
-            status[b],
-            valid[b],
-            proposed[b],
-            ranking[b],
+            pos[b, :k],
+            status[b, :k],
+            valid[b, :k],
+            proposed[b, :k],
+            ranking[b, :k],
             rng_state,
             b,
             width,
-            act_out[b],
-            penalized,
+            act_out[b, :k],
+            penalized[:k],
             scratch,
-            tiebreak[b],
-            goal_maps[b],
+            tiebreak[b, :k],
+            goal_maps[b, :k],
             rules,
         )
         all_idle = True
-        for i in range(n):
+        for i in range(k):
             a = act_out[b, i]
             pos[b, i, 0] += _DELTAS[a, 0]
             pos[b, i, 1] += _DELTAS[a, 1]
@@ -410,6 +422,7 @@ def observe_kernel(
     max_neighbors: int,
     envs: np.ndarray,
     obstacles: np.ndarray,
+    count: np.ndarray,
     pos: np.ndarray,
     status: np.ndarray,
     view_out: np.ndarray,
@@ -425,10 +438,10 @@ def observe_kernel(
     views, index 0 = now (if shift_history, older entries move one slot back first; otherwise
     every slot is filled with the current view, so all view differences start at zero);
     neighbors_out [B,N,K] agent indices (-1 padded), nearest K by squared Euclidean distance
-    (ties by index), listed by index; num_neighbors_out [B,N].
-    grid_scratch [H,W] int64 of -1, returned to -1.
+    (ties by index), listed by index; num_neighbors_out [B,N]. Only the first count[b]
+    agents exist; an empty slot sees nothing (zero view and history, no neighbours) and is
+    nobody's neighbour. grid_scratch [H,W] int64 of -1, returned to -1.
     """
-    n = pos.shape[1]
     h, w = obstacles.shape[1], obstacles.shape[2]
     rad = fov // 2
     nbytes = obst_hist.shape[3]
@@ -438,6 +451,12 @@ def observe_kernel(
     cand_d = np.empty(fov * fov, dtype=np.int64)
     for e in range(envs.shape[0]):
         b = envs[e]
+        n = count[b]
+        for i in range(n, pos.shape[1]):
+            view_out[b, i] = 0
+            obst_hist[b, i] = 0
+            neighbors_out[b, i] = -1
+            num_neighbors_out[b, i] = 0
         for i in range(n):
             grid_scratch[pos[b, i, 0], pos[b, i, 1]] = i
         for i in range(n):

@@ -1,13 +1,16 @@
 """Where the episodes' instances come from: random grids, a map file, or a weighted mix.
 
 `env.map_file` and `env.instances` (poaql_dist/env/config.py) name the sources. The batched
-env has one height x width and one agent count for all its envs, so:
+env has one height x width and one number of agent slots for all its envs, so:
 
 - the env's grid is a *canvas* as large as the largest source (height = the largest source
   height, width = the largest width); a smaller instance sits at the top-left and every canvas
   cell outside it is an obstacle, which the local views already show as they show the world
   beyond the edge;
-- every source places `env.num_agents` agents (agent-count ranges are not supported).
+- a source places `env.num_agents` agents, or, with `agents: [low, high]`, a count drawn
+  uniformly each episode (no draw for a single count, so the streams of fixed-count configs
+  are unchanged); the env leaves the slots above an episode's count empty (docs/env.md,
+  "Agent slots").
 
 `resolve_env(cfg)` reads the maps, checks them and returns the config with height/width set to
 the canvas; `load_config` calls it, so `--set env.map_file=my.map` is all a user writes.
@@ -95,6 +98,15 @@ class Source:
     """Random sources: inclusive range of the square side."""
     densities: tuple[float, float] = (0.0, 0.0)
     """Random sources: range of the obstacle density."""
+    agents: tuple[int, int] = (0, 0)
+    """Inclusive range of the agent count; (0, 0): env.num_agents."""
+
+    def draw_count(self, num_agents: int, rng: np.random.Generator) -> int:
+        """This episode's agent count (drawn only for a range)."""
+        lo, hi = self.agents
+        if lo == 0:
+            return num_agents
+        return int(rng.integers(lo, hi + 1)) if lo < hi else lo
 
     def draw(self, num_agents: int, rng: np.random.Generator) -> Instance:
         """An instance of this source, at its own size (not yet on the canvas)."""
@@ -114,6 +126,7 @@ def _map_source(spec: SourceSpec, where: str, num_agents: int) -> Source:
     assert spec.map_file is not None
     grid = read_map(spec.map_file, where)
     cells = np.flatnonzero(largest_component(grid))
+    num_agents = spec.agents[1] if spec.agents else num_agents
     need = cells_needed(num_agents)
     name = map_path(spec.map_file).name
     if cells.size < need:
@@ -123,7 +136,7 @@ def _map_source(spec: SourceSpec, where: str, num_agents: int) -> Source:
             f"fewer than the {need} that {agents}"
         )
     h, w = grid.shape
-    return Source(spec.weight, h, w, Path(name).stem, obstacles=grid)
+    return Source(spec.weight, h, w, Path(name).stem, obstacles=grid, agents=spec.agents or (0, 0))
 
 
 def load_sources(cfg: EnvConfig) -> list[Source] | None:
@@ -139,11 +152,15 @@ def load_sources(cfg: EnvConfig) -> list[Source] | None:
         else:
             assert spec.size is not None  # parse_source guarantees a map file or a size
             densities = spec.density or (cfg.density, cfg.density)
-            _check_worst_grid(spec.size[0], densities[1], cfg.num_agents, f"env.instances[{i}]")
+            most = spec.agents[1] if spec.agents else cfg.num_agents
+            _check_worst_grid(spec.size[0], densities[1], most, f"env.instances[{i}]")
             side = spec.size[1]
             out.append(
-                Source(spec.weight, side, side, "random", sides=spec.size, densities=densities)
-            )
+                Source(
+                    spec.weight, side, side, "random", sides=spec.size, densities=densities,
+                    agents=spec.agents or (0, 0),
+                )
+            )  # fmt: skip
     return out
 
 
@@ -252,6 +269,6 @@ def source_for(cfg: EnvConfig) -> InstanceSource:
 
     def draw(index: int, rng: np.random.Generator) -> Instance:
         k = int(rng.choice(len(sources), p=p)) if len(sources) > 1 else 0
-        return _on_canvas(sources[k].draw(n, rng), h, w)
+        return _on_canvas(sources[k].draw(sources[k].draw_count(n, rng), rng), h, w)
 
     return draw

@@ -109,7 +109,7 @@ def unfinished_rows(
             distance = int(bfs_distances(env.obstacles[b], (int(goal[0]), int(goal[1])))[
                 int(pos[0]), int(pos[1])
             ])  # fmt: skip
-            cheb = np.abs(env.pos[b] - pos).max(axis=1)
+            cheb = np.abs(env.pos[b, : env.count[b]] - pos).max(axis=1)  # present agents
             rows.append(
                 {
                     "policy": policy,

@@ -165,7 +165,9 @@ class SampleEmitter:
             return ego, None
 
         moving = rec.status == MOVING
-        ego_mask = np.ones_like(moving) if spec.all_statuses else moving
+        # IQL learns every agent, but not the empty slots of an episode with fewer agents than
+        # the env has slots (their position is (-1, -1); docs/env.md, "Agent slots").
+        ego_mask = rec.position[..., 0] >= 0 if spec.all_statuses else moving
         w_idx, i_idx = np.nonzero(ego_mask)
         ego = EgoSamples(
             obs=rec.select(w_idx, i_idx),

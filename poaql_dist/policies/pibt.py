@@ -46,6 +46,7 @@ _PROPOSAL_BONUS = 1e12  # value added to the PIBT move so the ranking puts it fi
 @njit(cache=True)
 def pibt_kernel(
     obstacles: np.ndarray,
+    count: np.ndarray,
     pos: np.ndarray,
     goals: np.ndarray,
     status: np.ndarray,
@@ -79,15 +80,16 @@ def pibt_kernel(
     no_status = np.zeros(n, dtype=np.int8)  # plain PIBT: the shield's rules are off
     no_maps = np.zeros((1, 1), dtype=np.int16)
     for b in range(nb):
+        k = count[b] if active[b] else 0  # agents planned: the env's, none if it ended
         for i in range(n):
             for a in range(6):
                 values_out[b, i, a] = 0.0
-            if not active[b]:
+            if i >= k:
                 act_out[b, i] = LOAD if status[b, i] == LOADING else STOP
                 values_out[b, i, act_out[b, i]] = _PROPOSAL_BONUS
         if not active[b]:
             continue
-        for i in range(n):
+        for i in range(k):
             r, c = pos[b, i, 0], pos[b, i, 1]
             cur[i] = r * w + c
             occ_now[cur[i]] = i
@@ -122,20 +124,20 @@ def pibt_kernel(
                 cand_act[i, m] = a
                 ncand[i] += 1
         # Moving agents by decreasing priority, then idle agents; fixed agents are done.
-        for i in range(n):
+        for i in range(k):
             if status[b, i] == IDLE:
                 order_key[i] = 1.0 + noise[b, i, 4]
             else:
                 order_key[i] = -priority[b, i]
         pibt_plan(
-            np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack,
-            0, no_status, no_maps, w,
+            np.argsort(order_key[:k]), cur[:k], cand[:k], ncand[:k], occ_now, occ_next,
+            nxt[:k], stack[:k], 0, no_status[:k], no_maps, w,
         )  # fmt: skip
-        for i in range(n):
+        for i in range(k):
             a = LOAD
-            for k in range(ncand[i]):
-                if cand[i, k] == nxt[i]:
-                    a = cand_act[i, k]
+            for m in range(ncand[i]):
+                if cand[i, m] == nxt[i]:
+                    a = cand_act[i, m]
             act_out[b, i] = a
             values_out[b, i, a] += _PROPOSAL_BONUS
 
@@ -170,14 +172,16 @@ class PIBTPolicy:
         at_goal = (env.pos == env.goals).all(-1)
         for e in range(b):
             inst = env.instances[e]
+            k = inst.num_agents  # the env's slots above it are empty
             if self._cached[e] is not inst:
-                self._dist[e] = distance_maps(inst.obstacles, inst.goals).reshape(n, h * w)
+                self._dist[e, :k] = distance_maps(inst.obstacles, inst.goals).reshape(k, h * w)
                 self._cached[e] = inst
             if self._episode[e] is not inst or env.t[e] == 0:
                 self._episode[e] = inst
                 self._elapsed[e] = 0.0
                 starts = inst.starts[:, 0] * w + inst.starts[:, 1]
-                d0 = self._dist[e, np.arange(n), starts].astype(np.float64)
+                d0 = np.zeros(n)
+                d0[:k] = self._dist[e, np.arange(k), starts]
                 self._base[e] = (d0 + self.rng.random(n)) / (h * w + 1)
             else:
                 self._elapsed[e] += (env.status[e] == MOVING) & ~at_goal[e]
@@ -189,6 +193,7 @@ class PIBTPolicy:
         values = np.empty((b, n, 6), dtype=np.float64)
         pibt_kernel(
             env.obstacles,
+            env.count,
             env.pos,
             env.goals,
             env.status,

@@ -626,18 +626,19 @@ def _episode_fields(lim: Limits) -> dict[str, Callable[[Any], bool]]:
         "makespan": _int_in(0, h),
         "lower_bound": _int_in(0, n * lim.height * lim.width),
         "terminated": lambda v: isinstance(v, bool),
+        "agents": _int_in(1, n),
     }
 
 
 # Relations between one episode's statistics (SPEC section 3, end).
 EPISODE_RULES: dict[str, Callable[[dict[str, Any], Limits], bool]] = {
-    "whole agents": lambda e, lim: abs(e["complete_rate"] * lim.num_agents
-                                       - round(e["complete_rate"] * lim.num_agents)) < 1e-6,
+    "whole agents": lambda e, lim: abs(e["complete_rate"] * e["agents"]
+                                       - round(e["complete_rate"] * e["agents"])) < 1e-6,
     "success = all complete": lambda e, lim: e["success"] == (e["complete_rate"] == 1.0),
     "terminated = success": lambda e, lim: e["terminated"] == e["success"],
     "truncated at the horizon": lambda e, lim: e["terminated"] or e["length"] == lim.horizon,
     "makespan <= length <= soc bound": lambda e, lim: (
-        e["makespan"] <= e["length"] and e["makespan"] <= e["soc"] <= lim.num_agents * e["length"]
+        e["makespan"] <= e["length"] and e["makespan"] <= e["soc"] <= e["agents"] * e["length"]
     ),
 }  # fmt: skip
 

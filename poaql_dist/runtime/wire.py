@@ -17,7 +17,9 @@ Schema versions (a message of any other version is rejected with reason `schema`
     1: the first layout (agent records of view, obstacle and action history, goal offset,
        status, position, valid mask);
     2: every agent record also carries `goal_dist` (int16 [..., 5]), the BFS distances to the
-       agent's goal from its 4 neighbour cells and its own (`env.batched.AgentObs`).
+       agent's goal from its 4 neighbour cells and its own (`env.batched.AgentObs`);
+    3: every episode's statistics also carry `agents`, the episode's agent count (a source's
+       `agents` range leaves the env's slots above it empty; docs/env.md, "Agent slots").
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from poaql_dist.learning.rollout import Chunk
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, unflatten
 from poaql_dist.runtime import validation
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class WireError(ValueError):
