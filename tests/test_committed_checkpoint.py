@@ -107,3 +107,22 @@ def test_the_crowd_checkpoint_holds_up_in_a_crowd() -> None:
 
     assert mean(mine, "complete_rate") >= 0.99
     assert mean(mine, "complete_rate") > mean(ctg, "complete_rate") + 0.1
+
+
+@pytest.mark.skipif(not CROWD.is_dir(), reason="checkpoints/poaql-crowd is not committed")
+def test_the_crowd_checkpoint_with_the_swap_finishes_every_task_on_the_maze() -> None:
+    """checkpoints/poaql-crowd under the shield with `pibt_lead` and `pibt_swap` on
+    maze-32-32-2 with 96 agents (a crowd case of docs/crowds.md): every task of every episode
+    done, in 100 of 100 episodes there (PIBT itself: 88 of 100)."""
+    from poaql_dist.env.movingai import benchmark_maps_dir
+    from poaql_dist.evaluation.cases import map_case
+    from poaql_dist.evaluation.play import policy_from
+    from tests.conftest import require
+
+    maze = benchmark_maps_dir() / "maze-32-32-2.map"
+    require(maze.is_file(), f"{maze} (MovingAI data) is absent", waiver="POAQL_CI_WITHOUT_MOVINGAI")
+    chosen = policy_from(checkpoint=CROWD, env_overrides={"pibt_lead": True, "pibt_swap": True})
+    rows = evaluate_case(
+        chosen.policy, map_case(maze, 96), 4, env=chosen.env, overrides=chosen.overrides
+    )
+    assert [r["success"] for r in rows] == [True] * 4
