@@ -227,6 +227,12 @@ class Config:
                 f"train.method {t.method} learns joint samples of env.num_agents agents: "
                 f"env.instances cannot vary the agent count (an agents range)"
             )
+        if method_of_name(t.method).team_reward and self.env.tasks == "lifelong":
+            # Each agent's returns end with its task; a team's never do (docs/learning.md).
+            raise ConfigError(
+                f"train.method {t.method} learns the team reward, which has no end under "
+                f"env.tasks=lifelong: use poaql, iql-penalty or poaql-penalty"
+            )
         for name in ("n_step", "batch_size", "num_envs", "chunk_steps", "target_update"):
             if getattr(t, name) < 1:
                 raise ConfigError(f"train.{name} must be >= 1, got {getattr(t, name)}")

@@ -39,11 +39,15 @@ GIF_FPS = 4
 
 
 class Frame(NamedTuple):
-    """What one picture needs; positions and statuses change every step, the map does not."""
+    """What one picture needs; positions and statuses change every step, the map does not,
+    and the goals only under lifelong tasks (a new goal appears when a task is done)."""
 
     pos: np.ndarray
     status: np.ndarray
     step: int
+    goals: np.ndarray
+    tasks: int | None = None
+    """Tasks completed so far (lifelong episodes; None: one-shot, the title counts idle)."""
 
 
 def _agent_colors(n: int) -> np.ndarray:
@@ -60,6 +64,7 @@ def draw_frame(
     status: np.ndarray,
     step: int,
     title: str = "",
+    tasks: int | None = None,
 ) -> None:
     """Draw one state on `ax` (cleared first): obstacles [H,W] bool, pos/goals [N,2] (row,
     col), status [N]. The title line adds the step and the number of completed tasks."""
@@ -103,7 +108,8 @@ def draw_frame(
             )
     done = int((np.asarray(status) == IDLE).sum())
     head = f"{title} | " if title else ""
-    ax.set_title(f"{head}step {step} | complete {done}/{n}", fontsize=9)
+    tail = f"tasks done {tasks}" if tasks is not None else f"complete {done}/{n}"
+    ax.set_title(f"{head}step {step} | {tail}", fontsize=9)
 
 
 def _rollout(env: WarehouseEnv, act_fn: ActFn, seed: int) -> list[Frame]:
@@ -112,15 +118,22 @@ def _rollout(env: WarehouseEnv, act_fn: ActFn, seed: int) -> list[Frame]:
         raise ValueError(f"rendering runs one env; got a batch of {env.batch}")
     obs = env.reset(seed=seed)
     k = int(env.count[0])  # the episode's agents (the env's slots above it are empty)
-    frames = [Frame(env.pos[0, :k].copy(), env.status[0, :k].copy(), 0)]
+    lifelong = env.config.tasks == "lifelong"
+    tasks = 0 if lifelong else None
+    frames = [
+        Frame(env.pos[0, :k].copy(), env.status[0, :k].copy(), 0, env.goals[0, :k].copy(), tasks)
+    ]
     while True:
         proposed, ranking = act_fn(env, obs)
         res = env.step(proposed, ranking)
         # final_obs holds the end state even when the env auto-resets inside the step.
         last = res.final_obs if res.final_obs is not None else res.obs
-        frames.append(
-            Frame(last.position[0, :k].astype(np.int64), last.status[0, :k].copy(), len(frames))
-        )
+        # The goal of the state shown: goal = position + goal offset (lifelong goals change).
+        pos = last.position[0, :k].astype(np.int64)
+        goals = pos + last.goal_offset[0, :k].astype(np.int64)
+        if tasks is not None and res.task_done is not None:
+            tasks += int(res.task_done[0].sum())
+        frames.append(Frame(pos, last.status[0, :k].copy(), len(frames), goals, tasks))
         if res.episodes:
             return frames
         obs = res.obs
@@ -152,13 +165,13 @@ def render_rollout(
     if suffix not in (".gif", ".png"):
         raise ValueError(f"render: output must end in .gif or .png, got {out.name!r}")
     frames = _subsample(_rollout(env, act_fn, seed), max_frames)
-    obstacles, goals = env.obstacles[0].copy(), env.instances[0].goals
+    obstacles = env.obstacles[0].copy()
     out.parent.mkdir(parents=True, exist_ok=True)
     side = 5.0 * max(1.0, env.config.width / max(env.config.height, 1))
     if suffix == ".png":
         fig, axes = plt.subplots(1, 2, figsize=(2 * side, side))
         for ax, fr in zip(axes, (frames[0], frames[-1]), strict=True):
-            draw_frame(ax, obstacles, fr.pos, goals, fr.status, fr.step, title)
+            draw_frame(ax, obstacles, fr.pos, fr.goals, fr.status, fr.step, title, fr.tasks)
         fig.tight_layout()
         fig.savefig(out, dpi=100)
         plt.close(fig)
@@ -167,7 +180,7 @@ def render_rollout(
 
     def update(k: int) -> list:
         fr = frames[k]
-        draw_frame(ax, obstacles, fr.pos, goals, fr.status, fr.step, title)
+        draw_frame(ax, obstacles, fr.pos, fr.goals, fr.status, fr.step, title, fr.tasks)
         return []
 
     anim = FuncAnimation(fig, update, frames=len(frames), blit=False)

@@ -231,3 +231,40 @@ def test_emitter_spec_learns_proposals_only_in_penalty_mode():
     ]:
         cfg = load_config(None, [f"train.method={method}", f"env.conflict_mode={mode}"])
         assert emitter_spec(cfg).learn_proposed is (mode == "penalty")
+
+
+@pytest.mark.parametrize("lifelong", [False, True])
+def test_lifelong_returns_end_with_the_agent_task(monkeypatch, lifelong):
+    # The table above, lifelong: B's second load (step 2) completes its task and B is moving
+    # again at once, bound for a new goal, so step 2 pays B -1 and B moves at t = 3.
+    monkeypatch.setitem(STATUS, 3, (MOVING, MOVING))
+    monkeypatch.setitem(STATUS, 4, (MOVING, MOVING))
+    monkeypatch.setitem(REWARDS, 2, (-1, -1))
+    monkeypatch.setitem(REWARDS, 3, (-1, -1))
+    em = SampleEmitter(EmitterSpec(n_step=2, gamma=1.0, radius=4, lifelong=lifelong), obs_at(0))
+    egos, alts = set(), set()
+    for t in range(4):
+        res = step(t, "truncated" if t == 3 else None)._replace(
+            task_done=np.array([[False, t == 2]])
+        )
+        ego, alt = em.add(res, np.zeros((1, 2), np.int8), FINAL_GREEDY if t == 3 else None)
+        egos |= ego_rows(ego)
+        alts |= alt_rows(alt)
+    b_rows = sorted(r for r in egos if r[0] == 1)
+    # (agent, t, ret, discount, next t, next action). t = 1: the window [1, 2] holds the step
+    # that completes B's task; lifelong cuts it there: the return is R^1 = 0 alone (step 2's
+    # -1 is the next task's) and there is no bootstrap. One-shot readings of the same stream
+    # would charge the -1 and bootstrap from t = 3. t = 3 starts the new task.
+    cut = (1, 1, 0.0, 0.0, 3, 5) if lifelong else (1, 1, -1.0, 1.0, 3, 5)
+    assert b_rows == [(1, 0, -1.0, 1.0, 2, 5), cut, (1, 3, -1.0, 1.0, 4, 5)]
+    # A's own returns never cut: its task goes on.
+    assert sorted(r[1:4] for r in egos if r[0] == 0) == [
+        (0, -2.0, 1.0), (1, -2.0, 1.0), (2, -2.0, 1.0), (3, -1.0, 1.0)
+    ]  # fmt: skip
+    # A's altruistic samples about B (i = 0, j = 1) use B's returns, cut the same way.
+    about_b = sorted((r[2], r[3], r[4]) for r in alts if (r[0], r[1]) == (0, 1))
+    assert about_b == [
+        (0, -1.0, 1.0),
+        (1, 0.0, 0.0) if lifelong else (1, -1.0, 1.0),
+        (3, -1.0, 1.0),
+    ]

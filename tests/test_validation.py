@@ -461,7 +461,8 @@ def test_the_worker_id_travels_with_a_rejection(poaql) -> None:
 
 def _episode(**edit: Any) -> dict[str, Any]:
     e = {"env_index": 1, "length": 12, "soc": 20, "complete_rate": 2 / 3, "success": False,
-         "makespan": 12, "lower_bound": 9, "terminated": False, "agents": 3}  # fmt: skip
+         "makespan": 12, "lower_bound": 9, "terminated": False, "agents": 3,
+         "tasks": 2}  # fmt: skip
     e.update(edit)
     return e
 
@@ -482,6 +483,8 @@ def _episode(**edit: Any) -> dict[str, Any]:
         _episode(agents=2),  # 2/3 is not a whole number of 2 agents
         _episode(agents=4),  # more than the env's 3 slots
         _episode(agents=0),
+        _episode(tasks=3),  # one-shot: one task per complete agent (2 of 3)
+        _episode(tasks=-1),
         _episode(makespan=13),
         _episode(env_index=2),  # 2 envs
         _episode(soc="20"),

@@ -71,6 +71,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.horizon < 1:
             raise UserError(f"--horizon must be >= 1, got {args.horizon}")
         overrides["max_steps"] = args.horizon
+    if args.tasks is not None:
+        if overrides.get("tasks", args.tasks) != args.tasks:
+            raise UserError(f"--tasks {args.tasks} and env.tasks={overrides['tasks']} disagree")
+        overrides["tasks"] = args.tasks
     # A checkpoint in its own training env (the case put in) unless an override says otherwise.
     chosen = policy_from(
         args.policy,
@@ -147,6 +151,15 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         metavar="N",
         help="episode length in steps (env.max_steps; default: the case's max_steps, else 10 x "
         "width), e.g. 128 for POGEMA's warehouse",
+    )
+    p.add_argument(
+        "--tasks",
+        choices=["one_shot", "lifelong"],
+        default=None,
+        help="one_shot (the paper: one task per agent) or lifelong (a new goal as soon as a "
+        "task is done; the episode runs to the horizon and the report gives throughput, tasks "
+        "completed per step, and tasks per agent; docs/env.md). Default: the checkpoint's own, "
+        "one_shot for the reference policies",
     )
     p.add_argument(
         "--set",

@@ -132,8 +132,9 @@ def _play(text: str, checkpoints: dict[str, str]):  # -> crowds.Play
 
 
 def _crowds(args: argparse.Namespace) -> int:
-    """`poaql experiment crowds`: evaluate and report the crowd cases (evaluation/crowds.py)."""
-    from poaql_dist.evaluation import crowds
+    """`poaql experiment crowds` (evaluation/crowds.py) and `poaql experiment lifelong`
+    (evaluation/lifelong.py): evaluate and report their cases; the same jobs and stages."""
+    from poaql_dist.evaluation import crowds, lifelong
 
     checkpoints: dict[str, str] = {}
     for item in args.extra:
@@ -145,31 +146,55 @@ def _crowds(args: argparse.Namespace) -> int:
         checkpoints[name] = path
     if args.episodes < 1 or args.parallel < 1:
         raise UserError("--episodes and --parallel must be >= 1")
+    is_lifelong = args.which == "lifelong"
+    flag = "--lifelong-cases" if is_lifelong else "--crowd-cases"
     try:
-        cases = crowds.load_crowd_cases(Path(args.crowd_cases))
+        cases = crowds.load_crowd_cases(
+            Path(args.lifelong_cases if is_lifelong else args.crowd_cases)
+        )
     except (OSError, ValueError) as exc:
-        raise UserError(f"--crowd-cases: {exc}") from None
+        raise UserError(f"{flag}: {exc}") from None
     extra = tuple(_play(p, checkpoints) for p in args.play)
-    root = Path("runs/crowds" if args.root == "runs/paper" else args.root)
-    plan = crowds.CrowdPlan(
+    default_root = "runs/lifelong" if is_lifelong else "runs/crowds"
+    root = Path(default_root if args.root == "runs/paper" else args.root)
+    common = dict(
         root=root,
-        report=Path(args.crowd_report),
-        artifacts=Path(args.crowd_artifacts),
         episodes=args.episodes,
         parallel=args.parallel,
-        plays=tuple(crowds.plays(list(checkpoints.items()), extra)),
         cases=cases,
         only=_names(args.only, None, "--only") if args.only else (),
     )
+    if is_lifelong:
+        plan = lifelong.plan(
+            report=Path(args.lifelong_report),
+            artifacts=Path(args.lifelong_artifacts),
+            plays=tuple(lifelong.plays(list(checkpoints.items()), extra)),
+            **common,
+        )
+    else:
+        plan = crowds.CrowdPlan(
+            report=Path(args.crowd_report),
+            artifacts=Path(args.crowd_artifacts),
+            plays=tuple(crowds.plays(list(checkpoints.items()), extra)),
+            **common,
+        )
     stages = args.stage or ["eval", "report"]
     unknown = [s for s in stages if s not in ("eval", "report")]
     if unknown:
-        raise UserError(f"poaql experiment crowds has the stages eval and report, not {unknown[0]}")
+        raise UserError(
+            f"poaql experiment {args.which} has the stages eval and report, not {unknown[0]}"
+        )
     root.mkdir(parents=True, exist_ok=True)
     with open(root / "commands.txt", "a") as log:
         log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
     status = 1 if "eval" in stages and crowds.run_all(plan) else 0
-    if "report" in stages:
+    if "report" in stages and is_lifelong:
+        out = lifelong.write_report(plan)
+        print(f"wrote {out} and {plan.artifacts}/episodes.parquet, throughput.png")
+        results = Path(args.results)
+        if lifelong.write_results_section(plan.artifacts, plan.report, results):
+            print(f"wrote the section {lifelong.RESULTS_HEADING[3:]!r} of {results}")
+    elif "report" in stages:
         out = crowds.write_report(plan)
         print(f"wrote {out} and {plan.artifacts}/episodes.parquet, unfinished.parquet")
         results = Path(args.results)
@@ -182,10 +207,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from poaql_dist.evaluation.experiment import eval_all, train_all
     from poaql_dist.evaluation.results import write_results
 
-    if args.which == "crowds":
+    if args.which in ("crowds", "lifelong"):
         return _crowds(args)
     if args.which != "paper":
-        raise UserError(f"unknown experiment {args.which!r} (valid: paper, crowds)")
+        raise UserError(f"unknown experiment {args.which!r} (valid: paper, crowds, lifelong)")
     plan = plan_from_args(args)
     for method in plan.methods:
         if not (plan.configs / f"{method}.yaml").is_file():
@@ -237,11 +262,25 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "which",
-        choices=["paper", "crowds"],
+        choices=["paper", "crowds", "lifelong"],
         help="paper: the paper's experiment (RESULTS.md); crowds: the crowd cases of "
         "--crowd-cases, PIBT, greedy and every --extra checkpoint under bans and under the "
         "PIBT shield, into --crowd-report (stages eval and report; --episodes, --parallel, "
-        "--only and --play apply)",
+        "--only and --play apply); lifelong: the lifelong cases of --lifelong-cases "
+        "(env.tasks=lifelong: throughput), PIBT, random, greedy and every --extra checkpoint "
+        "on the same instances and task streams, into --lifelong-report and its curves (the "
+        "same stages and options)",
+    )
+    p.add_argument(
+        "--lifelong-cases",
+        default="configs/cases/lifelong.yaml",
+        help="lifelong: the cases (configs/cases/lifelong.yaml)",
+    )
+    p.add_argument("--lifelong-report", default="docs/lifelong.md", help="lifelong: the report")
+    p.add_argument(
+        "--lifelong-artifacts",
+        default="docs/results/lifelong",
+        help="lifelong: where the report's rows and curves go (docs/results/lifelong)",
     )
     p.add_argument(
         "--crowd-cases",

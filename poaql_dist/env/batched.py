@@ -10,7 +10,7 @@ import numpy as np
 
 from poaql_dist.env import kernels
 from poaql_dist.env.config import EnvConfig
-from poaql_dist.env.distances import distance_maps, lower_bound
+from poaql_dist.env.distances import bfs_distances, component_labels, distance_maps, lower_bound
 from poaql_dist.env.instance import Instance, InstanceError
 from poaql_dist.env.pibt_kernels import pibt_rules
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, MOVING, NUM_ACTIONS
@@ -76,6 +76,13 @@ class EpisodeStats:
     terminated: bool
     agents: int = 0
     """The episode's agent count (0 in records from before agent slots: the env's N)."""
+    tasks: int = 0
+    """Tasks completed in the episode (one-shot: the complete agents; lifelong: all of them)."""
+
+    @property
+    def throughput(self) -> float:
+        """Tasks completed per step (the lifelong figure)."""
+        return self.tasks / self.length if self.length > 0 else 0.0
 
     @property
     def soc_over_lb(self) -> float:
@@ -92,6 +99,7 @@ class StepResult(NamedTuple):
         None when no env ended this step.
     episodes: stats of the episodes that ended this step.
     conflict_passes: int32 [B] passes of the conflict loop (diagnostic).
+    task_done: bool [B, N] the agents whose task this step completed (the last load).
     """
 
     obs: AgentObs
@@ -103,6 +111,7 @@ class StepResult(NamedTuple):
     final_obs: AgentObs | None
     episodes: list[EpisodeStats]
     conflict_passes: np.ndarray
+    task_done: np.ndarray | None = None
 
 
 def fixed_source(instances: Sequence[Instance]) -> InstanceSource:
@@ -150,6 +159,16 @@ class WarehouseEnv:
         # Agents of each env's episode: slots 0..count-1 hold them, the rest are empty
         # (docs/env.md, "Agent slots"): position and goal (-1, -1), idle, never stepped.
         self.count = np.full(b, n, dtype=np.int64)
+        # Tasks completed by each agent in this episode (one-shot: 0 or 1), and the steps since
+        # its current task began (PIBT's priority under `pibt`).
+        self.tasks_done = np.zeros((b, n), dtype=np.int64)
+        self.since = np.zeros((b, n), dtype=np.int64)
+        self._task_done = np.zeros((b, n), dtype=np.bool_)
+        # Lifelong tasks: each env's component labels and free cells, the goals' draw space.
+        self._labels = np.full((b, h * w), -1, dtype=np.int32)
+        self._free_cells = np.zeros((b, h * w), dtype=np.int64)
+        self._num_free = np.ones(b, dtype=np.int64)
+        self._task_rng = np.zeros(b * n, dtype=np.uint64)  # [B*N]: each agent's goal stream
         self.rng_state = np.zeros(b, dtype=np.uint64)
         # Conflict mode pibt: each agent's priority tie-break in [0, 1), drawn per episode.
         self.tiebreak = np.zeros((b, n), dtype=np.float64)
@@ -215,8 +234,16 @@ class WarehouseEnv:
         self.status[b, :k] = MOVING
         self.status[b, k:] = IDLE
         self.load_count[b] = 0
+        self.tasks_done[b] = 0
+        self.since[b] = 0
         self.t[b] = 0
         self.cost[b] = 0
+        if cfg.tasks == "lifelong":
+            labels = component_labels(inst.obstacles).reshape(-1)
+            free = np.flatnonzero(labels >= 0)
+            self._labels[b] = labels
+            self._free_cells[b, : free.size] = free
+            self._num_free[b] = free.size
         self.active[b] = True
         self.lower_bounds[b] = lower_bound(inst.obstacles, inst.starts, inst.goals)
         maps = distance_maps(inst.obstacles, inst.goals).reshape(k, -1)
@@ -225,6 +252,10 @@ class WarehouseEnv:
         self.rng_state[b] = np.uint64(self.generators[b].integers(0, 2**63))
         if cfg.conflict_mode == "pibt":  # drawn only here: the other modes' streams unchanged
             self.tiebreak[b] = self.generators[b].random(cfg.num_agents)
+        if cfg.tasks == "lifelong":  # drawn last and only here: one-shot streams unchanged
+            n = cfg.num_agents
+            seeds = self.generators[b].integers(0, 2**63, size=n).astype(np.uint64)
+            self._task_rng[b * n : (b + 1) * n] = seeds
         self._act_hist[b] = -1
 
     def _refresh(self, envs: np.ndarray, shift_history: bool) -> None:
@@ -336,7 +367,21 @@ class WarehouseEnv:
             self.tiebreak,
             self._goal_maps,
             pibt_rules(cfg.pibt_lead, cfg.pibt_swap),
+            cfg.tasks == "lifelong",
+            self._labels,
+            self._free_cells,
+            self._num_free,
+            self._task_rng,
+            self.tasks_done,
+            self.since,
+            self._task_done,
         )
+        task_done = self._task_done.copy()
+        if cfg.tasks == "lifelong":  # new goals: their distance maps (observations, PIBT rules)
+            for b, i in np.argwhere(task_done & self.active[:, None]):
+                goal = self.goals[b, i]
+                d = bfs_distances(self.obstacles[b], (int(goal[0]), int(goal[1]))).reshape(-1)
+                self._goal_maps[b, i] = np.minimum(d, np.iinfo(np.int16).max)
         executed = self._act.astype(np.int8)
         # Action history: shift back one slot, newest first (inactive envs keep theirs).
         live = self.active
@@ -368,6 +413,7 @@ class WarehouseEnv:
             final_obs=final_obs,
             episodes=episodes,
             conflict_passes=self._passes.astype(np.int32),
+            task_done=task_done,
         )
 
     def _proposal_first(self, proposed: np.ndarray) -> np.ndarray:
@@ -377,7 +423,9 @@ class WarehouseEnv:
 
     def _episode_stats(self, b: int) -> EpisodeStats:
         k = int(self.count[b])
-        done = self.status[b, :k] == IDLE
+        # An agent is complete once it finished a task (one-shot: it is idle; lifelong: at
+        # least one task in the horizon, so no agent stayed frozen).
+        done = self.tasks_done[b, :k] >= 1
         cost = self.cost[b, :k]
         return EpisodeStats(
             env_index=b,
@@ -389,4 +437,5 @@ class WarehouseEnv:
             lower_bound=int(self.lower_bounds[b]),
             terminated=bool(self._term[b]),
             agents=k,
+            tasks=int(self.tasks_done[b, :k].sum()),
         )

@@ -12,6 +12,7 @@ from poaql_dist.env.rules import CONFLICT_MODES
 
 # Readings of the penalty rule for several movers into one free cell (docs/env.md).
 PENALTY_RULES = ("all_stop", "one_mover")
+TASK_MODES = ("one_shot", "lifelong")
 
 # The keys of one `env.instances` entry.
 SOURCE_KEYS = ("weight", "map_file", "size", "density", "agents")
@@ -184,6 +185,11 @@ class EnvConfig:
     would trap it in a dead end, the pusher steps back and pulls it out instead, and an idle
     agent pushed by a moving one steps out of that agent's way (docs/env.md). Ignored by the
     other modes."""
+    tasks: str = "one_shot"
+    """`one_shot` (the paper: one task per agent, then idle; the episode ends when all are
+    done) or `lifelong` (an agent that completes its task gets the next at once, a goal drawn
+    uniformly over the free cells of its component; the episode ends at the horizon only, and
+    throughput, tasks completed per step, is the figure; docs/env.md)."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
     map_file: str = ""
@@ -217,6 +223,8 @@ class EnvConfig:
             raise ValueError(
                 f"env.conflict_mode must be one of {CONFLICT_MODES}, got {self.conflict_mode!r}"
             )
+        if self.tasks not in TASK_MODES:
+            raise ValueError(f"env.tasks must be one of {TASK_MODES}, got {self.tasks!r}")
         if self.penalty_rule not in PENALTY_RULES:
             raise ValueError(
                 f"env.penalty_rule must be one of {PENALTY_RULES}, got {self.penalty_rule!r}"

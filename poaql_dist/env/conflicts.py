@@ -62,6 +62,7 @@ def _resolve(
         if goal_maps is None
         else np.ascontiguousarray(goal_maps, dtype=np.int16).reshape(n, height * width),
         rules,
+        np.zeros(n, dtype=np.int64),  # since: equal, so the tie-breaks alone order (one-shot)
     )
     return Resolution(act, penalized, int(passes), int(state[0]))
 

@@ -254,6 +254,7 @@ def resolve_env(
     tiebreak: np.ndarray,
     goal_maps: np.ndarray,
     rules: int,
+    since: np.ndarray,
 ) -> int:
     """Conflict resolution of one env (SPEC section 3.2). Writes the resolved actions to `act`
     [N] and, in penalty mode, marks `penalized` [N]. Returns the number of loop passes.
@@ -268,10 +269,10 @@ def resolve_env(
     mode 2 = penalty, rule one_mover: as mode 1, except that a vertex conflict among movers
     only is resolved by letting one of them (drawn from the env's generator) go; see
     `_resolve_penalty_pass`.
-    mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `tiebreak` [N] its priorities,
-    `goal_maps` and `rules` its optional rules, pibt_kernels.py; other modes ignore them)
-    makes the joint move; the bans loop then runs on it as a safety net (PIBT leaves no conflict, so it makes
-    no pass: `tests/test_pibt_mode.py` checks that).
+    mode 3 = pibt: `resolve_pibt` (PIBT over the rankings, `since` [N] and `tiebreak` [N] its
+    priorities, `goal_maps` and `rules` its optional rules, pibt_kernels.py; other modes
+    ignore them) makes the joint move; the bans loop then runs on it as a safety net (PIBT
+    leaves no conflict, so it makes no pass: `tests/test_pibt_mode.py` checks that).
     Terminates: each bans pass adds a ban or freezes an agent, each penalty pass stops at least
     one mover, and agents staying in place never conflict with each other (starts are distinct).
     """
@@ -285,7 +286,9 @@ def resolve_env(
     banned = np.zeros((n, NUM_ACTIONS), dtype=np.bool_)
     frozen = np.zeros(n, dtype=np.bool_)
     if mode == 3:
-        resolve_pibt(pos, status, valid, ranking, tiebreak, width, act, scratch, goal_maps, rules)
+        resolve_pibt(
+            pos, status, valid, ranking, tiebreak, since, width, act, scratch, goal_maps, rules
+        )
     else:
         for i in range(n):
             act[i] = proposed[i]
@@ -323,6 +326,35 @@ def resolve_env(
 
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
+def _next_goal(
+    b: int,
+    i: int,
+    width: int,
+    pos: np.ndarray,
+    goals: np.ndarray,
+    labels: np.ndarray,
+    free_cells: np.ndarray,
+    num_free: np.ndarray,
+    task_rng: np.ndarray,
+) -> None:
+    """Lifelong: agent i of env b gets a new goal, uniform over the free cells of its own
+    component other than its cell (rejection from all free cells of the env: its component is
+    the env's largest, or at least two cells, since its first goal was reachable). The draw
+    comes from the agent's own stream (task_rng [B*N], flat), so its k-th goal is the same
+    whatever the policy did before it: every policy plays the same task streams."""
+    here = pos[b, i, 0] * width + pos[b, i, 1]
+    comp = labels[b, here]
+    slot = b * pos.shape[1] + i
+    while True:
+        c = free_cells[b, _rand_below(task_rng, slot, num_free[b])]
+        if c != here and labels[b, c] == comp:
+            goals[b, i, 0] = c // width
+            goals[b, i, 1] = c % width
+            return
+
+
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
 def step_kernel(
     mode: int,
     loading_steps: int,
@@ -350,8 +382,25 @@ def step_kernel(
     tiebreak: np.ndarray,
     goal_maps: np.ndarray,
     rules: int,
+    lifelong: bool,
+    labels: np.ndarray,
+    free_cells: np.ndarray,
+    num_free: np.ndarray,
+    task_rng: np.ndarray,
+    tasks_done: np.ndarray,
+    since: np.ndarray,
+    task_done_out: np.ndarray,
 ) -> None:
     """Resolve, execute, update statuses and rewards for every active env (SPEC section 3).
+
+    A task is complete after the last of its `loading_steps` loads: tasks_done [B,N] counts
+    it and task_done_out [B,N] marks it. In one-shot episodes the agent is then idle. With
+    `lifelong` (env.tasks, docs/env.md "Lifelong tasks") it is moving again at once, bound for
+    a goal drawn uniformly over the free cells of its component other than its own, from the
+    agent's own generator state (task_rng [B*N], seeded per episode by the env's generator;
+    labels [B,H*W] component ids, -1 on obstacles; free_cells [B,H*W] the free cells of env
+    b, num_free [B] how many), and the episode ends at the horizon only. since
+    [B,N] counts the steps since each agent's task began (PIBT's priority, for `pibt`).
 
     `valid` must hold the masks of the current state. Inactive envs are left untouched (their
     actions read as stop, rewards 0, flags False). Only the first count[b] agents of env b
@@ -386,10 +435,13 @@ def step_kernel(
             tiebreak[b, :k],
             goal_maps[b, :k],
             rules,
+            since[b, :k],
         )
         all_idle = True
         for i in range(k):
             a = act_out[b, i]
+            task_done_out[b, i] = False
+            since[b, i] += 1
             pos[b, i, 0] += _DELTAS[a, 0]
             pos[b, i, 1] += _DELTAS[a, 1]
             if a == LOAD:
@@ -399,7 +451,15 @@ def step_kernel(
                 else:
                     load_count[b, i] += 1
                 if load_count[b, i] >= loading_steps:
-                    status[b, i] = IDLE
+                    tasks_done[b, i] += 1
+                    task_done_out[b, i] = True
+                    if lifelong:
+                        status[b, i] = MOVING
+                        load_count[b, i] = 0
+                        since[b, i] = 0
+                        _next_goal(b, i, width, pos, goals, labels, free_cells, num_free, task_rng)
+                    else:
+                        status[b, i] = IDLE
             r = 0.0
             if status[b, i] == MOVING:
                 r = -1.0
@@ -410,6 +470,8 @@ def step_kernel(
             if penalized[i]:
                 r += penalty
             reward_out[b, i] = r
+        for i in range(k, n):
+            task_done_out[b, i] = False
         t[b] += 1
         terminated[b] = all_idle
         truncated[b] = (not all_idle) and t[b] >= max_steps

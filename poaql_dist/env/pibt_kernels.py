@@ -291,6 +291,7 @@ def resolve_pibt(
     valid: np.ndarray,
     ranking: np.ndarray,
     tiebreak: np.ndarray,
+    since: np.ndarray,
     width: int,
     act: np.ndarray,
     scratch: np.ndarray,
@@ -304,11 +305,12 @@ def resolve_pibt(
 
     Fixed before planning (they cannot be pushed): loading agents, and moving agents whose
     best-ranked valid action is load (on their goal, about to start it). Then moving agents
-    plan in decreasing priority, then idle agents: in one-shot episodes every moving agent has
-    been moving since the start, so PIBT's "time since the last goal" is equal for all and the
-    order is the per-episode `tiebreak` [N] in [0, 1) drawn by the env's generator (fixed for
-    the episode, as PIBT's guarantee needs). An agent that stays executes its best-ranked
-    staying action (stop or load).
+    plan in decreasing priority, then idle agents. The priority is PIBT's: `since` [N], the
+    steps since the agent's task began, then the per-episode `tiebreak` [N] in [0, 1) drawn
+    by the env's generator (fixed for the episode, as PIBT's guarantee needs). In one-shot
+    episodes every moving agent has been moving since the start, so `since` is equal for all
+    and the tie-break alone orders them; in lifelong ones an agent that just got a new task
+    goes last. An agent that stays executes its best-ranked staying action (stop or load).
 
     Rules of PIBT itself (docs/env.md): an idle agent (task done) keeps its cell unless
     pushed: its own cell is its first candidate, its ranked moves follow (the ways it may be
@@ -359,20 +361,23 @@ def resolve_pibt(
         if status[i] == LOADING or first == LOAD:
             nxt[i] = cur[i]
             occ_next[cur[i]] = i
-        # Moving agents first (larger tie-break first), then idle ones.
-        order_key[i] = (2.0 if status[i] == IDLE else 0.0) - tiebreak[i]
+        order_key[i] = -tiebreak[i]
+    # Moving agents first, longest since their task began first, then by tie-break (larger
+    # first); then idle ones. Two stable sorts, so that equal `since` leaves the tie-break's
+    # order exactly as it is (no sum of the two that rounding could tie).
+    by_tiebreak = np.argsort(order_key)
+    for i in range(n):
+        order_key[i] = (1e9 if status[i] == IDLE else 0.0) - since[i]
+    order = by_tiebreak[np.argsort(order_key[by_tiebreak], kind="mergesort")]
     if rules & PIBT_LEAD:
-        first_agent = -1
-        for i in range(n):
+        for k in range(n):  # the first moving agent in that order that is free to move
+            i = order[k]
             if status[i] == MOVING and nxt[i] < 0:
-                if first_agent < 0 or tiebreak[i] > tiebreak[first_agent]:
-                    first_agent = i
-        if first_agent >= 0:
-            _sort_by_distance(first_agent, cand, ncand, goal_maps[first_agent], False)
+                _sort_by_distance(i, cand, ncand, goal_maps[i], False)
+                break
     pibt_plan(
-        np.argsort(order_key), cur, cand, ncand, occ_now, occ_next, nxt, stack,
-        rules, status, goal_maps, width,
-    )  # fmt: skip
+        order, cur, cand, ncand, occ_now, occ_next, nxt, stack, rules, status, goal_maps, width
+    )
     for i in range(n):
         # The executed action is the move onto the planned cell (the swap rule may reorder an
         # agent's cells, so they are read back by geometry, not by position in its list).

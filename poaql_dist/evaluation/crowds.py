@@ -72,6 +72,8 @@ class CrowdJob:
     case: EvalCase
     episodes: int
     out: Path
+    tasks: str = "one_shot"
+    """env.tasks of every play (the lifelong experiment's plans say `lifelong`)."""
 
     @property
     def unfinished_out(self) -> Path:
@@ -89,6 +91,8 @@ class CrowdPlan:
     cases: tuple[EvalCase, ...] = field(default_factory=tuple)
     only: tuple[str, ...] = ()
     """Run only the jobs of these plays (keys or policy names); all when empty."""
+    tasks: str = "one_shot"
+    """env.tasks put into every play (evaluation/lifelong.py: `lifelong`)."""
 
     def jobs(self, only: bool = True) -> list[CrowdJob]:
         """Every (play, case) job; with `only`, those of `self.only` (the eval stage's
@@ -100,7 +104,7 @@ class CrowdPlan:
                 continue
             for case in self.cases:
                 path = self.root / "eval" / play.key / f"{case.name}.parquet"
-                out.append(CrowdJob(play, case, self.episodes, path))
+                out.append(CrowdJob(play, case, self.episodes, path, self.tasks))
         return out
 
 
@@ -126,7 +130,10 @@ def run_job(job: CrowdJob) -> tuple[str, float]:
         p.checkpoint,
         name=p.name,
         conflict_mode=p.mode,
-        env_overrides=dict(p.overrides),
+        env_overrides={
+            **dict(p.overrides),
+            **({"tasks": job.tasks} if job.tasks != "one_shot" else {}),
+        },
     )
     left: list[dict[str, Any]] = []
     rows = evaluate_case(
@@ -183,13 +190,13 @@ def collect(plan: CrowdPlan) -> tuple[Any, Any]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from poaql_dist.evaluation.runner import EPISODE_SCHEMA
+    from poaql_dist.evaluation.runner import EPISODE_SCHEMA, in_episode_schema
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
 
     eps, left = [], []
     for job in plan.jobs(only=False):
         if job.out.is_file():
-            eps.append(pq.read_table(job.out).cast(EPISODE_SCHEMA))
+            eps.append(in_episode_schema(pq.read_table(job.out)))
             left.append(pq.read_table(job.unfinished_out).cast(UNFINISHED_SCHEMA))
     empty_e, empty_u = EPISODE_SCHEMA.empty_table(), UNFINISHED_SCHEMA.empty_table()
     return (
@@ -316,12 +323,12 @@ def read_rows(artifacts: Path) -> tuple[Any, Any] | None:
     the folder holds none."""
     import pyarrow.parquet as pq
 
-    from poaql_dist.evaluation.runner import EPISODE_SCHEMA
+    from poaql_dist.evaluation.runner import in_episode_schema
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
 
     if not (artifacts / "episodes.parquet").is_file():
         return None
-    episodes = pq.read_table(artifacts / "episodes.parquet").cast(EPISODE_SCHEMA)
+    episodes = in_episode_schema(pq.read_table(artifacts / "episodes.parquet"))
     unfinished = pq.read_table(artifacts / "unfinished.parquet").cast(UNFINISHED_SCHEMA)
     return episodes, unfinished
 

@@ -64,6 +64,11 @@ EPISODE_SCHEMA = pa.schema(
         ("length", pa.int64()),
         ("terminated", pa.bool_()),
         ("wall_s_per_step", pa.float64()),
+        # Since lifelong tasks (null in files from before): env.tasks of the play, the tasks
+        # completed in the episode and their rate per step.
+        ("tasks_mode", pa.string()),
+        ("tasks", pa.int64()),
+        ("throughput", pa.float64()),
     ]
 )
 
@@ -168,6 +173,9 @@ def evaluate_case(
                     "length": s.length,
                     "terminated": s.terminated,
                     "wall_s_per_step": wall_per_step,
+                    "tasks_mode": config.tasks,
+                    "tasks": s.tasks,
+                    "throughput": s.throughput,
                 }
             )
         if progress is not None:
@@ -206,9 +214,23 @@ def summarize(table: pa.Table) -> list[dict[str, Any]]:
                 "soc_over_lb": _mean(wins),
                 "makespan": _mean([r["makespan"] for r in rows]),
                 "wall_s_per_step": _mean([r["wall_s_per_step"] for r in rows]),
+                **_task_figures(rows),
             }
         )
     return out
+
+
+def _task_figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Lifelong figures of a group: throughput (tasks per step, mean over episodes) and tasks
+    per agent; the mode is `one_shot` for rows from before the column existed."""
+    mode = rows[0].get("tasks_mode") or "one_shot"
+    if any(r.get("tasks") is None for r in rows):
+        return {"tasks_mode": mode, "throughput": math.nan, "tasks_per_agent": math.nan}
+    return {
+        "tasks_mode": mode,
+        "throughput": _mean([r["throughput"] for r in rows]),
+        "tasks_per_agent": _mean([r["tasks"] / r["agents"] for r in rows]),
+    }
 
 
 def _fmt(value: float, spec: str) -> str:
@@ -228,9 +250,11 @@ def summary_markdown(summary: list[dict[str, Any]]) -> str:
             f"## {case}: {r0['height']}x{r0['width']}, density {r0['density']:g}, "
             f"{r0['agents']} agents, {r0['episodes']} episodes",
             "",
-            head,
-            "|---|---|---|---|---|---|---|",
         ]
+        if all(r.get("tasks_mode") == "lifelong" for r in rows):
+            lines += _lifelong_lines(rows)
+            continue
+        lines += [head, "|---|---|---|---|---|---|---|"]
         for r in rows:
             lines.append(
                 f"| {r['policy']} | {_fmt(r['soc'], '.1f')} | {_fmt(r['complete_rate'], '.2f')} "
@@ -241,6 +265,25 @@ def summary_markdown(summary: list[dict[str, Any]]) -> str:
             lines.append(f"| paper {method} | {soc:g} | {complete:g} | {success:g} | | | |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _lifelong_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """A lifelong case's table: throughput first; 'agents with a task' is the complete rate
+    (the share of agents that finished one task or more: none frozen when it is 1)."""
+    lines = [
+        "Lifelong tasks: throughput = tasks completed per step (mean over episodes).",
+        "",
+        "| method | throughput | tasks / agent | agents with a task | all agents | wall ms/step |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['policy']} | {_fmt(r['throughput'], '.3f')} | "
+            f"{_fmt(r['tasks_per_agent'], '.2f')} | {_fmt(r['complete_rate'], '.3f')} | "
+            f"{_fmt(r['success_rate'], '.2f')} | {_fmt(1e3 * r['wall_s_per_step'], '.3f')} |"
+        )
+    lines.append("")
+    return lines
 
 
 def _json_safe(row: dict[str, Any]) -> dict[str, Any]:
@@ -333,9 +376,16 @@ def read_episodes(files: Sequence[str | Path]) -> pa.Table:
     """Episode rows of several parquet files in one table, in EPISODE_SCHEMA."""
     if not files:
         raise ValueError("read_episodes: no episode files given")
-    return pa.concat_tables(
-        pq.read_table(f).select(EPISODE_SCHEMA.names).cast(EPISODE_SCHEMA) for f in files
-    )
+    return pa.concat_tables(in_episode_schema(pq.read_table(f)) for f in files)
+
+
+def in_episode_schema(table: pa.Table) -> pa.Table:
+    """A stored episodes table in EPISODE_SCHEMA: columns added since it was written (the
+    lifelong ones) are null."""
+    for field in EPISODE_SCHEMA:
+        if field.name not in table.column_names:
+            table = table.append_column(field, pa.nulls(table.num_rows, field.type))
+    return table.select(EPISODE_SCHEMA.names).cast(EPISODE_SCHEMA)
 
 
 def combine(out_dirs: Sequence[str | Path]) -> pa.Table:

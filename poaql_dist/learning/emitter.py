@@ -41,6 +41,11 @@ class EmitterSpec:
     """Emit one joint sample per env step (VDN) instead of per-agent samples."""
     bootstrap_greedy: bool = False
     """Bootstrap from the greedy action at t+T instead of the executed one."""
+    lifelong: bool = False
+    """env.tasks = lifelong: an agent's returns end with its task (docs/learning.md, "Lifelong
+    tasks"): a window is cut at the step that completes the agent's task, whose reward (the
+    next task's first -1) and everything after it are left out, and its bootstrap is 0, as
+    in a one-shot episode where the agent would now be idle."""
     learn_proposed: bool = False
     """Learn the proposed action instead of the executed one (conflict mode `penalty`, see
     docs/learning.md): the -5 belongs to the move that caused the conflict. Recording the
@@ -59,6 +64,7 @@ class SampleEmitter:
         self.action = np.zeros((self.slots, b, n), np.int8)
         self.greedy = np.zeros((self.slots, b, n), np.int8)
         self.reward = np.zeros((self.slots, b, n), np.float32)
+        self.task_done = np.zeros((self.slots, b, n), np.bool_)
         self.step = np.zeros(b, np.int64)  # steps executed in the current episode
         self._store_obs(np.arange(b), first_obs)
 
@@ -82,6 +88,7 @@ class SampleEmitter:
         self.action[slot, b_all] = res.proposed if spec.learn_proposed else res.actions
         self.greedy[slot, b_all] = greedy
         self.reward[slot, b_all] = res.rewards
+        self.task_done[slot, b_all] = False if res.task_done is None else res.task_done
         parts: list[tuple[EgoSamples | None, AltSamples | None]] = []
 
         # Full windows: t = u - T, bootstrapping from (O^u, A^u) in the ring.
@@ -145,13 +152,21 @@ class SampleEmitter:
         k = np.arange(t_len)
         r_slots = (start[:, None] + k[None, :]) % self.slots  # [R, T]
         rewards = self.reward[r_slots, envs[:, None]]  # [R, T, N]
-        rewards = np.where((k[None, :] < steps[:, None])[..., None], rewards, 0.0)
+        r, n = rewards.shape[0], self.agents
+        # Steps of each (window, agent) that count, and its bootstrap discount: [R, N].
+        agent_steps = np.repeat(steps[:, None], n, 1)
+        agent_discount = np.repeat(discount[:, None], n, 1)
+        if spec.lifelong:  # cut at the step that completes the agent's task
+            done = self.task_done[r_slots, envs[:, None]] & (k[None, :] < steps[:, None])[..., None]
+            cut = done.any(1)
+            agent_steps = np.where(cut, done.argmax(1), agent_steps)
+            agent_discount = np.where(cut, 0.0, agent_discount).astype(np.float32)
+        rewards = np.where(k[None, :, None] < agent_steps[:, None, :], rewards, 0.0)
         if spec.team_reward:
             rewards = np.repeat(rewards.sum(-1, keepdims=True), self.agents, -1)
         # Returns per (window, agent): [R, N].
-        r, n = rewards.shape[0], self.agents
         flat = rewards.transpose(0, 2, 1).reshape(r * n, t_len)
-        ret = n_step_return(flat, np.repeat(steps, n), spec.gamma).reshape(r, n)
+        ret = n_step_return(flat, agent_steps.reshape(-1), spec.gamma).reshape(r, n)
 
         if spec.joint:
             ego = EgoSamples(
@@ -173,7 +188,7 @@ class SampleEmitter:
             obs=rec.select(w_idx, i_idx),
             action=act[w_idx, i_idx],
             ret=ret[w_idx, i_idx],
-            discount=discount[w_idx],
+            discount=agent_discount[w_idx, i_idx],
             next_obs=boot_rec.select(w_idx, i_idx),
             next_action=boot_act[w_idx, i_idx],
         )
@@ -194,7 +209,7 @@ class SampleEmitter:
             relative=(pos[w_idx, j_idx] - pos[w_idx, i_idx]).astype(np.int16),
             action=act[w_idx, i_idx],
             ret=ret[w_idx, j_idx],
-            discount=discount[w_idx],
+            discount=agent_discount[w_idx, j_idx],
             next_obs=boot_rec.select(w_idx, j_idx),
             next_relative=(next_pos[w_idx, j_idx] - next_pos[w_idx, i_idx]).astype(np.int16),
             observed=observed,

@@ -18,4 +18,5 @@ def emitter_spec(cfg: Config) -> EmitterSpec:
         joint=m.joint,
         bootstrap_greedy=t.bootstrap == "greedy",
         learn_proposed=cfg.env.conflict_mode == "penalty",
+        lifelong=cfg.env.tasks == "lifelong",
     )

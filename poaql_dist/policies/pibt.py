@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
-from poaql_dist.env.distances import distance_maps
+from poaql_dist.env.distances import bfs_distances, distance_maps
 from poaql_dist.env.pibt_kernels import pibt_plan
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, LOAD, LOADING, MOVING, STOP
 from poaql_dist.policies.selection import rank_actions
@@ -146,8 +146,9 @@ class PIBTPolicy:
     """PIBT as a reference policy; keeps per-env priorities and BFS maps across steps.
 
     BFS distance maps are computed once per instance (recomputed when `env.instances[b]` is
-    a different object); priorities restart when an env starts a new episode (new instance
-    object or `env.t[b] == 0`).
+    a different object), and for an agent whose goal changed (lifelong tasks); priorities
+    restart when an env starts a new episode (new instance object or `env.t[b] == 0`), and an
+    agent's elapsed term when it gets a new goal (PIBT: time since the last goal reached).
     """
 
     def __init__(self, seed: int = 0) -> None:
@@ -158,6 +159,7 @@ class PIBTPolicy:
         self._elapsed = np.zeros((0, 0), dtype=np.float64)
         self._base = np.zeros((0, 0), dtype=np.float64)
         self._scratch = np.zeros((2, 0), dtype=np.int64)
+        self._goals = np.zeros((0, 0, 2), dtype=np.int64)  # the goals the maps were made for
 
     def _prepare(self, env: WarehouseEnv) -> None:
         b, n = env.status.shape
@@ -169,6 +171,7 @@ class PIBTPolicy:
             self._elapsed = np.zeros((b, n), dtype=np.float64)
             self._base = np.zeros((b, n), dtype=np.float64)
             self._scratch = np.full((2, h * w), -1, dtype=np.int64)
+            self._goals = np.full((b, n, 2), -1, dtype=np.int64)
         at_goal = (env.pos == env.goals).all(-1)
         for e in range(b):
             inst = env.instances[e]
@@ -176,6 +179,13 @@ class PIBTPolicy:
             if self._cached[e] is not inst:
                 self._dist[e, :k] = distance_maps(inst.obstacles, inst.goals).reshape(k, h * w)
                 self._cached[e] = inst
+                self._goals[e] = env.goals[e]
+            moved = np.flatnonzero((env.goals[e, :k] != self._goals[e, :k]).any(-1))
+            for i in moved:  # lifelong: a new goal, a new map and a fresh elapsed term
+                goal = (int(env.goals[e, i, 0]), int(env.goals[e, i, 1]))
+                self._dist[e, i] = bfs_distances(inst.obstacles, goal).reshape(-1)
+                self._goals[e, i] = env.goals[e, i]
+                self._elapsed[e, i] = 0.0
             if self._episode[e] is not inst or env.t[e] == 0:
                 self._episode[e] = inst
                 self._elapsed[e] = 0.0

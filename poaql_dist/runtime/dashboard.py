@@ -29,6 +29,7 @@ CHARTS = (
     ("eval_soc", "eval sum of costs", "steps"),
     ("eval_complete_rate", "eval complete rate", "share of tasks"),
     ("eval_success_rate", "eval success rate", "share of episodes"),
+    ("eval_throughput", "eval throughput", "tasks / step"),
     ("replay_ego", "replay size (egoistic)", "samples"),
 )
 

@@ -198,6 +198,8 @@ def greedy_evaluation(cfg: Config, weights: dict[str, np.ndarray], instances) ->
         "eval_soc": soc,
         "eval_complete_rate": float(np.mean([e.complete_rate for e in episodes])),
         "eval_success_rate": float(np.mean([e.success for e in episodes])),
+        # Tasks completed per step (the lifelong figure; one-shot: tasks over episode steps).
+        "eval_throughput": float(np.mean([e.throughput for e in episodes])),
     }
 
 
@@ -494,6 +496,8 @@ class Trainer:
             if self.last_eval
             else ""
         )
+        if self.last_eval and self.cfg.env.tasks == "lifelong":
+            ev += f" throughput {row['eval_throughput']:.3f}"
         print(
             f"[{wall:7.0f}s] steps {c.env_steps:>9,} | {row['env_steps_per_s']:6.0f} env-steps/s "
             f"{row['updates_per_s']:5.1f} upd/s | eps {row['epsilon']:.3f} | loss {row['loss']:.4f} "
@@ -503,7 +507,7 @@ class Trainer:
         )
 
 
-EVAL_KEYS = ("eval_soc", "eval_complete_rate", "eval_success_rate")
+EVAL_KEYS = ("eval_soc", "eval_complete_rate", "eval_success_rate", "eval_throughput")
 QUALITY_KEYS = ("quality_minute", "quality_env_steps", "quality_updates")
 
 

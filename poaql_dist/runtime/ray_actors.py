@@ -283,6 +283,7 @@ class _CoordinatorActor(Coordinator):
         "epsilon",
         "eval_complete_rate",
         "eval_success_rate",
+        "eval_throughput",
         "learner_idle",
     )
 

@@ -77,6 +77,8 @@ class Limits:
     num_envs: int
     n_step: int
     horizon: int
+    lifelong: bool
+    """env.tasks = lifelong: many tasks per agent, episodes end at the horizon only."""
     joint: bool
     altruistic: bool
     moving_only: bool
@@ -183,6 +185,7 @@ def _limits(cfg: Config) -> Limits:
         num_envs=t.num_envs,
         n_step=t.n_step,
         horizon=e.horizon,
+        lifelong=e.tasks == "lifelong",
         joint=spec.joint,
         altruistic=spec.altruistic,
         moving_only=not spec.all_statuses and not spec.joint,
@@ -627,6 +630,7 @@ def _episode_fields(lim: Limits) -> dict[str, Callable[[Any], bool]]:
         "lower_bound": _int_in(0, n * lim.height * lim.width),
         "terminated": lambda v: isinstance(v, bool),
         "agents": _int_in(1, n),
+        "tasks": _int_in(0, n * h),
     }
 
 
@@ -635,7 +639,14 @@ EPISODE_RULES: dict[str, Callable[[dict[str, Any], Limits], bool]] = {
     "whole agents": lambda e, lim: abs(e["complete_rate"] * e["agents"]
                                        - round(e["complete_rate"] * e["agents"])) < 1e-6,
     "success = all complete": lambda e, lim: e["success"] == (e["complete_rate"] == 1.0),
-    "terminated = success": lambda e, lim: e["terminated"] == e["success"],
+    # One-shot: a task per agent, and all done ends the episode. Lifelong: every agent that
+    # completed one task or more counts; the horizon alone ends an episode.
+    "tasks = complete agents": lambda e, lim: lim.lifelong or e["tasks"] == round(
+        e["complete_rate"] * e["agents"]),
+    "tasks >= complete agents": lambda e, lim: e["tasks"] >= round(
+        e["complete_rate"] * e["agents"]),
+    "terminated = success": lambda e, lim: (not e["terminated"]) if lim.lifelong
+                                          else e["terminated"] == e["success"],
     "truncated at the horizon": lambda e, lim: e["terminated"] or e["length"] == lim.horizon,
     "makespan <= length <= soc bound": lambda e, lim: (
         e["makespan"] <= e["length"] and e["makespan"] <= e["soc"] <= e["agents"] * e["length"]

@@ -19,7 +19,9 @@ Schema versions (a message of any other version is rejected with reason `schema`
     2: every agent record also carries `goal_dist` (int16 [..., 5]), the BFS distances to the
        agent's goal from its 4 neighbour cells and its own (`env.batched.AgentObs`);
     3: every episode's statistics also carry `agents`, the episode's agent count (a source's
-       `agents` range leaves the env's slots above it empty; docs/env.md, "Agent slots").
+       `agents` range leaves the env's slots above it empty; docs/env.md, "Agent slots"), and
+       `tasks`, the tasks completed (one per complete agent, or many under env.tasks =
+       lifelong).
 """
 
 from __future__ import annotations
