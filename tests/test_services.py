@@ -455,27 +455,11 @@ def test_resource_requests_the_cluster_cannot_meet_are_refused_at_start() -> Non
     check_resources(load_config(None, []), {"CPU": 2.0})
 
 
-def test_a_worker_whose_last_k_chunks_were_all_rejected_is_restarted_once(cfg: Config) -> None:
-    """RayParts' decision, driven with shard stats and fakes for Ray (no Ray needed)."""
-    from types import SimpleNamespace
+def test_a_worker_whose_last_k_chunks_were_all_rejected_is_restarted_once() -> None:
+    """The supervisor's decision (runtime/supervisor.py), driven with shard stats: no Ray."""
+    from poaql_dist.runtime.supervisor import Supervisor
 
-    from poaql_dist.config import load_config
-    from poaql_dist.runtime.distributed import RayParts
-
-    calls: list[tuple[str, object]] = []
-
-    def remote(name: str):
-        return SimpleNamespace(remote=lambda *a: calls.append((name, a)))
-
-    parts = RayParts.__new__(RayParts)
-    parts.cfg = load_config(None, ["runtime.max_rejected_chunks=4"])
-    parts.workers = ["actor-0", "actor-1"]
-    parts.coordinator = SimpleNamespace(
-        worker_restarted=remote("worker_restarted"), set_rejected=remote("set_rejected")
-    )
-    parts.ray = SimpleNamespace(kill=lambda actor, no_restart: calls.append(("kill", actor)))
-    parts.rejected, parts.rejected_by_reason, parts.rejection_restarts = 0, {}, 0
-    parts._rejected_at_restart = {}
+    sup = Supervisor(workers=2, ranks=1, max_rejected_chunks=4)
 
     def shard(streaks: dict, by_worker: dict, reasons: dict) -> dict:
         total = sum(reasons.values())
@@ -484,19 +468,33 @@ def test_a_worker_whose_last_k_chunks_were_all_rejected_is_restarted_once(cfg: C
 
     # Worker 1 (chunk id 2): 3 rejected in a row on one shard, 1 on the other: 4 = K.
     stats = [shard({2: 3}, {2: 3}, {"view": 3}), shard({2: 1, 1: 0}, {2: 1}, {"ret": 1})]
-    parts._restart_rejected_workers(stats)
-    assert ("kill", "actor-1") in calls and ("kill", "actor-0") not in calls
-    assert parts.rejection_restarts == 1 and parts.rejected == 4
-    assert parts.rejected_by_reason == {"view": 3, "ret": 1}
-    assert ("set_rejected", ({"view": 3, "ret": 1},)) in calls
-    # The same streak, seen again before the restarted worker sent anything: no second kill.
-    calls.clear()
-    parts._restart_rejected_workers(stats)
-    assert not [c for c in calls if c[0] == "kill"] and parts.rejection_restarts == 1
+    assert sup.rejected_workers(stats) == [1]
+    assert sup.rejection_restarts == 1 and sup.rejected == 4
+    assert sup.rejected_by_reason == {"view": 3, "ret": 1}
+    # The same streak, seen again before the restarted worker sent anything: no second restart.
+    assert sup.rejected_workers(stats) == [] and sup.rejection_restarts == 1
     # A worker whose latest chunk on one shard was accepted (streak 0 there) is left alone.
-    calls.clear()
-    parts._restart_rejected_workers([shard({1: 9}, {1: 9}, {"view": 9}), shard({1: 0}, {}, {})])
-    assert not [c for c in calls if c[0] == "kill"]
+    assert sup.rejected_workers([shard({1: 9}, {1: 9}, {"view": 9}), shard({1: 0}, {}, {})]) == []
+
+
+def test_the_supervisor_restarts_failed_workers_and_rebuilds_the_group() -> None:
+    from poaql_dist.runtime.supervisor import GroupFailed, Rebuild, RunEnded, Supervisor
+
+    sup = Supervisor(workers=2, ranks=3, max_rejected_chunks=4, max_group_rebuilds=2)
+    assert not sup.worker_ended(0, RunEnded.FINISHED)  # stopped: nothing to do
+    assert sup.worker_ended(1, RunEnded.PROCESS_DIED) and sup.worker_ended(1, RunEnded.TASK_FAILED)
+    assert sup.worker_failures == 2
+    assert sup.ranks_ended([], builds=1) is None
+    assert sup.ranks_ended([(0, RunEnded.FINISHED)], builds=1) is None
+    # Rank 2's process died, rank 0's collective failed with it: one rebuild, rank 2 counts.
+    assert sup.ranks_ended(
+        [(0, RunEnded.TASK_FAILED), (2, RunEnded.PROCESS_DIED)], builds=1
+    ) == Rebuild((2,))
+    # No process died (a collective timed out): the first failed rank counts the restart.
+    assert sup.ranks_ended([(1, RunEnded.TASK_FAILED)], builds=2) == Rebuild((1,))
+    assert sup.rank_restarts == [0, 1, 1]
+    with pytest.raises(GroupFailed, match="failed 2 times"):
+        sup.ranks_ended([(0, RunEnded.PROCESS_DIED)], builds=3)
 
 
 def test_one_resource_rule_sums_every_actor_request() -> None:

@@ -18,6 +18,7 @@ import numpy as np
 
 from poaql_dist.config import Config, ConfigError, resources_needed
 from poaql_dist.runtime.driver import Counters, Progress, Trainer
+from poaql_dist.runtime.supervisor import Rebuild, RunEnded, Supervisor
 
 
 def check_resources(cfg: Config, available: dict[str, float]) -> None:
@@ -51,8 +52,10 @@ def check_resources(cfg: Config, available: dict[str, float]) -> None:
 
 
 class RayParts:
+    """The driver's parts on Ray: actors started by `ray_actors`, polled once a second, and
+    their failures handled as the plain `Supervisor` decides."""
+
     POLL_S = 1.0
-    MAX_GROUP_REBUILDS = 5
 
     def __init__(self, cfg: Config, counters: Counters, run_dir: Path) -> None:
         from poaql_dist.runtime import ray_actors
@@ -103,12 +106,12 @@ class RayParts:
         self.group = ray_actors.LearnerGroup(cfg)
         self.worker_runs: dict[int, Any] = {}
         self.learner_runs: list[Any] = []
-        self.rank_restarts = [0] * cfg.runtime.learners
+        self.supervisor = Supervisor(
+            workers=len(self.workers),
+            ranks=cfg.runtime.learners,
+            max_rejected_chunks=cfg.runtime.max_rejected_chunks,
+        )
         self.rank_stats: list[dict[str, Any]] = [{} for _ in range(cfg.runtime.learners)]
-        self.rejected = 0
-        self.rejected_by_reason: dict[str, int] = {}
-        self.rejection_restarts = 0
-        self._rejected_at_restart: dict[int, int] = {}
         self.last_idle = float("nan")
         self.last_drain = time.perf_counter()
         self.url = ray.get(self.coordinator.url.remote())
@@ -151,56 +154,45 @@ class RayParts:
         self._state = {"learner": learner_state}
         self.group.build(self._state)
 
-    def _supervise(self) -> None:
+    def _ended(self, ref: Any) -> RunEnded | None:
+        """How an actor's `run()` ended (None: still running). A learner's LearnerDiverged
+        propagates: the guard's verdict stops the run with its one-line error."""
         from poaql_dist.learning.learner import LearnerDiverged
 
         ray = self.ray
+        done, _ = ray.wait([ref], timeout=0)
+        if not done:
+            return None
+        try:
+            ray.get(ref)
+            return RunEnded.FINISHED
+        except LearnerDiverged:  # Ray's error is also an instance of the remote one
+            raise
+        except ray.exceptions.RayActorError:
+            return RunEnded.PROCESS_DIED
+        except ray.exceptions.RayTaskError:
+            return RunEnded.TASK_FAILED
+
+    def _supervise(self) -> None:
         for w, ref in list(self.worker_runs.items()):
-            done, _ = ray.wait([ref], timeout=0)
-            if not done:
-                continue
-            try:
-                ray.get(ref)
-                continue  # finished normally (stop)
-            except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as exc:
-                print(
-                    f"rollout worker {w} failed ({type(exc).__name__}); Ray restarts it",
-                    file=sys.stderr,
-                )
+            how = self._ended(ref)
+            if how is not None and self.supervisor.worker_ended(w, how):
+                print(f"rollout worker {w} failed ({how.value}); Ray restarts it", file=sys.stderr)
                 self.coordinator.worker_restarted.remote(w)
                 self.worker_runs[w] = self.workers[w].run.remote(self.coordinator, self.shards)
-        failed = []
-        for rank, ref in enumerate(self.learner_runs):
-            done, _ = ray.wait([ref], timeout=0)
-            if not done:
-                continue
-            try:
-                ray.get(ref)
-            except LearnerDiverged:
-                raise  # the guard's verdict: stop the run with its one-line error
-            except ray.exceptions.RayActorError:
-                failed.append((rank, True))
-            except ray.exceptions.RayTaskError:
-                failed.append((rank, False))  # e.g. a collective whose peer died
-        if failed:
-            self._rebuild_group(failed)
+        ended = [(rank, how) for rank, ref in enumerate(self.learner_runs)
+                 if (how := self._ended(ref)) is not None]  # fmt: skip
+        rebuild = self.supervisor.ranks_ended(ended, self.group.builds)
+        if rebuild is not None:
+            self._rebuild_group(rebuild)
 
-    def _rebuild_group(self, failed: list[tuple[int, bool]]) -> None:
-        """A rank died (or its collective failed): end every rank, rebuild the group from the
-        latest checkpoint, relaunch. The rank whose process died counts the restart; if no
-        process died, rank 0's does (one failure, one restart)."""
+    def _rebuild_group(self, rebuild: Rebuild) -> None:
+        """End every rank, rebuild the group from the latest checkpoint, relaunch."""
         from poaql_dist.runtime.checkpoint import load_latest
 
-        if self.group.builds > self.MAX_GROUP_REBUILDS:
-            raise RuntimeError(
-                f"the learner group failed {self.MAX_GROUP_REBUILDS} times; stopping the run"
-            )
-        dead = [rank for rank, died in failed if died] or [failed[0][0]]
-        for rank in dead:
-            self.rank_restarts[rank] += 1
         print(
-            f"learner rank(s) {', '.join(map(str, dead))} failed; rebuilding the group of "
-            f"{self.cfg.runtime.learners} from the latest checkpoint",
+            f"learner rank(s) {', '.join(map(str, rebuild.dead))} failed; rebuilding the group "
+            f"of {self.cfg.runtime.learners} from the latest checkpoint",
             file=sys.stderr,
         )
         self.group.kill()
@@ -211,32 +203,18 @@ class RayParts:
         self.learner_runs = [r.run.remote(self.coordinator, self.shards) for r in self.learners]
 
     def _restart_rejected_workers(self, stats: list[dict[str, Any]]) -> None:
-        """A worker whose last `max_rejected_chunks` chunks were all rejected (by every shard
-        it sent to) is restarted: Ray brings up a fresh process, which the coordinator counts
-        as one restart when it reports."""
-        limit = self.cfg.runtime.max_rejected_chunks
-        by_reason: dict[str, int] = {}
-        for st in stats:
-            for reason, n in st.get("rejected_by_reason", {}).items():
-                by_reason[reason] = by_reason.get(reason, 0) + n
-        self.rejected_by_reason = by_reason
-        self.rejected = sum(st.get("rejected", 0) for st in stats)
-        self.coordinator.set_rejected.remote(by_reason)
-        for w, actor in enumerate(self.workers):
-            wid = w + 1  # chunk ids: worker index + 1 (0 is the serial rollout)
-            streaks = [st.get("rejection_streaks", {}).get(wid, 0) for st in stats]
-            total = sum(st.get("rejected_by_worker", {}).get(wid, 0) for st in stats)
-            fresh = total - self._rejected_at_restart.get(w, 0)  # since the last restart
-            if sum(streaks) >= limit and min(streaks) > 0 and fresh >= limit:
-                print(
-                    f"rollout worker {w}: its last {sum(streaks)} chunks were all rejected "
-                    f"(reasons so far: {by_reason}); restarting it",
-                    file=sys.stderr,
-                )
-                self._rejected_at_restart[w] = total
-                self.rejection_restarts += 1
-                self.coordinator.worker_restarted.remote(w)
-                self.ray.kill(actor, no_restart=False)
+        """Restart the workers the supervisor names for their rejected chunks: Ray brings up
+        a fresh process, which the coordinator counts as one restart when it reports."""
+        restart = self.supervisor.rejected_workers(stats)
+        self.coordinator.set_rejected.remote(self.supervisor.rejected_by_reason)
+        for w in restart:
+            print(
+                f"rollout worker {w}: its last chunks were all rejected (reasons so far: "
+                f"{self.supervisor.rejected_by_reason}); restarting it",
+                file=sys.stderr,
+            )
+            self.coordinator.worker_restarted.remote(w)
+            self.ray.kill(self.workers[w], no_restart=False)
 
     def step(self, epsilon: float) -> Progress:
         ray = self.ray
@@ -278,7 +256,7 @@ class RayParts:
                 "updates_per_s": reply["updates"] / dt,
                 "skipped": reply["skipped_total"],
                 "idle": reply["idle_fraction"],
-                "restarts": self.rank_restarts[rank],
+                "restarts": self.supervisor.rank_restarts[rank],
             }
         self.coordinator.report_learner.remote(
             {"ranks": self.rank_stats, "group_rebuilds": self.learner_restarts}
@@ -315,9 +293,12 @@ class RayParts:
             "learner_idle": self.last_idle,
             "worker_restarts": float(sum(int(w.get("restarts", 0)) for w in status["workers"])),
             "learner_restarts": float(self.learner_restarts),
-            "rejected_chunks": float(self.rejected),
-            "rejection_restarts": float(self.rejection_restarts),
-            **{f"rejected_{k}": float(v) for k, v in sorted(self.rejected_by_reason.items())},
+            "rejected_chunks": float(self.supervisor.rejected),
+            "rejection_restarts": float(self.supervisor.rejection_restarts),
+            **{
+                f"rejected_{k}": float(v)
+                for k, v in sorted(self.supervisor.rejected_by_reason.items())
+            },
             "skipped_updates": float(sum(r.get("skipped", 0) for r in self.rank_stats)),
         }
 
