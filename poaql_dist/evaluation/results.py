@@ -23,7 +23,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from poaql_dist.evaluation import carry, crowds, provenance, tables
+from poaql_dist.evaluation import carry, crowds, lifelong, provenance, tables
 from poaql_dist.evaluation.cases import table3_cases
 from poaql_dist.evaluation.experiment import REFERENCES, Plan, eval_jobs, trained_minutes
 from poaql_dist.evaluation.runner import read_episodes, summarize
@@ -249,6 +249,8 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         *(b for _, b in table_blocks),
         # Beyond the paper too: the crowd cases, from `poaql experiment crowds`' rows.
         crowds.results_block(plan.artifacts / "crowds", crowds.CrowdPlan().report, out),
+        # ... and the lifelong cases, from `poaql experiment lifelong`' rows.
+        lifelong.results_block(plan.artifacts / "lifelong", lifelong.REPORT, out),
         tables.incomplete_block([f"{j.policy}/{j.case.name}" for j in eval_jobs(plan)]),
         tables.notes_block(notes),  # after the numbers: readers look at the tables first
     ]
