@@ -538,3 +538,30 @@ def test_a_forged_array_length_inside_a_real_message_is_rejected(poaql) -> None:
     assert _reason(cfg, forged) == "size"
     lim = validation.limits_of(cfg)
     assert _reason(cfg, b"\x00" * (lim.max_payload + 1)) == "size"
+
+
+@pytest.mark.parametrize("method", ["poaql", "iql-penalty"])
+def test_lifelong_chunks_pass_and_a_goal_change_without_the_cut_is_rejected(method: str) -> None:
+    """Lifelong tasks: samples cut at a task's completion (discount 0) show the next task in
+    next_obs, a new goal and moving again; the validator accepts exactly those."""
+    cfg = _cfg(method, "env.tasks=lifelong", "env.max_steps=40", "env.loading_steps=1")
+    chunks = _chunks(cfg, 12)
+    cut = 0
+    for chunk in chunks:
+        decode_chunk(cfg, encode_chunk(chunk))  # every real chunk is accepted
+        ego = chunk.ego
+        assert ego is not None
+        goal = ego.obs.position + ego.obs.goal_offset
+        next_goal = ego.next_obs.position + ego.next_obs.goal_offset
+        moved = (goal != next_goal).any(-1)
+        assert (ego.discount[moved] == 0).all()  # a new goal only where the window was cut
+        cut += int(moved.sum())
+    assert cut > 0
+    # The same sample with its discount forged back to 1: rejected.
+    chunk = next(c for c in chunks if c.ego is not None and (c.ego.discount == 0).any())
+    k = int(np.flatnonzero(chunk.ego.discount == 0)[0])
+    goal = chunk.ego.obs.position[k] + chunk.ego.obs.goal_offset[k]
+    if (goal == chunk.ego.next_obs.position[k] + chunk.ego.next_obs.goal_offset[k]).all():
+        pytest.skip("the first cut sample kept its goal (a one-shot-like end)")
+    chunk.ego.discount[k] = 1.0
+    assert _reason(cfg, encode_chunk(chunk)) == "same_agent"

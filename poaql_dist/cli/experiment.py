@@ -155,7 +155,7 @@ def _crowds(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         raise UserError(f"{flag}: {exc}") from None
     extra = tuple(_play(p, checkpoints) for p in args.play)
-    default_root = "runs/lifelong" if is_lifelong else "runs/crowds"
+    default_root = "runs/lifelong-eval" if is_lifelong else "runs/crowds"
     root = Path(default_root if args.root == "runs/paper" else args.root)
     common = dict(
         root=root,

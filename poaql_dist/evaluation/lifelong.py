@@ -46,7 +46,7 @@ def plays(checkpoints: Sequence[tuple[str, str]], extra: Sequence[Play] = ()) ->
 
 def plan(**kw: Any) -> crowds.CrowdPlan:
     """A crowd plan for the lifelong cases: their defaults, tasks = lifelong."""
-    kw.setdefault("root", Path("runs/lifelong"))
+    kw.setdefault("root", Path("runs/lifelong-eval"))  # not runs/lifelong: the recipe's run
     kw.setdefault("report", REPORT)
     kw.setdefault("artifacts", ARTIFACTS)
     kw.setdefault("episodes", 10)
@@ -138,7 +138,7 @@ def plot_throughput(episodes: Any, out: Path) -> Path:
     from poaql_dist.evaluation.runner import summarize
 
     summary = summarize(episodes)
-    maps = list(dict.fromkeys(_map_of(r) for r in summary))
+    maps = list(dict.fromkeys(_map_of(r) for r in summary)) or ["(no rows)"]
     fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 4.2), squeeze=False)
     for ax, name in zip(axes[0], maps, strict=True):
         rows = [r for r in summary if _map_of(r) == name]

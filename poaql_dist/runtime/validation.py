@@ -478,13 +478,19 @@ def _flat(rec: AgentRecord, joint: bool) -> AgentRecord:
 
 def _same_agent(kind: str, s: Any, lim: Limits) -> None:
     """obs and next_obs are one agent n <= T steps apart in one episode: same goal, a status
-    that never goes back (moving -> loading -> idle), at most T moves."""
+    that never goes back (moving -> loading -> idle), at most T moves. Under lifelong tasks a
+    window that holds the completion of the agent's task is cut there (discount 0, no
+    bootstrap; docs/learning.md): its next_obs shows the next task, a new goal and moving
+    again, so only uncut samples must keep the goal and the status order."""
     a, b = _flat(s.obs, lim.joint), _flat(s.next_obs, lim.joint)
     goal_a = a.position + a.goal_offset.astype(np.int32)
     goal_b = b.position + b.goal_offset.astype(np.int32)
-    _fail("same_agent", f"{kind}.next_obs.goal_offset", goal_a != goal_b, goal_b,
-          "the goal moved between t and t+n")  # fmt: skip
-    _fail("same_agent", f"{kind}.next_obs.status", b.status < a.status, b.status,
+    same_task = np.asarray(s.discount) > 0 if lim.lifelong else np.ones(len(a.status), bool)
+    if lim.joint:
+        same_task = np.repeat(same_task, len(a.status) // max(len(same_task), 1))
+    _fail("same_agent", f"{kind}.next_obs.goal_offset", (goal_a != goal_b) & same_task[:, None],
+          goal_b, "the goal moved between t and t+n")  # fmt: skip
+    _fail("same_agent", f"{kind}.next_obs.status", (b.status < a.status) & same_task, b.status,
           "status went back")  # fmt: skip
     d = b.position - a.position.astype(np.int32)
     steps = np.abs(d[:, 0]) + np.abs(d[:, 1])
@@ -511,8 +517,10 @@ def _actions_valid(kind: str, s: Any, lim: Limits) -> None:
 
 
 def _terminal(kind: str, s: Any, lim: Limits) -> None:
-    """Discount 0 means the episode terminated: every agent is idle at t+n."""
-    if lim.discounts[1:] and lim.discounts[1] > 0:
+    """Discount 0 means the episode terminated: every agent is idle at t+n. (Not under
+    lifelong tasks, which never terminate: there discount 0 is the cut at a task's end, and
+    the agent moves on to the next task.)"""
+    if lim.discounts[1:] and lim.discounts[1] > 0 and not lim.lifelong:
         status = s.next_obs.status.reshape(s.discount.shape[0], -1)
         bad = (s.discount == 0)[:, None] & (status != IDLE)
         _fail("terminal", f"{kind}.next_obs.status", bad, status,
