@@ -3,6 +3,7 @@ render."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -126,3 +127,33 @@ def test_the_crowd_checkpoint_with_the_swap_finishes_every_task_on_the_maze() ->
         chosen.policy, map_case(maze, 96), 4, env=chosen.env, overrides=chosen.overrides
     )
     assert [r["success"] for r in rows] == [True] * 4
+
+
+LIFELONG = ROOT / "poaql-lifelong"
+
+
+@pytest.mark.skipif(not LIFELONG.is_dir(), reason="checkpoints/poaql-lifelong is not committed")
+def test_the_lifelong_checkpoint_delivers_at_least_pibt_on_task_streams() -> None:
+    """checkpoints/poaql-lifelong in its own env (lifelong tasks, the shield with both rules)
+    on the generated warehouse with 128 agents, 128 steps: throughput >= PIBT's on the same
+    instances and task streams, and every agent completes a task (docs/lifelong.md)."""
+    from poaql_dist.evaluation.cases import map_case
+    from poaql_dist.evaluation.play import policy_from
+
+    case = dataclasses.replace(
+        map_case(ROOT.parent / "configs" / "maps" / "warehouse-6-4-2x6-2-2.map", 128),
+        max_steps=128,
+    )
+    mine = policy_from(checkpoint=LIFELONG)
+    assert mine.env.tasks == "lifelong" and (mine.env.pibt_lead, mine.env.pibt_swap) == (True, True)
+    pibt = policy_from("pibt", env_overrides={"tasks": "lifelong"})
+    rows = {
+        name: evaluate_case(c.policy, case, 2, env=c.env, overrides=c.overrides)
+        for name, c in (("mine", mine), ("pibt", pibt))
+    }
+
+    def throughput(name: str) -> float:
+        return float(np.mean([r["throughput"] for r in rows[name]]))
+
+    assert throughput("mine") >= throughput("pibt"), (throughput("mine"), throughput("pibt"))
+    assert all(r["success"] for r in rows["mine"])  # no agent frozen

@@ -154,7 +154,7 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
         os.kill(get_when_up(parts.learner.pid), signal.SIGKILL)
         steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 3, timeout=120)
         assert get_when_up(parts.learner.restored).endswith("ckpt-000000000123.pt")
-        assert parts.learner_restarts == 1 and parts.rank_restarts == [1]
+        assert parts.learner_restarts == 1 and parts.supervisor.rank_restarts == [1]
     finally:
         parts.close()
 
@@ -200,7 +200,7 @@ def test_a_learner_group_of_two_trains_in_lockstep_and_survives_a_killed_rank(
         os.kill(ray.get(parts.learners[1].pid.remote()), signal.SIGKILL)
         after = steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 5)
         assert after["updates"] > 5 and before >= 10
-        assert parts.learner_restarts == 1 and parts.rank_restarts == [0, 1]
+        assert parts.learner_restarts == 1 and parts.supervisor.rank_restarts == [0, 1]
         assert ray.get(parts.learners[0].restored.remote()).endswith("ckpt-000000000777.pt")
         status = ray.get(parts.coordinator.status.remote())
         assert status["learner"]["group_rebuilds"] == 1

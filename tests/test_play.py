@@ -66,6 +66,7 @@ def test_greedy_evaluation_plays_the_learned_policy_to_the_end() -> None:
         "eval_soc": float(np.mean([s.soc for s in stats])),
         "eval_complete_rate": float(np.mean([s.complete_rate for s in stats])),
         "eval_success_rate": float(np.mean([s.success for s in stats])),
+        "eval_throughput": float(np.mean([s.tasks / s.length for s in stats])),
     }
 
 

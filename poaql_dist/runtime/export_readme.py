@@ -123,8 +123,16 @@ def _eval_line(cfg: Config, rows: Sequence[dict[str, Any]]) -> str | None:
         f"Last periodic evaluation ({cfg.train.eval_episodes} fixed-seed episodes of the "
         f"training {'sources' if cfg.env.map_file or cfg.env.instances else 'case'}, greedy; the metric row at {last['env_steps']:,} env steps): SoC "
         f"{last['eval_soc']:.1f}, complete {last['eval_complete_rate']:.3f}, success "
-        f"{last['eval_success_rate']:.2f}."
+        f"{last['eval_success_rate']:.2f}{_throughput(cfg, last)}."
     )
+
+
+def _throughput(cfg: Config, row: dict[str, Any]) -> str:
+    """Lifelong tasks: the evaluation's throughput too (tasks completed per step)."""
+    value = _number(row.get("eval_throughput"))
+    if cfg.env.tasks != "lifelong" or value is None:
+        return ""
+    return f", throughput {value:.3f} tasks per step (lifelong tasks)"
 
 
 def checkpoint_readme(
