@@ -557,11 +557,14 @@ def test_lifelong_chunks_pass_and_a_goal_change_without_the_cut_is_rejected(meth
         assert (ego.discount[moved] == 0).all()  # a new goal only where the window was cut
         cut += int(moved.sum())
     assert cut > 0
-    # The same sample with its discount forged back to 1: rejected.
-    chunk = next(c for c in chunks if c.ego is not None and (c.ego.discount == 0).any())
-    k = int(np.flatnonzero(chunk.ego.discount == 0)[0])
-    goal = chunk.ego.obs.position[k] + chunk.ego.obs.goal_offset[k]
-    if (goal == chunk.ego.next_obs.position[k] + chunk.ego.next_obs.goal_offset[k]).all():
-        pytest.skip("the first cut sample kept its goal (a one-shot-like end)")
-    chunk.ego.discount[k] = 1.0
+
+    # A cut sample whose next_obs shows a new goal, its discount forged back to 1: rejected.
+    def moved(c: Chunk) -> np.ndarray:
+        assert c.ego is not None
+        goal = c.ego.obs.position + c.ego.obs.goal_offset
+        return (goal != c.ego.next_obs.position + c.ego.next_obs.goal_offset).any(-1)
+
+    chunk = next(c for c in chunks if moved(c).any())
+    assert chunk.ego is not None
+    chunk.ego.discount[int(np.flatnonzero(moved(chunk))[0])] = 1.0
     assert _reason(cfg, encode_chunk(chunk)) == "same_agent"

@@ -106,7 +106,13 @@ def _swap_required(
 
 @njit(cache=True)
 def _swap_possible(
-    i: int, j: int, cur: np.ndarray, free: np.ndarray, occ_now: np.ndarray, status, width: int
+    i: int,
+    j: int,
+    cur: np.ndarray,
+    free: np.ndarray,
+    occ_now: np.ndarray,
+    status: np.ndarray,
+    width: int,
 ) -> bool:
     """Could i, stepping back with j pulled after it, reach a cell with room for both? Walks
     back from i's cell, away from j, until a cell with two exits (yes) or a dead end (no)."""

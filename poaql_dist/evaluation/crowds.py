@@ -303,12 +303,22 @@ def write_report(plan: CrowdPlan) -> Path:
     plan.artifacts.mkdir(parents=True, exist_ok=True)
     write_parquet(episodes, plan.artifacts / "episodes.parquet", compression="zstd")
     write_parquet(unfinished, plan.artifacts / "unfinished.parquet", compression="zstd")
-    tables = tables_markdown(episodes, unfinished)
-    text = plan.report.read_text() if plan.report.is_file() else f"# Crowds\n\n{BEGIN}\n{END}\n"
-    if BEGIN not in text or END not in text:
-        text = text.rstrip() + f"\n\n{BEGIN}\n{END}\n"
-    plan.report.write_text(_replace_marked(text, BEGIN, END, f"\n{tables}"))
+    put_tables(plan.report, "Crowds", BEGIN, END, tables_markdown(episodes, unfinished))
     return plan.report
+
+
+def put_tables(report: Path, title: str, begin: str, end: str, tables: str) -> None:
+    """Write `tables` between the markers of `report`, keeping the text around them (a new
+    report is `# title` and the markers; markers missing are added at its end)."""
+    text = report.read_text() if report.is_file() else f"# {title}\n\n{begin}\n{end}\n"
+    if begin not in text or end not in text:
+        text = text.rstrip() + f"\n\n{begin}\n{end}\n"
+    report.write_text(_replace_marked(text, begin, end, f"\n{tables}"))
+
+
+def marked_text(path: Path, begin: str, end: str) -> str:
+    """What stands between the markers of `path` (the tables `put_tables` wrote)."""
+    return path.read_text().split(begin, 1)[1].split(end, 1)[0].lstrip("\n")
 
 
 def _replace_marked(text: str, begin: str, end: str, inner: str) -> str:
@@ -362,14 +372,21 @@ def results_block(artifacts: Path, report: Path, results: Path) -> list[str]:
 def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
     """Replace the crowd section of `results` (RESULTS.md) in place, or add it before the
     notes; False when `results` does not exist or there are no rows."""
-    block = results_block(artifacts, report, results)
+    return put_section(results, results_block(artifacts, report, results))
+
+
+def put_section(results: Path, block: list[str]) -> bool:
+    """Put `block` (its first and last lines are its markers) into `results`: in place of the
+    section between the same markers, else before the notes, else at the end. False when
+    `results` does not exist or the block is empty."""
     if not block or not results.is_file():
         return False
+    begin, end = block[0], block[-1]
     text = results.read_text()
     section = "\n".join(block) + "\n"
-    if RESULTS_BEGIN in text and RESULTS_END in text:
+    if begin in text and end in text:
         inner = "\n" + "\n".join(block[1:-1]) + "\n"  # the block without its markers
-        text = _replace_marked(text, RESULTS_BEGIN, RESULTS_END, inner)
+        text = _replace_marked(text, begin, end, inner)
     elif "\n## Notes\n" in text:
         head, tail = text.split("\n## Notes\n", 1)
         text = head + "\n" + section + "\n## Notes\n" + tail
@@ -381,5 +398,4 @@ def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
 
 def report_tables(report: Path) -> str:
     """The tables part of a written report (what `tables_markdown` wrote there)."""
-    text = report.read_text()
-    return text.split(BEGIN, 1)[1].split(END, 1)[0].lstrip("\n")
+    return marked_text(report, BEGIN, END)

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from poaql_dist.evaluation import crowds
-from poaql_dist.evaluation.crowds import Play
+from poaql_dist.evaluation.crowds import Play, _fmt
 from poaql_dist.thresholds import at_least
 
 CASES_FILE = Path("configs/cases/lifelong.yaml")
@@ -54,10 +54,6 @@ def plan(**kw: Any) -> crowds.CrowdPlan:
 
 
 # ---------------------------------------------------------------------------------- report
-def _fmt(value: float | None, spec: str) -> str:
-    return "-" if value is None or value != value else format(value, spec)
-
-
 def _map_of(row: dict[str, Any]) -> str:
     return Path(row["map_file"]).stem if row.get("map_file") else row["case"]
 
@@ -172,10 +168,7 @@ def write_report(p: crowds.CrowdPlan) -> Path:
     p.artifacts.mkdir(parents=True, exist_ok=True)
     write_parquet(episodes, p.artifacts / "episodes.parquet", compression="zstd")
     plot_throughput(episodes, p.artifacts / "throughput.png")
-    text = p.report.read_text() if p.report.is_file() else f"# Lifelong\n\n{BEGIN}\n{END}\n"
-    if BEGIN not in text or END not in text:
-        text = text.rstrip() + f"\n\n{BEGIN}\n{END}\n"
-    p.report.write_text(crowds._replace_marked(text, BEGIN, END, f"\n{tables_markdown(episodes)}"))
+    crowds.put_tables(p.report, "Lifelong", BEGIN, END, tables_markdown(episodes))
     return p.report
 
 
@@ -210,22 +203,8 @@ def results_block(artifacts: Path, report: Path, results: Path) -> list[str]:
 
 def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
     """Replace the lifelong section of `results` in place, or add it before the notes."""
-    block = results_block(artifacts, report, results)
-    if not block or not results.is_file():
-        return False
-    text = results.read_text()
-    if RESULTS_BEGIN in text and RESULTS_END in text:
-        inner = "\n" + "\n".join(block[1:-1]) + "\n"
-        text = crowds._replace_marked(text, RESULTS_BEGIN, RESULTS_END, inner)
-    elif "\n## Notes\n" in text:
-        head, tail = text.split("\n## Notes\n", 1)
-        text = head + "\n" + "\n".join(block) + "\n\n## Notes\n" + tail
-    else:
-        text = text.rstrip("\n") + "\n\n" + "\n".join(block) + "\n"
-    results.write_text(text)
-    return True
+    return crowds.put_section(results, results_block(artifacts, report, results))
 
 
 def report_tables(report: Path) -> str:
-    text = report.read_text()
-    return text.split(BEGIN, 1)[1].split(END, 1)[0].lstrip("\n")
+    return crowds.marked_text(report, BEGIN, END)

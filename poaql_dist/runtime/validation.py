@@ -485,9 +485,9 @@ def _same_agent(kind: str, s: Any, lim: Limits) -> None:
     a, b = _flat(s.obs, lim.joint), _flat(s.next_obs, lim.joint)
     goal_a = a.position + a.goal_offset.astype(np.int32)
     goal_b = b.position + b.goal_offset.astype(np.int32)
-    same_task = np.asarray(s.discount) > 0 if lim.lifelong else np.ones(len(a.status), bool)
-    if lim.joint:
-        same_task = np.repeat(same_task, len(a.status) // max(len(same_task), 1))
+    same_task = np.ones(len(a.status), bool)
+    if lim.lifelong:  # (joint samples never are: team-reward methods are refused there)
+        same_task = np.asarray(s.discount) > 0
     _fail("same_agent", f"{kind}.next_obs.goal_offset", (goal_a != goal_b) & same_task[:, None],
           goal_b, "the goal moved between t and t+n")  # fmt: skip
     _fail("same_agent", f"{kind}.next_obs.status", (b.status < a.status) & same_task, b.status,
