@@ -18,7 +18,7 @@ from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, take, unflatten
 from poaql_dist.policies.features import AgentRecord, decode
-from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel
+from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel, padded_size
 from tests.conftest import TINY
 
 torch.set_num_threads(1)  # a shared machine: extra threads only slow these tests down
@@ -251,6 +251,46 @@ def test_poaql_values_are_masked_sums_of_pair_values() -> None:
     assert torch.count_nonzero(q[0, 0]) == 6
     # Env 1 was left alone and is unaffected by env 0's edits.
     torch.testing.assert_close(q[1], model.agent_values(base)[1], rtol=1e-5, atol=1e-5)
+
+
+def test_padded_size_keeps_three_significant_bits() -> None:
+    """Acting forwards run at a few batch sizes (oneDNN caches a kernel per shape)."""
+    table = {1: 1, 2: 2, 3: 3, 4: 4, 5: 5, 7: 7, 8: 8, 9: 10, 11: 12, 16: 16, 17: 20, 33: 40,
+             100: 112, 129: 160, 1000: 1024, 1025: 1280}  # fmt: skip
+    assert {n: padded_size(n) for n in table} == table
+    assert len({padded_size(n) for n in range(1, 1025)}) == 36
+    assert all(n <= padded_size(n) <= 1.25 * n for n in range(1, 5000))
+
+
+@torch.no_grad()
+def test_padding_leaves_the_real_rows_bit_identical() -> None:
+    """What `padded_size` relies on: from 4 rows up, a row's values do not depend on how many
+    rows share its forward (view encoder, GRU, heads), so acting on padded batches changes no
+    value and no action; and agent_values with padding equals the dense forward."""
+    cfg = load_config(None, [])
+    torch.manual_seed(0)
+    model = QModel(cfg)
+    assert model.alt is not None
+    g = torch.Generator().manual_seed(1)
+    view = (torch.rand(1100, 1, cfg.env.fov, cfg.env.fov, generator=g) < 0.3).float()
+    diffs = torch.randn(1100, cfg.env.history, cfg.env.fov**2, generator=g)
+    for n in [*range(4, 70), 100, 257, 333, 700, 1000]:
+        m = padded_size(n)
+        for encoder in (model.ego.view, model.alt.view):
+            assert torch.equal(encoder(view[:m])[:n], encoder(view[:n])), n
+        assert torch.equal(model.ego.gru(diffs[:m])[1][:, :n], model.ego.gru(diffs[:n])[1]), n
+    # Whole acting forwards: a batch of 16 envs of 10 agents, most moving.
+    obs = WarehouseEnv(cfg.env, batch=16).reset(seed=3)
+    q = model.agent_values(obs)
+    b, n = obs.status.shape
+    rec = AgentRecord.of(obs).reshape_flat(2)
+    dense = model.ego(model.inputs(rec)).reshape(b, n, -1)
+    moving = torch.from_numpy(obs.status == MOVING)
+    assert int(moving.sum()) >= 4
+    # (the pair terms add to Q_e; with no pair terms the values are Q_e exactly)
+    lone = obs._replace(neighbors=np.full_like(obs.neighbors, -1))
+    assert torch.equal(model.agent_values(lone)[moving], dense[moving])
+    assert not torch.equal(q[moving], dense[moving])
 
 
 @torch.no_grad()

@@ -68,7 +68,7 @@ class QModel(nn.Module):
         q = torch.zeros(b * n, NUM_ACTIONS, device=dev)
         rows = np.flatnonzero(moving)
         if rows.size:
-            q[torch.from_numpy(rows).to(dev)] = self.ego(_rows(x, rows, dev))
+            q[torch.from_numpy(rows).to(dev)] = self.ego(_rows(x, rows, dev))[: rows.size]
         nb = obs.neighbors.reshape(b * n, -1).astype(np.int64)
         i_idx, k_idx = np.nonzero(nb >= 0)
         j_idx = (i_idx // n) * n + nb[i_idx, k_idx]
@@ -76,7 +76,7 @@ class QModel(nn.Module):
         i_idx, j_idx = i_idx[keep], j_idx[keep]
         if i_idx.size:
             needed, inverse = np.unique(j_idx, return_inverse=True)
-            features = self.alt.agent_features(_rows(x, needed, dev))
+            features = self.alt.agent_features(_rows(x, needed, dev))[: needed.size]
             pos = rec.position.astype(np.float32)
             rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius).to(dev)
             j_t = torch.from_numpy(j_idx).to(dev)
@@ -87,8 +87,29 @@ class QModel(nn.Module):
         return q.reshape(b, n, -1)
 
 
+def padded_size(n: int) -> int:
+    """The batch size a forward over n rows runs at: n rounded up to three significant bits
+    (4 sizes an octave, at most 25 % more rows), n itself below 4.
+
+    Why: oneDNN (torch's CPU convolutions) builds and caches one kernel per input shape, up to
+    1,024 of them. Acting forwards only the moving agents, so every env step brings a new row
+    count; a periodic evaluation over 100 envs met hundreds of counts and filled the cache with
+    about 280 MiB of kernels in the driver (docs/soak.md, issue 21). Rounding bounds the shapes
+    (36 sizes up to 1,024 rows). Rows are independent, so the values of the real rows do not
+    change (checked bit for bit from 4 rows up: tests/test_learner.py); below 4 rows oneDNN
+    takes another kernel whose last bits differ, so those counts are left as they are."""
+    if n < 4:
+        return n
+    step = 1 << max(n.bit_length() - 3, 0)
+    return -(-n // step) * step
+
+
 def _rows(x: Inputs, rows: np.ndarray, device: torch.device) -> Inputs:
-    """The inputs of the given rows only."""
+    """The inputs of the given rows only, padded to `padded_size` rows with copies of the
+    last one (callers keep the first len(rows) outputs)."""
+    pad = padded_size(rows.size) - rows.size
+    if pad:
+        rows = np.concatenate([rows, np.full(pad, rows[-1], dtype=rows.dtype)])
     index = torch.from_numpy(rows).to(device)
     return Inputs(*(t.index_select(0, index) for t in x))
 
