@@ -1,6 +1,6 @@
 """The one rule for "a measured figure meets a threshold", used by the quality target of a
-training run (`QualityTarget.met`), the goal checks of RESULTS.md (evaluation/goals.py) and
-those of the crowd report (evaluation/crowds.py).
+training run (`QualityTarget.met`), the goal checks of RESULTS.md (report/goals.py) and
+those of the crowd and lifelong reports (report/crowds.py, report/lifelong.py).
 
 Means of per-episode rates carry float rounding: 3,960 of 4,000 tasks averages to
 0.98999999999999988, which is the 0.99 of a goal. Thresholds are compared with this slack,

@@ -17,7 +17,6 @@ import pytest
 from poaql_dist.cli import main
 from poaql_dist.cli.experiment import add_experiment_parser, plan_from_args
 from poaql_dist.errors import UserError
-from poaql_dist.evaluation import carry, tables
 from poaql_dist.evaluation.cases import (
     REAL_MAP_AGENTS,
     EvalCase,
@@ -25,13 +24,18 @@ from poaql_dist.evaluation.cases import (
     table3_cases,
     train_case,
 )
-from poaql_dist.evaluation.experiment import Plan, eval_jobs
-from poaql_dist.evaluation.goals import BEYOND_GOALS, beyond_goal_lines
-from poaql_dist.evaluation.results import write_results
 from poaql_dist.evaluation.runner import EPISODE_SCHEMA, summarize
 from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
+from poaql_dist.report import carry, tables
+from poaql_dist.report.beyond import BEYOND_UNDONE_HEADING
+from poaql_dist.report.experiment import Plan, eval_jobs
+from poaql_dist.report.goals import beyond_goal_lines
+from poaql_dist.report.results import write_results
+from poaql_dist.report.story import paper_story
 
 CTG, W2 = "poaql-ctg", "poaql-w2"
+STORY = paper_story().beyond  # configs/report/paper.yaml
+BEYOND_GOALS, BEYOND_HEADING, CTG_DOC = STORY.goals, STORY.heading, STORY.doc
 POLICIES = [W2, CTG, "greedy", "pibt"]  # the report's order: extras, then the planners
 TINY_MAP = "type octile\nheight 4\nwidth 4\nmap\n....\n....\n.@..\n....\n"
 
@@ -269,11 +273,11 @@ def _table(lines: list[str], heading: str) -> list[str]:
 def test_the_section_renders_the_beyond_policy_beside_its_comparison() -> None:
     summary = _summary(_episodes())
     section = _blocks(summary, _undone(summary), POLICIES, (CTG,))["beyond"]
-    assert section[:3] == [tables.BEYOND_HEADING, "", section[2]]
+    assert section[:3] == [BEYOND_HEADING, "", section[2]]
     intro = section[2]
     assert intro.startswith(f"This section goes beyond the paper: {CTG} is POAQL with the ")
     assert "[configs/ctg.yaml](configs/ctg.yaml)" in intro
-    assert f"[docs/learning.md]({tables.CTG_DOC})" in intro
+    assert f"[docs/learning.md]({CTG_DOC})" in intro
     assert intro.endswith("; beside it, on the same instances: poaql-w2, greedy and pibt.")
 
     head = ["| case | method | episodes | SoC | complete | success | SoC/PIBT |", "|---" * 7 + "|"]
@@ -342,8 +346,8 @@ def test_the_section_renders_the_beyond_policy_beside_its_comparison() -> None:
     ]
     # The why-undone rows of the beyond policy on the section's cases, in its order; not the
     # comparison's, nor a case outside the section (10x10-d0.1-n5).
-    assert tables.BEYOND_UNDONE_HEADING in section
-    assert _table(section, tables.BEYOND_UNDONE_HEADING)[2:] == [
+    assert BEYOND_UNDONE_HEADING in section
+    assert _table(section, BEYOND_UNDONE_HEADING)[2:] == [
         f"| {CTG} | {TRAIN} | 2 | 3 of 20 | 0% | 67% | 0% | 0% | 33% | 67% | 67% |",
         ROOM_UNDONE,
     ]
@@ -412,7 +416,7 @@ def _write_experiment(plan: Plan) -> None:
 
 def _section(text: str) -> list[str]:
     lines = text.splitlines()
-    k = lines.index(tables.BEYOND_HEADING)
+    k = lines.index(BEYOND_HEADING)
     ends = (i for i in range(k + 1, len(lines)) if lines[i].startswith(("## ", "**")))
     end = next(ends, len(lines))
     return lines[k:end]
@@ -434,11 +438,11 @@ def test_the_report_and_a_carry_over_keep_the_section(tmp_path: Path) -> None:
     _write_experiment(plan)
     text = write_results(plan, ["poaql experiment paper --beyond poaql-ctg"]).read_text()
     section = _section(text)
-    assert text.index("## Goals of the issue, as measured") < text.index(tables.BEYOND_HEADING)
+    assert text.index("## Goals of the issue, as measured") < text.index(BEYOND_HEADING)
     # The links, relative to the report (tmp_path/R.md) back to the repository.
     assert "configs/ctg.yaml)" in section[2] and "](/" not in section[2]
-    assert _table(section, tables.BEYOND_UNDONE_HEADING)[2:] == [ROOM_UNDONE]
-    assert "| poaql-ctg |" not in text[: text.index(tables.BEYOND_HEADING)]
+    assert _table(section, BEYOND_UNDONE_HEADING)[2:] == [ROOM_UNDONE]
+    assert "| poaql-ctg |" not in text[: text.index(BEYOND_HEADING)]
     undone = pq.read_table(plan.artifacts / "unfinished.parquet").to_pylist()
     assert [(r["policy"], r["case"]) for r in undone] == [(CTG, ROOM)]  # W2's: not shown
 
@@ -466,8 +470,8 @@ def test_a_cost_to_go_checkpoint_plays_a_map_job_and_records_its_undone_agents(
     import torch
 
     from poaql_dist.evaluation.cases import map_case
-    from poaql_dist.evaluation.experiment import EvalJob, run_eval_job
     from poaql_dist.learning.learner import Learner
+    from poaql_dist.report.experiment import EvalJob, run_eval_job
     from poaql_dist.runtime.checkpoint import save_checkpoint
     from tests.conftest import tiny_config
 

@@ -32,11 +32,12 @@ def test_defaults_are_the_papers_table_i() -> None:
 
 
 CASE_LISTS = CONFIGS / "cases"  # evaluation case lists (poaql eval --cases), not configs
+STORIES = CONFIGS / "report"  # the report's story (poaql experiment paper --story), not configs
 
 
 @pytest.mark.parametrize(
     "path",
-    sorted(p for p in CONFIGS.glob("**/*.yaml") if CASE_LISTS not in p.parents),
+    sorted(p for p in CONFIGS.glob("**/*.yaml") if not {CASE_LISTS, STORIES} & set(p.parents)),
     ids=lambda p: p.name,
 )
 def test_every_shipped_config_loads(path: Path) -> None:

@@ -1,5 +1,6 @@
-"""`poaql experiment crowds` (evaluation/crowds.py): jobs per (play, case), idempotent, and a
-report whose tables are rebuilt from the committed rows, character for character."""
+"""`poaql experiment crowds`: jobs per (play, case), idempotent (evaluation/crowds.py), and a
+report whose tables are rebuilt from the committed rows, character for character
+(report/crowds.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from poaql_dist.cli import main
 from poaql_dist.config import load_config
 from poaql_dist.evaluation import crowds
 from poaql_dist.learning.learner import Learner
+from poaql_dist.report import crowds as report
 from poaql_dist.runtime.checkpoint import save_checkpoint
 from tests.conftest import TINY
 
@@ -86,7 +88,7 @@ ARTIFACTS = REPO / "docs" / "results" / "crowds"
 def test_committed_crowds_report_is_rebuilt_from_its_rows() -> None:
     episodes = pq.read_table(ARTIFACTS / "episodes.parquet")
     unfinished = pq.read_table(ARTIFACTS / "unfinished.parquet")
-    assert crowds.tables_markdown(episodes, unfinished) == crowds.report_tables(REPORT)
+    assert report.tables_markdown(episodes, unfinished) == report.report_tables(REPORT)
 
 
 @pytest.mark.skipif(
@@ -94,11 +96,11 @@ def test_committed_crowds_report_is_rebuilt_from_its_rows() -> None:
 )
 def test_results_md_crowds_section_is_rebuilt_from_the_rows() -> None:
     lines = (REPO / "RESULTS.md").read_text().splitlines()
-    block = crowds.results_block(
+    block = report.results_block(
         ARTIFACTS.relative_to(REPO), Path("docs/crowds.md"), Path("RESULTS.md")
     )
-    assert block[1] == crowds.RESULTS_HEADING
-    start = lines.index(crowds.RESULTS_BEGIN)
+    assert block[1] == report.RESULTS_HEADING
+    start = lines.index(report.RESULTS_BEGIN)
     assert lines[start : start + len(block)] == block
 
 
@@ -112,17 +114,17 @@ def test_crowds_report_writes_its_results_md_section(tmp_path: Path) -> None:
         cases=(crowds.EvalCase("c", 6, 6, 0.1, 3),),
     )
     results = tmp_path / "RESULTS.md"
-    assert not crowds.write_results_section(plan.artifacts, plan.report, results)  # no rows
+    assert not report.write_results_section(plan.artifacts, plan.report, results)  # no rows
     assert crowds.run_all(plan) == 0
-    crowds.write_report(plan)
-    assert not crowds.write_results_section(plan.artifacts, plan.report, results)  # no file
+    report.write_report(plan)
+    assert not report.write_results_section(plan.artifacts, plan.report, results)  # no file
     results.write_text("# R\n\n## Table\n\nx\n\n## Notes\n\nn\n")
-    assert crowds.write_results_section(plan.artifacts, plan.report, results)
+    assert report.write_results_section(plan.artifacts, plan.report, results)
     first = results.read_text()
-    assert first.startswith("# R\n\n## Table\n\nx\n\n" + crowds.RESULTS_BEGIN)
-    assert first.endswith(crowds.RESULTS_END + "\n\n## Notes\n\nn\n")
+    assert first.startswith("# R\n\n## Table\n\nx\n\n" + report.RESULTS_BEGIN)
+    assert first.endswith(report.RESULTS_END + "\n\n## Notes\n\nn\n")
     assert "| pibt / bans | 1 |" in first and "[" + str(plan.report) + "](crowds.md)" in first
-    assert crowds.write_results_section(plan.artifacts, plan.report, results)  # in place
+    assert report.write_results_section(plan.artifacts, plan.report, results)  # in place
     assert results.read_text() == first
 
 

@@ -100,30 +100,27 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
     try:
         steps_until(parts, lambda t: t["updates"] > 5 and t["env_steps"] > 200)
         ego_before, _ = parts.replay_sizes()
-        pid = ray.get(parts.workers[0].pid.remote())
+        pid = ray.get(parts.workers[0].actor.pid.remote())
         os.kill(pid, signal.SIGKILL)
         # The supervisor sees the failed loop, Ray restarts the actor, the loop resumes.
         after = steps_until(parts, lambda t: t["env_steps"] > 300 and parts.restarts[0] >= 1)
         assert parts.restarts == {0: 1, 1: 0}
-        new_pid = get_when_up(parts.workers[0].pid)
+        new_pid = get_when_up(parts.workers[0].actor.pid)
         assert new_pid != pid
         ego_after, _ = parts.replay_sizes()
         assert ego_after >= ego_before  # nothing already in replay was lost
-        status = ray.get(parts.coordinator.status.remote())
+        status = parts.coordinator.status()
         assert [w["restarts"] for w in status["workers"]] == [1, 0]
         # The restarted worker adopted current weights (a version newer than the initial one).
         steps_until(
             parts,
-            lambda t: (
-                ray.get(parts.coordinator.status.remote())["workers"][0].get("policy_version", -1)
-                >= 0
-            ),
+            lambda t: parts.coordinator.status()["workers"][0].get("policy_version", -1) >= 0,
         )
         assert after["updates"] > 0
 
         # Malformed chunks are rejected, counted, and change nothing.
         shard = parts.shards[0]
-        good = ray.get(shard.stats.remote())
+        good = shard.stats().result()
         from poaql_dist.learning.rollout import Rollout
 
         payload = encode_chunk(Rollout(cfg).collect(2, 0.5))
@@ -132,17 +129,16 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
             payload[: len(payload) // 2],
             payload.replace(b"schema", b"schemX"),
         ):
-            reply = ray.get(shard.add_encoded.remote(bad))
+            reply = ray.get(shard.actor.add_encoded.remote(bad))
             assert reply["accepted"] is False
-        stats = ray.get(shard.stats.remote())
-        assert stats["rejected"] == good["rejected"] + 3
+        assert shard.stats().result().rejected == good.rejected + 3
 
         # A crashed replay shard restores from its latest snapshot.
         parts.save_replay(tmp_path / "faults" / "replay")
-        saved = ray.get(shard.stats.remote())["ego"]
-        os.kill(get_when_up(shard.pid), signal.SIGKILL)
-        restored = get_when_up(shard.stats)
-        assert restored["restored"] is True and restored["ego"] >= saved
+        saved = shard.stats().result().ego
+        os.kill(get_when_up(shard.actor.pid), signal.SIGKILL)
+        restored = get_when_up(shard.actor.stats)
+        assert restored.restored is True and restored.ego >= saved
 
         # A crashed learner: the group (of one) is rebuilt from the latest checkpoint and the
         # run continues.
@@ -151,9 +147,9 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
             123,
             {"config": cfg.to_dict(), "learner": parts.learner_state(), "counters": {}},
         )
-        os.kill(get_when_up(parts.learner.pid), signal.SIGKILL)
+        os.kill(get_when_up(parts.learner.actor.pid), signal.SIGKILL)
         steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 3, timeout=120)
-        assert get_when_up(parts.learner.restored).endswith("ckpt-000000000123.pt")
+        assert get_when_up(parts.learner.actor.restored).endswith("ckpt-000000000123.pt")
         assert parts.learner_restarts == 1 and parts.supervisor.rank_restarts == [1]
     finally:
         parts.close()
@@ -176,17 +172,17 @@ def test_a_learner_group_of_two_trains_in_lockstep_and_survives_a_killed_rank(
     parts = RayParts(cfg, Counters(), run)
     try:
         totals = steps_until(parts, lambda t: t["updates"] >= 10)
-        drawn = ray.get([s.stats.remote() for s in parts.shards])[0]["drawn"]
+        drawn = parts.shards[0].stats().result().drawn
         assert drawn >= 2 * 10 * cfg.train.batch_size  # two batches per group update
         # Ranks may be one update apart when read (each is read between its own updates):
         # read until their update counts agree; then the parameters must be identical.
         for _ in range(50):
-            a, b = ray.get([r.parameters.remote() for r in parts.learners])
+            a, b = ray.get([r.actor.parameters.remote() for r in parts.learners])
             if a["updates"] == b["updates"]:
                 break
         assert a["updates"] == b["updates"] >= 10
         assert all(np.array_equal(a[k], b[k]) for k in a)
-        status = ray.get(parts.coordinator.status.remote())
+        status = parts.coordinator.status()
         ranks = status["learner"]["ranks"]
         assert [r["rank"] for r in ranks] == [0, 1] and all(r["alive"] for r in ranks)
         assert all(r["updates_per_s"] >= 0 and r["restarts"] == 0 for r in ranks)
@@ -197,12 +193,12 @@ def test_a_learner_group_of_two_trains_in_lockstep_and_survives_a_killed_rank(
             {"config": cfg.to_dict(), "learner": parts.learner_state(), "counters": {}},
         )
         before = totals["updates"]
-        os.kill(ray.get(parts.learners[1].pid.remote()), signal.SIGKILL)
+        os.kill(ray.get(parts.learners[1].actor.pid.remote()), signal.SIGKILL)
         after = steps_until(parts, lambda t: parts.learner_restarts >= 1 and t["updates"] > 5)
         assert after["updates"] > 5 and before >= 10
         assert parts.learner_restarts == 1 and parts.supervisor.rank_restarts == [0, 1]
-        assert ray.get(parts.learners[0].restored.remote()).endswith("ckpt-000000000777.pt")
-        status = ray.get(parts.coordinator.status.remote())
+        assert ray.get(parts.learners[0].actor.restored.remote()).endswith("ckpt-000000000777.pt")
+        status = parts.coordinator.status()
         assert status["learner"]["group_rebuilds"] == 1
         assert [r["restarts"] for r in status["learner"]["ranks"]] == [0, 1]
     finally:

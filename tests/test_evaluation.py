@@ -323,8 +323,8 @@ def test_a_checkpoint_plays_under_its_own_penalty_rule(
     from poaql_dist import render
     from poaql_dist.cli import main
     from poaql_dist.config import load_config
-    from poaql_dist.evaluation import experiment
     from poaql_dist.learning.learner import Learner
+    from poaql_dist.report import experiment
     from poaql_dist.runtime.checkpoint import save_checkpoint
 
     cfg = load_config(

@@ -18,7 +18,9 @@ import pytest
 
 from poaql_dist.cli import main
 from poaql_dist.evaluation.cases import paper_cases, train_case
-from poaql_dist.evaluation.experiment import (
+from poaql_dist.evaluation.runner import evaluate_case
+from poaql_dist.policies.reference import make_policy
+from poaql_dist.report.experiment import (
     EvalJob,
     Plan,
     eval_all,
@@ -29,9 +31,7 @@ from poaql_dist.evaluation.experiment import (
     train_command,
     training_state,
 )
-from poaql_dist.evaluation.results import load_summary, training_rows, write_results
-from poaql_dist.evaluation.runner import evaluate_case
-from poaql_dist.policies.reference import make_policy
+from poaql_dist.report.results import load_summary, training_rows, write_results
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -271,7 +271,7 @@ def test_report_only_invocations_are_listed_but_not_logged(tmp_path: Path) -> No
 
 
 def test_goal_checks_count_a_rate_of_exactly_the_threshold_as_met() -> None:
-    from poaql_dist.evaluation.goals import goal_lines
+    from poaql_dist.report.goals import goal_lines
 
     # 3,960 of 4,000 tasks complete is the goal's 0.99; the mean of the per-episode rates
     # (here 60 episodes of 40/40 and 40 of 39/40, as one 40x40 evaluation had) is 0.98999...
@@ -292,7 +292,7 @@ def test_goal_checks_count_a_rate_of_exactly_the_threshold_as_met() -> None:
 def test_goal_thresholds_are_the_papers_figures(monkeypatch: pytest.MonkeyPatch) -> None:
     """The goal checks type no number: they read the paper's figures (cases.PAPER_FIGURES)."""
     from poaql_dist.evaluation import cases
-    from poaql_dist.evaluation.goals import goal_lines
+    from poaql_dist.report.goals import goal_lines
 
     figures = dict(cases.PAPER_FIGURES)
     figures[(10, 0.2, 10, "POAQL")] = (150.0, 0.9, 0.5)

@@ -278,9 +278,9 @@ def fuzz(method: str, mutated: int, seed: int) -> dict[str, Any]:
     stats = server.stats()
     return {
         "by_mutation": by_mutation,
-        "rejected_by_reason": stats["rejected_by_reason"],
+        "rejected_by_reason": stats.rejected_by_reason,
         "accepted": sum(c["accepted"] for c in by_mutation.values()),
-        "rejected": stats["rejected"],
+        "rejected": stats.rejected,
         "clean_rejected": clean_rejected,
         "nonfinite": nonfinite,
         "updates": updates,

@@ -2,7 +2,9 @@
 
 Every `import` and `from ... import` under poaql_dist counts, at module level, inside functions
 and under `if TYPE_CHECKING:` alike. A module may import modules on its own floor or below;
-no set of modules may import each other in a cycle; only runtime/ray_actors.py imports Ray.
+no set of modules may import each other in a cycle; only runtime/ray_actors.py imports Ray,
+and only it calls Ray: no other module uses a name `ray` or an attribute `remote` (an actor
+method's `.remote(...)`), so a module cannot borrow Ray from ray_actors (`ray_actors.ray`).
 
 The floors, bottom first:
 
@@ -17,12 +19,17 @@ The floors, bottom first:
    action masks from policies.selection) and the package's `__init__` (`make_env`,
    `make_pettingzoo_env`).
 4. learning: `learning/*`.
-5. runtime and evaluation, one floor: `runtime/*`, `evaluation/*`, and `render` (plays one
-   episode of a policy, as the evaluation does). The driver's periodic evaluation reads
-   evaluation's cases and the report reads runtime's checkpoints, so neither folder is above
-   the other; the no-cycle rule keeps them apart module by module.
-6. bench: `bench/*`.
-7. cli: `cli` (the `poaql` command, a module or a package).
+5. runtime and evaluation, one floor: `runtime/*`, `evaluation/*` (the protocol: cases, the
+   episode player, runner, unfinished agents, plots, the crowd and lifelong jobs), and `render`
+   (plays one episode of a policy, as the evaluation does). The driver's periodic evaluation
+   reads evaluation's cases and plays them with its player; the no-cycle rule keeps the two
+   folders apart module by module.
+6. report: `report/*` (this repository's RESULTS.md, docs/crowds.md and docs/lifelong.md: the
+   paper experiment's stages, tables, goals, carry-over, provenance, the story). It reads
+   both folders of floor 5 (the evaluation's rows and the runtime's checkpoints and
+   metrics), so it is above them; nothing below reads the report.
+7. bench: `bench/*`.
+8. cli: `cli` (the `poaql` command, a module or a package).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("policies", ("policies", "pettingzoo_env", "")),
     ("learning", ("learning",)),
     ("runtime, evaluation", ("runtime", "evaluation", "render")),
+    ("report", ("report",)),
     ("bench", ("bench",)),
     ("cli", ("cli",)),
 )
@@ -180,3 +188,44 @@ def test_no_module_imports_a_higher_floor() -> None:
 def test_only_ray_actors_imports_ray() -> None:
     _, external = graph()
     assert [m for m, names in sorted(external.items()) if "ray" in names] == [RAY_MODULE]
+
+
+def ray_uses(path: Path) -> list[str]:
+    """Where a module touches Ray beyond importing it: a name `ray` (`ray.get(...)`,
+    `except ray.exceptions...`, `ray = ray_actors.ray`), an attribute `ray` (`self.ray.get`,
+    `ray_actors.ray`) or an attribute `remote` (`actor.method.remote(...)`), as `line: what`."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Name) and node.id == "ray":
+            found.append(f"{node.lineno}: ray")
+        elif isinstance(node, ast.Attribute) and node.attr in ("ray", "remote"):
+            found.append(f"{node.lineno}: .{node.attr}")
+    return found
+
+
+def test_the_ray_call_reader_sees_borrowed_ray_and_remote_calls(tmp_path: Path) -> None:
+    module = tmp_path / "parts.py"
+    module.write_text(
+        "from poaql_dist.runtime import ray_actors\n"
+        "ray = ray_actors.ray\n"
+        "def f(actor, parts):\n"
+        "    ref = actor.run.remote()\n"
+        "    parts.ray.kill(actor)\n"
+        "    try:\n"
+        "        return ray.get(ref)\n"
+        "    except ray.exceptions.RayActorError:\n"
+        "        return 'ray.get'  # a string or a comment is no call\n"
+    )
+    assert ray_uses(module) == [
+        "2: ray", "2: .ray", "4: .remote", "5: .ray", "7: ray", "8: ray"
+    ]  # fmt: skip
+
+
+def test_only_ray_actors_calls_ray() -> None:
+    calls = [
+        f"{name}:{use}"
+        for name, path in all_modules().items()
+        if name != RAY_MODULE
+        for use in ray_uses(path)
+    ]
+    assert calls == [], "Ray calls belong in runtime/ray_actors.py"

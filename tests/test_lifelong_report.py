@@ -1,5 +1,6 @@
-"""`poaql experiment lifelong` (evaluation/lifelong.py): the crowd experiment's jobs with
-env.tasks = lifelong, and a report whose tables are rebuilt from the committed rows."""
+"""`poaql experiment lifelong`: the crowd experiment's jobs with env.tasks = lifelong
+(evaluation/lifelong.py), and a report whose tables are rebuilt from the committed rows
+(report/lifelong.py)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from poaql_dist.cli import main
 from poaql_dist.config import load_config
 from poaql_dist.evaluation import lifelong
 from poaql_dist.learning.learner import Learner
+from poaql_dist.report import lifelong as report
 from poaql_dist.runtime.checkpoint import save_checkpoint
 from tests.conftest import TINY
 
@@ -76,11 +78,11 @@ ARTIFACTS = REPO / "docs" / "results" / "lifelong"
     not (ARTIFACTS / "episodes.parquet").is_file(), reason="no committed lifelong rows"
 )
 def test_committed_lifelong_report_is_rebuilt_from_its_rows() -> None:
-    episodes = lifelong.read_rows(ARTIFACTS)
-    assert lifelong.tables_markdown(episodes) == lifelong.report_tables(REPORT)
+    episodes = report.read_rows(ARTIFACTS)
+    assert report.tables_markdown(episodes) == report.report_tables(REPORT)
     lines = (REPO / "RESULTS.md").read_text().splitlines()
-    block = lifelong.results_block(
+    block = report.results_block(
         ARTIFACTS.relative_to(REPO), Path("docs/lifelong.md"), Path("RESULTS.md")
     )
-    start = lines.index(lifelong.RESULTS_BEGIN)
+    start = lines.index(report.RESULTS_BEGIN)
     assert lines[start : start + len(block)] == block

@@ -86,7 +86,7 @@ def test_rollout_loop_pushes_chunks_until_stop_and_reports(cfg: Config) -> None:
     loop = RolloutLoop(Rollout(cfg), control, shards, worker=3, chunk_steps=4, max_lag=1e9)
     env_steps = loop.run()
     # 6 chunks of 4 steps x 2 envs, pushed to the shards in turn.
-    assert env_steps == 6 * 4 * 2 == server.drain()["env_steps"]
+    assert env_steps == 6 * 4 * 2 == server.drain().env_steps
     assert [s.adds for s in shards] == [3, 3]
     worker = control.coordinator.status()["workers"][0]
     assert worker["worker"] == 3 and worker["env_steps"] == 48

@@ -14,6 +14,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from poaql_dist.env import observation_spec as spec
+from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.rules import IDLE, LOADING, MOVING
 from poaql_dist.learning.losses import iql_loss, poaql_loss, vdn_loss
 from poaql_dist.learning.samples import AltSamples, EgoSamples
@@ -53,20 +55,19 @@ class TableNets:
         return torch.tensor([self.alt_rows[int(i)] for i in x.ids])
 
 
+# A 1 x 1 map seen through a 1 x 1 view: the smallest arrays of every record field.
+ONE_CELL = EnvConfig(height=1, width=1, num_agents=1, fov=1, history=1)
+
+
 def record(ids: list, status: list) -> AgentRecord:
-    """A record whose only read fields are the ids (position[..., 0]) and the statuses."""
+    """A record whose only read fields are the ids (position[..., 0]) and the statuses; the
+    others are zeros of the observation spec's dtypes and shapes."""
     ids_a = np.asarray(ids, np.int16)
     lead = ids_a.shape
-    return AgentRecord(
-        view=np.zeros((*lead, 1, 1), np.uint8),
-        obstacle_history=np.zeros((*lead, 1, 1), np.uint8),
-        action_history=np.zeros((*lead, 1), np.int8),
-        goal_offset=np.zeros((*lead, 2), np.int16),
-        status=np.asarray(status, np.int8),
-        position=np.stack([ids_a, np.zeros_like(ids_a)], axis=-1),
-        valid=np.ones((*lead, 6), bool),
-        goal_dist=np.zeros((*lead, 5), np.int16),
-    )
+    fields = {f.name: np.zeros((*lead, *f.shape(ONE_CELL)), f.dtype) for f in spec.RECORD}
+    fields["status"] = np.asarray(status, np.int8)
+    fields["position"] = np.stack([ids_a, np.zeros_like(ids_a)], axis=-1)
+    return AgentRecord(**fields)
 
 
 def row(at: int, value: float, filler: float = 9.0) -> list[float]:

@@ -11,12 +11,12 @@ import pytest
 from poaql_dist.cli import main
 from poaql_dist.config import METHODS as CONFIG_METHODS
 from poaql_dist.config import load_config
-from poaql_dist.evaluation.experiment import METHODS as EXPERIMENT_METHODS
-from poaql_dist.evaluation.experiment import PAPER_NAME
 from poaql_dist.learning.losses import LOSSES, iql_loss, poaql_loss, vdn_loss
 from poaql_dist.learning.methods import emitter_spec
 from poaql_dist.methods import METHOD_NAMES, method_of_name
 from poaql_dist.policies.qmodel import QModel
+from poaql_dist.report.experiment import METHODS as EXPERIMENT_METHODS
+from poaql_dist.report.experiment import PAPER_NAME
 from poaql_dist.runtime.wire import expected_layout
 
 PACKAGE = Path(__file__).resolve().parents[1] / "poaql_dist"

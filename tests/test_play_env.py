@@ -167,7 +167,7 @@ def test_render_plays_the_checkpoint_env(
 def test_the_experiment_eval_job_plays_the_checkpoint_env(
     checkpoint: Path, tmp_path: Path, played: list[EnvConfig]
 ) -> None:
-    from poaql_dist.evaluation.experiment import EvalJob, _evaluate_job
+    from poaql_dist.report.experiment import EvalJob, _evaluate_job
 
     out = tmp_path / "eval" / "case" / "ck.parquet"
     out.parent.mkdir(parents=True)

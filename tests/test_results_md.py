@@ -1,7 +1,8 @@
 """RESULTS.md can be proved from committed files: its tables are rebuilt, character for
 character, from docs/results/*.parquet; the report regenerates them where the runs behind them
-are gone (`--stage carry-over`); a method trained anew replaces its carried rows; and the
-report refuses a git tree with uncommitted changes unless told otherwise."""
+are gone (`--stage carry-over`, which reads the committed parquet files and refuses to start
+without them); a method trained anew replaces its carried rows; and the report refuses a git
+tree with uncommitted changes unless told otherwise."""
 
 from __future__ import annotations
 
@@ -20,16 +21,17 @@ import pytest
 from poaql_dist.cli import main
 from poaql_dist.cli.experiment import add_experiment_parser
 from poaql_dist.errors import UserError
-from poaql_dist.evaluation import carry, tables
 from poaql_dist.evaluation.cases import paper_name, table3_cases, train_case
-from poaql_dist.evaluation.experiment import METHODS, EvalJob, Plan, eval_jobs, run_eval_job
-from poaql_dist.evaluation.results import (
+from poaql_dist.evaluation.runner import read_episodes, summarize
+from poaql_dist.report import carry, tables
+from poaql_dist.report.experiment import METHODS, EvalJob, Plan, eval_jobs, run_eval_job
+from poaql_dist.report.results import (
     load_summary,
     report_policies,
     training_rows,
     write_results,
 )
-from poaql_dist.evaluation.runner import read_episodes, summarize
+from poaql_dist.report.story import load_story, paper_story
 from poaql_dist.runtime.checkpoint import run_dir_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,9 +49,9 @@ TABLES = (
     "goals",
     "beyond",
 )
-TRAINING = carry.TRAINING_HEADING
-# The tables whose inputs are not in episodes.parquet, and the file that holds them.
-OWN_FILE = {"training": "training.parquet", "unfinished": "unfinished.parquet"}
+TRAINING = tables.TRAINING_HEADING
+# The inputs of the tables beside episodes.parquet: the training and the why-undone rows.
+ROW_FILES = ("training.parquet", "unfinished.parquet")
 
 
 def _names(value: str) -> tuple[str, ...]:
@@ -82,22 +84,15 @@ def _committed_plan(tmp_path: Path) -> tuple[Plan, list[str], argparse.Namespace
         generalize=_names(args.generalize),
         extra=tuple(extra),
         beyond=_names(args.beyond),
+        story=load_story(args.story) if args.story else paper_story(),
     )
     return plan, argv, args
 
 
 def _committed_rows() -> tuple[list[dict], dict]:
-    """The committed training and why-undone rows: from docs/results/ where committed, else
-    as RESULTS.md prints them."""
-    text = RESULTS.read_text()
-    if (ARTIFACTS / "training.parquet").is_file():
-        training = pq.read_table(ARTIFACTS / "training.parquet").to_pylist()
-    else:
-        training = carry.parse_training(text)
-    if (ARTIFACTS / "unfinished.parquet").is_file():
-        rows = pq.read_table(ARTIFACTS / "unfinished.parquet").to_pylist()
-    else:
-        rows = carry.parse_unfinished(text)
+    """The committed training and why-undone rows (docs/results/)."""
+    training = pq.read_table(ARTIFACTS / "training.parquet").to_pylist()
+    rows = pq.read_table(ARTIFACTS / "unfinished.parquet").to_pylist()
     return training, {(r["policy"], r["case"]): r for r in rows}
 
 
@@ -119,19 +114,12 @@ def test_every_table_of_results_md_is_rebuilt_from_docs_results(
     name: str, committed_summary: dict, tmp_path: Path
 ) -> None:
     """The committed report against the committed inputs: the refactored report changes no
-    figure. A table whose input file is not committed yet is skipped, only that one."""
-    if name in OWN_FILE and not (ARTIFACTS / OWN_FILE[name]).is_file():
-        pytest.skip(f"docs/results/{OWN_FILE[name]} is not committed yet")
+    figure."""
     lines = RESULTS.read_text().splitlines()
-    if name == "beyond" and tables.BEYOND_HEADING not in lines:
-        pytest.skip("RESULTS.md has no beyond-the-paper section (made without --beyond)")
     plan, _, args = _committed_plan(tmp_path)
-    training, undone = [], {}
-    if (ARTIFACTS / "training.parquet").is_file():
-        training = pq.read_table(ARTIFACTS / "training.parquet").to_pylist()
-    if (ARTIFACTS / "unfinished.parquet").is_file():
-        rows = pq.read_table(ARTIFACTS / "unfinished.parquet").to_pylist()
-        undone = {(r["policy"], r["case"]): r for r in rows}
+    if name == "beyond" and plan.story.beyond.heading not in lines:
+        pytest.skip("RESULTS.md has no beyond-the-paper section (made without --beyond)")
+    training, undone = _committed_rows()
     extras = [n for n, _ in plan.extra]
     # training.parquet also keeps carried rows of policies the report does not show.
     training = [t for t in training if t["method"] in (*plan.methods, *extras)]
@@ -148,6 +136,7 @@ def test_every_table_of_results_md_is_rebuilt_from_docs_results(
             os.path.relpath(args.artifacts, report),
             beyond=plan.beyond,
             links=os.path.relpath(".", report),
+            story=plan.story,
         )
     )
     assert name in blocks, f"the inputs give no {name!r} table"
@@ -172,10 +161,10 @@ def test_results_md_is_regenerated_from_the_committed_files(
     art.mkdir(parents=True)
     shutil.copy(RESULTS, tmp_path / "RESULTS.md")
     for f in ARTIFACTS.glob("*.parquet"):
-        if f.name in ("episodes.parquet", *OWN_FILE.values()):
+        if f.name in ("episodes.parquet", *ROW_FILES):
             shutil.copy(f, art / f.name)
-    if (ARTIFACTS / "crowds").is_dir():  # the crowd section's rows (evaluation/crowds.py)
-        shutil.copytree(ARTIFACTS / "crowds", art / "crowds")
+    for section in plan.story.sections:  # the crowd and lifelong sections' rows
+        shutil.copytree(ARTIFACTS / section.rows, art / section.rows)
     stages = [a for k, a in enumerate(argv) if a != "--stage" and argv[k - 1 : k] != ["--stage"]]
     where = ["--root", str(tmp_path / "paper"), "--results", str(tmp_path / "RESULTS.md")]
     where += ["--artifacts", str(art), "--no-maps"]
@@ -183,10 +172,9 @@ def test_results_md_is_regenerated_from_the_committed_files(
     log = (tmp_path / "paper" / "commands.txt").read_text()
     assert carry.HISTORY_MARK in log and "--stage carry-over" in log
     assert f"carried over {evals} of {evals} (policy, case) evaluations from" in log
-    # Training and why-undone rows from docs/results/ where committed, else from RESULTS.md.
-    for name, what in (("training.parquet", "training rows"), ("unfinished.parquet", "why-")):
-        source = art / name if (art / name).is_file() else tmp_path / "RESULTS.md"
-        assert f"{what}" in log and f" from {source} at revision" in log
+    # Training and why-undone rows from docs/results/.
+    for name, what in zip(ROW_FILES, ("training rows", "why-undone rows"), strict=True):
+        assert f" {what} from {art / name} at revision" in log
     assert main([*stages, *where, "--stage", "report", "--allow-dirty"]) == 0
 
     new = (tmp_path / "RESULTS.md").read_text().splitlines()
@@ -330,26 +318,69 @@ def test_carried_rows_of_policies_left_out_stay_in_the_artifacts(tmp_path: Path)
     assert [t["method"] for t in training_rows(again)] == ["poaql", "vdn"]
 
 
-def test_carried_rows_come_back_as_they_were_printed() -> None:
-    """RESULTS.md's training and why-undone tables, parsed (the first carry-over, before
-    training.parquet and unfinished.parquet exist) and printed again, are the same lines."""
-    text = RESULTS.read_text()
-    lines = text.splitlines()
-    training = carry.parse_training(text)
-    assert training and training[0]["method"] == "poaql"
-    block = tables.training_block(training)  # as long as the table: _block_at checks
-    assert _block_at(lines, block) == block
-    undone = {(r["policy"], r["case"]): r for r in carry.parse_unfinished(text)}
-    policies = list(dict.fromkeys(p for p, _ in undone))
-    block = tables.unfinished_block(undone, policies)
-    assert undone and _block_at(lines, block) == block
-    if (ARTIFACTS / "unfinished.parquet").is_file():  # the printed rows are committed ones
-        assert set(undone) <= set(_committed_rows()[1])
-    for k in range(101):  # a share printed as k% is read as k/100, which prints as k%
-        assert f"{k / 100:.0%}" == f"{k}%"
-    assert carry.parse_unfinished("no table here") == []
-    with pytest.raises(UserError, match=r"no .## Training"):
-        carry.parse_training("nothing")
+def test_carry_over_refuses_a_report_without_its_row_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The training and why-undone rows come from their parquet files only (never read back
+    from RESULTS.md's tables): without one, carry-over stops before it writes anything, with
+    one line that names the missing file."""
+    old, _ = _tiny_report(tmp_path)
+    for name in ROW_FILES:
+        path = old.artifacts / name
+        kept = path.read_bytes()
+        path.unlink()
+        plan = dataclasses.replace(old, root=tmp_path / f"new-{name}")
+        with pytest.raises(UserError) as refused:
+            carry.carry_over(plan)
+        message = str(refused.value)
+        assert message.startswith(f"carry-over: {path} is missing") and "\n" not in message
+        assert not plan.root.exists()
+        path.write_bytes(kept)
+    (old.artifacts / "unfinished.parquet").unlink()
+    command = ["experiment", "paper", "--methods", "", "--no-maps", "--stage", "carry-over"]
+    command += ["--root", str(tmp_path / "cli"), "--results", str(old.results)]
+    assert main([*command, "--artifacts", str(old.artifacts)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{old.artifacts / 'unfinished.parquet'} is missing" in err[0]
+    assert not (tmp_path / "cli").exists()
+
+
+@pytest.mark.slow
+def test_the_report_stage_rebuilds_results_md_from_the_committed_files_alone(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The test above without the runs behind the report's --extra checkpoints (it skips where
+    they are absent): carry-over and the report stage, called directly (the CLI checks that
+    every --extra checkpoint exists), from copies of RESULTS.md and docs/results/ alone, give
+    every table and the notes as committed. An extra whose checkpoint is here gives its
+    training row from the checkpoint's metrics, the others theirs from training.parquet."""
+    plan, _, args = _committed_plan(tmp_path)
+    monkeypatch.chdir(REPO)  # the --extra checkpoints and --notes are relative paths
+    art = tmp_path / "docs" / "results"  # as far from the report as the committed one
+    art.mkdir(parents=True)
+    shutil.copy(RESULTS, tmp_path / "RESULTS.md")
+    for name in ("episodes.parquet", *ROW_FILES):
+        shutil.copy(ARTIFACTS / name, art / name)
+    for section in plan.story.sections:  # the crowd and lifelong sections' rows
+        shutil.copytree(ARTIFACTS / section.rows, art / section.rows)
+    plan = dataclasses.replace(plan, results=tmp_path / "RESULTS.md", artifacts=art)
+    carry.carry_over(plan)
+    notes = "\n\n".join(Path(n).read_text().strip() for n in args.notes)
+    write_results(plan, ["poaql experiment paper"], notes)
+    new = (tmp_path / "RESULTS.md").read_text().splitlines()
+    old = RESULTS.read_text().splitlines()
+    rel = os.path.relpath(REPO, tmp_path)  # links to repository files, from tmp_path
+    got = [line.replace(f"]({rel}/", "](") for line in new[new.index(TRAINING) :]]
+    assert got == old[old.index(TRAINING) :]
+    assert pq.read_table(art / "episodes.parquet").equals(read_episodes([EPISODES]))
+
+
+def test_results_md_notes_are_the_notes_files_of_its_command(tmp_path: Path) -> None:
+    """RESULTS.md's Notes are the --notes files of the command that wrote it, as committed: a
+    notes file edited without the report (or the report by hand) fails here."""
+    _, _, args = _committed_plan(tmp_path)
+    notes = "\n\n".join((REPO / n).read_text().strip() for n in args.notes)
+    assert RESULTS.read_text().endswith(f"\n## Notes\n\n{notes}\n")
 
 
 def _git(repo: Path, *args: str) -> str:

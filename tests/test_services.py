@@ -1,12 +1,15 @@
 """The plain classes behind the Ray actors: the replay server (wire decoding, rejection of bad
 chunks, the replay-ratio gate, draining, snapshots) and the coordinator (weights, reports,
-status). No Ray: the classes are driven directly, with real chunks from a tiny rollout."""
+status), and the resource rule that refuses a run the cluster cannot hold. No Ray: the classes
+are driven directly, with real chunks from a tiny rollout (the supervision of the actors:
+tests/test_supervisor.py)."""
 
 from __future__ import annotations
 
 import copy
 import logging
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +23,7 @@ from poaql_dist.errors import UserError
 from poaql_dist.learning.replay import Replay, SnapshotLayoutError
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import flatten
-from poaql_dist.runtime.services import Coordinator, ReplayServer
+from poaql_dist.runtime.services import Coordinator, ReplayServer, ShardDrain
 from poaql_dist.runtime.wire import SCHEMA_VERSION, encode_chunk
 from tests.conftest import TINY
 
@@ -100,13 +103,13 @@ def test_a_valid_chunk_is_accepted_and_counted(cfg: Config, chunks: list[Chunk])
     n = _n(chunks[0])
     assert reply == {"accepted": True, "lag": pytest.approx(0.5 * n)}
     stats = server.stats()
-    assert stats["ego"] == n and stats["alt"] == _n_alt(chunks[0])
-    assert stats["inserted"] == n and stats["drawn"] == 0 and stats["rejected"] == 0
-    assert stats["restored"] is False and stats["shard"] == 0
-    assert "B/egoistic sample" in stats["memory"]
+    assert stats.ego == n and stats.alt == _n_alt(chunks[0])
+    assert stats.inserted == n and stats.drawn == 0 and stats.rejected == 0
+    assert stats.restored is False and stats.shard == 0
+    assert "B/egoistic sample" in stats.memory
     server.add_encoded(encode_chunk(chunks[1]))
-    assert server.stats()["inserted"] == n + _n(chunks[1])
-    assert server.stats()["alt"] == _n_alt(chunks[0]) + _n_alt(chunks[1])
+    assert server.stats().inserted == n + _n(chunks[1])
+    assert server.stats().alt == _n_alt(chunks[0]) + _n_alt(chunks[1])
 
 
 def _malformed(cfg: Config, chunk: Chunk) -> dict[str, bytes]:
@@ -151,23 +154,23 @@ def test_malformed_chunks_are_rejected_and_change_nothing(cfg: Config, chunks: l
         reply = server.add_encoded(payload)
         assert reply["accepted"] is False, what
         assert isinstance(reply["error"], str) and reply["error"], what
-        assert reply["lag"] == pytest.approx(0.5 * before_stats["inserted"]), what
-        assert server.stats()["rejected"] == k, what
+        assert reply["lag"] == pytest.approx(0.5 * before_stats.inserted), what
+        assert server.stats().rejected == k, what
     after = server.stats()
-    assert after["rejected"] == len(bad)
+    assert after.rejected == len(bad)
     counters = ("rejected", "rejected_by_reason", "rejected_by_worker", "rejection_streaks")
-    assert {k: v for k, v in after.items() if k not in counters} == {
-        k: v for k, v in before_stats.items() if k not in counters
+    assert {k: v for k, v in asdict(after).items() if k not in counters} == {
+        k: v for k, v in asdict(before_stats).items() if k not in counters
     }
-    assert sum(after["rejected_by_reason"].values()) == len(bad)
-    assert sum(after["rejected_by_worker"].values()) == len(bad)
-    assert after["rejected_by_reason"]["msgpack"] == 4  # random, empty, truncated twice
+    assert sum(after.rejected_by_reason.values()) == len(bad)
+    assert sum(after.rejected_by_worker.values()) == len(bad)
+    assert after.rejected_by_reason["msgpack"] == 4  # random, empty, truncated twice
     _assert_same_replay(before_replay, _replay_state(server.replay))
     assert server._pending == before_pending
     _same_batch(server.replay.sample(8), twin.sample(8))
     # ... and the server still takes good chunks afterwards.
     assert server.add_encoded(encode_chunk(chunks[1]))["accepted"]
-    assert server.stats()["inserted"] == _n(chunks[0]) + _n(chunks[1])
+    assert server.stats().inserted == _n(chunks[0]) + _n(chunks[1])
 
 
 def test_rejections_are_counted_by_reason_and_worker_and_logged_once_per_reason(
@@ -195,15 +198,15 @@ def test_rejections_are_counted_by_reason_and_worker_and_logged_once_per_reason(
         assert server.consecutive_rejections("unknown") == 3
         assert server.consecutive_rejections(7) == 0  # never seen
         stats = server.stats()
-        assert stats["rejected"] == 8
-        assert stats["rejected_by_reason"] == {"ret": 5, "msgpack": 3}
-        assert stats["rejected_by_worker"] == {2: 5, "unknown": 3}
+        assert stats.rejected == 8
+        assert stats.rejected_by_reason == {"ret": 5, "msgpack": 3}
+        assert stats.rejected_by_worker == {2: 5, "unknown": 3}
         # An accepted chunk ends the worker's run of rejections; the counters keep the totals.
         assert server.add_encoded(good)["accepted"]
         assert server.consecutive_rejections(2) == 0
         assert server.add_encoded(with_ret(np.inf))["accepted"] is False
         assert server.consecutive_rejections(2) == 1
-        assert server.stats()["rejected_by_reason"]["ret"] == 6
+        assert server.stats().rejected_by_reason["ret"] == 6
     lines = [r.getMessage() for r in caplog.records if r.name == "poaql.replay"]
     assert len(lines) == 2, lines  # one line per reason, not one per chunk
     assert "worker 2" in lines[0] and "ret" in lines[0] and "msgpack" in lines[1]
@@ -217,12 +220,12 @@ def test_sampling_gate_holds_learning_starts_and_the_replay_ratio(
     assert server.learning_starts == 30
     assert server.sample(batch) is None  # empty
     server.add_encoded(encode_chunk(chunks[0]))
-    assert server.stats()["ego"] < server.learning_starts <= _n(chunks[0]) + _n(chunks[1])
+    assert server.stats().ego < server.learning_starts <= _n(chunks[0]) + _n(chunks[1])
     assert ratio * server.inserted >= batch  # the ratio alone would allow a batch ...
     assert server.sample(batch) is None  # ... but the replay is below learning_starts
     assert server.drawn == 0 and server.lag() == pytest.approx(ratio * server.inserted)
     server.add_encoded(encode_chunk(chunks[1]))
-    assert server.stats()["ego"] >= server.learning_starts
+    assert server.stats().ego >= server.learning_starts
     draws = 0
     while server.drawn + batch <= ratio * server.inserted:
         out = server.sample(batch)
@@ -245,7 +248,7 @@ def test_sampling_gate_holds_learning_starts_and_the_replay_ratio(
     assert reply["lag"] == pytest.approx(ratio * server.inserted - server.drawn)
     assert server.lag() == pytest.approx(lag + ratio * _n(chunks[2]))
     assert server.sample(batch) is not None
-    assert server.stats()["drawn"] == (draws + 1) * batch
+    assert server.stats().drawn == (draws + 1) * batch
 
 
 def test_drain_returns_progress_then_resets(cfg: Config, chunks: list[Chunk]) -> None:
@@ -255,24 +258,20 @@ def test_drain_returns_progress_then_resets(cfg: Config, chunks: list[Chunk]) ->
     server.add_encoded(b"junk")  # rejected chunks count nowhere in the progress
     server.sample(cfg.train.batch_size)
     out = server.drain()
-    assert out["env_steps"] == chunks[0].env_steps + chunks[1].env_steps == 24
-    assert out["episodes"] == chunks[0].episodes + chunks[1].episodes
-    assert out["inserted"] == _n(chunks[0]) + _n(chunks[1])
-    assert out["chunks"] == 2
-    assert out["drawn_total"] == server.drawn == cfg.train.batch_size
+    assert out.env_steps == chunks[0].env_steps + chunks[1].env_steps == 24
+    assert out.episodes == chunks[0].episodes + chunks[1].episodes
+    assert out.inserted == _n(chunks[0]) + _n(chunks[1])
+    assert out.chunks == 2
+    assert out.drawn_total == server.drawn == cfg.train.batch_size
     again = server.drain()
-    assert again == {
-        "env_steps": 0,
-        "episodes": [],
-        "inserted": 0,
-        "chunks": 0,
-        "drawn_total": cfg.train.batch_size,
-    }
-    assert server.stats()["inserted"] == out["inserted"]  # the totals are not reset
+    assert again == ShardDrain(
+        env_steps=0, episodes=[], inserted=0, chunks=0, drawn_total=cfg.train.batch_size
+    )
+    assert server.stats().inserted == out.inserted  # the totals are not reset
     server.add_encoded(encode_chunk(chunks[2]))
     third = server.drain()
-    assert third["env_steps"] == 12 and third["inserted"] == _n(chunks[2])
-    assert out["episodes"] and out["episodes"] is not third["episodes"]
+    assert third.env_steps == 12 and third.inserted == _n(chunks[2])
+    assert out.episodes and out.episodes is not third.episodes
 
 
 def test_snapshot_restores_sizes(cfg: Config, chunks: list[Chunk], tmp_path: Path) -> None:
@@ -285,11 +284,11 @@ def test_snapshot_restores_sizes(cfg: Config, chunks: list[Chunk], tmp_path: Pat
     assert (snap / "ego.arrow").is_file() and (snap / "alt.arrow").is_file()
     restored = ReplayServer(cfg, 0, str(snap))
     s0, s1 = server.stats(), restored.stats()
-    assert s1["restored"] is True and restored.restored
-    assert (s1["ego"], s1["alt"], s1["inserted"]) == (s0["ego"], s0["alt"], s0["inserted"])
-    assert s1["rejected"] == 0
+    assert s1.restored is True and restored.restored
+    assert (s1.ego, s1.alt, s1.inserted) == (s0.ego, s0.alt, s0.inserted)
+    assert s1.rejected == 0
     # The learner already drew its share of the restored samples: the ratio starts balanced.
-    assert restored.drawn == int(s1["inserted"] * cfg.train.replay_ratio)
+    assert restored.drawn == int(s1.inserted * cfg.train.replay_ratio)
     assert restored.sample(cfg.train.batch_size) is None
     for name in ("ego", "alt"):
         a, b = getattr(server.replay, name), getattr(restored.replay, name)
@@ -298,7 +297,7 @@ def test_snapshot_restores_sizes(cfg: Config, chunks: list[Chunk], tmp_path: Pat
             assert x[: a.size].tobytes() == y[: b.size].tobytes()
     # A restored shard goes on taking chunks.
     assert restored.add_encoded(encode_chunk(chunks[0]))["accepted"]
-    assert restored.stats()["inserted"] == s0["inserted"] + _n(chunks[0])
+    assert restored.stats().inserted == s0.inserted + _n(chunks[0])
 
 
 def _drop_goal_dist(replay: Replay) -> None:
@@ -339,8 +338,8 @@ def test_no_snapshot_means_a_fresh_shard(cfg: Config, tmp_path: Path) -> None:
     for where in (None, str(tmp_path / "missing"), str(tmp_path)):
         server = ReplayServer(cfg, 1, where)
         stats = server.stats()
-        assert stats["restored"] is False and stats["ego"] == 0 and stats["inserted"] == 0
-        assert stats["shard"] == 1 and stats["memory"] == ""
+        assert stats.restored is False and stats.ego == 0 and stats.inserted == 0
+        assert stats.shard == 1 and stats.memory == ""
 
 
 def test_shards_split_capacity_and_learning_starts() -> None:
@@ -453,48 +452,6 @@ def test_resource_requests_the_cluster_cannot_meet_are_refused_at_start() -> Non
     with pytest.raises(ConfigError, match="asks for 4 CPUs"):
         check_resources(big, {"CPU": 2.0})
     check_resources(load_config(None, []), {"CPU": 2.0})
-
-
-def test_a_worker_whose_last_k_chunks_were_all_rejected_is_restarted_once() -> None:
-    """The supervisor's decision (runtime/supervisor.py), driven with shard stats: no Ray."""
-    from poaql_dist.runtime.supervisor import Supervisor
-
-    sup = Supervisor(workers=2, ranks=1, max_rejected_chunks=4)
-
-    def shard(streaks: dict, by_worker: dict, reasons: dict) -> dict:
-        total = sum(reasons.values())
-        return {"rejection_streaks": streaks, "rejected_by_worker": by_worker,
-                "rejected_by_reason": reasons, "rejected": total}  # fmt: skip
-
-    # Worker 1 (chunk id 2): 3 rejected in a row on one shard, 1 on the other: 4 = K.
-    stats = [shard({2: 3}, {2: 3}, {"view": 3}), shard({2: 1, 1: 0}, {2: 1}, {"ret": 1})]
-    assert sup.rejected_workers(stats) == [1]
-    assert sup.rejection_restarts == 1 and sup.rejected == 4
-    assert sup.rejected_by_reason == {"view": 3, "ret": 1}
-    # The same streak, seen again before the restarted worker sent anything: no second restart.
-    assert sup.rejected_workers(stats) == [] and sup.rejection_restarts == 1
-    # A worker whose latest chunk on one shard was accepted (streak 0 there) is left alone.
-    assert sup.rejected_workers([shard({1: 9}, {1: 9}, {"view": 9}), shard({1: 0}, {}, {})]) == []
-
-
-def test_the_supervisor_restarts_failed_workers_and_rebuilds_the_group() -> None:
-    from poaql_dist.runtime.supervisor import GroupFailed, Rebuild, RunEnded, Supervisor
-
-    sup = Supervisor(workers=2, ranks=3, max_rejected_chunks=4, max_group_rebuilds=2)
-    assert not sup.worker_ended(0, RunEnded.FINISHED)  # stopped: nothing to do
-    assert sup.worker_ended(1, RunEnded.PROCESS_DIED) and sup.worker_ended(1, RunEnded.TASK_FAILED)
-    assert sup.worker_failures == 2
-    assert sup.ranks_ended([], builds=1) is None
-    assert sup.ranks_ended([(0, RunEnded.FINISHED)], builds=1) is None
-    # Rank 2's process died, rank 0's collective failed with it: one rebuild, rank 2 counts.
-    assert sup.ranks_ended(
-        [(0, RunEnded.TASK_FAILED), (2, RunEnded.PROCESS_DIED)], builds=1
-    ) == Rebuild((2,))
-    # No process died (a collective timed out): the first failed rank counts the restart.
-    assert sup.ranks_ended([(1, RunEnded.TASK_FAILED)], builds=2) == Rebuild((1,))
-    assert sup.rank_restarts == [0, 1, 1]
-    with pytest.raises(GroupFailed, match="failed 2 times"):
-        sup.ranks_ended([(0, RunEnded.PROCESS_DIED)], builds=3)
 
 
 def test_one_resource_rule_sums_every_actor_request() -> None:

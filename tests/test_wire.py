@@ -196,6 +196,33 @@ def test_a_stored_sample_of_the_default_config_fits_in_1_kib(chunks) -> None:
         assert buf.bytes_per_sample == _layout_bytes(cfg, kind) == (ego if kind == "ego" else alt)
 
 
+# The agent record of schema 3 at the default config (fov 9, history 10), written out by hand:
+# a change to the observation spec that changes it is a new wire layout, so SCHEMA_VERSION goes
+# up and this table is rewritten (and the version's line added to wire.py's docstring).
+SCHEMA_3_RECORD = [
+    ("view", "|u1", (9, 9)),
+    ("obstacle_history", "|u1", (11, 11)),  # 10 + 1 views of 81 bits in 11 bytes
+    ("action_history", "|i1", (10,)),
+    ("goal_offset", "<i2", (2,)),
+    ("status", "|i1", ()),
+    ("position", "<i2", (2,)),
+    ("valid", "|b1", (6,)),
+    ("goal_dist", "<i2", (5,)),
+]
+
+
+def test_the_record_layout_is_schema_3s() -> None:
+    assert SCHEMA_VERSION == 3, "a new schema: write its record layout out here"
+    default = load_config(None)
+    layout = expected_layout(default, "ego")  # poaql: one agent per sample, no lead axis
+    assert layout[:8] == [(f"obs.{n}", d, s) for n, d, s in SCHEMA_3_RECORD]
+    assert layout[8:11] == [("action", "|i1", ()), ("ret", "<f4", ()), ("discount", "<f4", ())]
+    assert layout[11:19] == [(f"next_obs.{n}", d, s) for n, d, s in SCHEMA_3_RECORD]
+    assert layout[19:] == [("next_action", "|i1", ())]
+    # 81 + 121 + 10 + 4 + 1 + 4 + 6 + 10 = 237 bytes a record; + 1 + 4 + 4 + 1 = 484 a sample.
+    assert _layout_bytes(default, "ego") == 2 * 237 + 10 == 484
+
+
 # ---- rejections -------------------------------------------------------------------------------
 def test_random_bytes_are_rejected(chunks) -> None:
     cfg, _ = chunks["poaql"]

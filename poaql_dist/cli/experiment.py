@@ -1,5 +1,7 @@
-"""`poaql experiment paper`: the shell side of evaluation/experiment.py and results.py (the
-arguments read into a `Plan`, the invocation recorded in commands.txt, the stages run)."""
+"""`poaql experiment paper|crowds|lifelong`: the shell side of report/experiment.py and
+results.py, and of the crowd and lifelong jobs (evaluation/crowds.py, lifelong.py) and their
+reports (report/crowds.py, lifelong.py): the arguments read into a plan, the invocation
+recorded in commands.txt, the stages run."""
 
 from __future__ import annotations
 
@@ -27,7 +29,8 @@ def _names(value: str, allowed: tuple[str, ...] | None, what: str) -> tuple[str,
 
 
 def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --help fast)
-    from poaql_dist.evaluation.experiment import METHODS, Plan
+    from poaql_dist.report.experiment import METHODS, Plan
+    from poaql_dist.report.story import load_story, paper_story
 
     if not 0 < args.budget <= 10:
         raise UserError(f"--budget must be in (0, 10], got {args.budget}")
@@ -76,6 +79,7 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
         maps_dir=maps,
         stages=stages,
         only=_names(args.only, None, "--only") if args.only else (),
+        story=load_story(args.story) if args.story else paper_story(),
     )
 
 
@@ -99,8 +103,8 @@ def _record(plan: Any, argv: list[str], note: str = "") -> list[str]:
 def _refuse_dirty(plan: Any) -> None:
     """A report names the revision it was made at: refuse a git tree with uncommitted changes
     outside the report's own outputs (results.outputs)."""
-    from poaql_dist.evaluation.provenance import dirty_paths
-    from poaql_dist.evaluation.results import outputs
+    from poaql_dist.report.provenance import dirty_paths
+    from poaql_dist.report.results import outputs
 
     dirty = dirty_paths(exclude=outputs(plan))
     if dirty:
@@ -132,9 +136,12 @@ def _play(text: str, checkpoints: dict[str, str]):  # -> crowds.Play
 
 
 def _crowds(args: argparse.Namespace) -> int:
-    """`poaql experiment crowds` (evaluation/crowds.py) and `poaql experiment lifelong`
-    (evaluation/lifelong.py): evaluate and report their cases; the same jobs and stages."""
+    """`poaql experiment crowds` and `poaql experiment lifelong`: evaluate their cases
+    (evaluation/crowds.py, lifelong.py) and report them (report/crowds.py, lifelong.py); the
+    same jobs and stages."""
     from poaql_dist.evaluation import crowds, lifelong
+    from poaql_dist.report import crowds as crowds_report
+    from poaql_dist.report import lifelong as lifelong_report
 
     checkpoints: dict[str, str] = {}
     for item in args.extra:
@@ -189,23 +196,23 @@ def _crowds(args: argparse.Namespace) -> int:
         log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
     status = 1 if "eval" in stages and crowds.run_all(plan) else 0
     if "report" in stages and is_lifelong:
-        out = lifelong.write_report(plan)
+        out = lifelong_report.write_report(plan)
         print(f"wrote {out} and {plan.artifacts}/episodes.parquet, throughput.png")
         results = Path(args.results)
-        if lifelong.write_results_section(plan.artifacts, plan.report, results):
-            print(f"wrote the section {lifelong.RESULTS_HEADING[3:]!r} of {results}")
+        if lifelong_report.write_results_section(plan.artifacts, plan.report, results):
+            print(f"wrote the section {lifelong_report.RESULTS_HEADING[3:]!r} of {results}")
     elif "report" in stages:
-        out = crowds.write_report(plan)
+        out = crowds_report.write_report(plan)
         print(f"wrote {out} and {plan.artifacts}/episodes.parquet, unfinished.parquet")
         results = Path(args.results)
-        if crowds.write_results_section(plan.artifacts, plan.report, results):
-            print(f"wrote the section {crowds.RESULTS_HEADING[3:]!r} of {results}")
+        if crowds_report.write_results_section(plan.artifacts, plan.report, results):
+            print(f"wrote the section {crowds_report.RESULTS_HEADING[3:]!r} of {results}")
     return status
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from poaql_dist.evaluation.experiment import eval_all, train_all
-    from poaql_dist.evaluation.results import write_results
+    from poaql_dist.report.experiment import eval_all, train_all
+    from poaql_dist.report.results import write_results
 
     if args.which in ("crowds", "lifelong"):
         return _crowds(args)
@@ -223,7 +230,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
             _refuse_dirty(plan)  # before hours of training, not after
     note = ""
     if CARRY_OVER in plan.stages:
-        from poaql_dist.evaluation.carry import carry_over, report_command
+        from poaql_dist.report.carry import carry_over, report_command
 
         carried = carry_over(plan)
         note = "carried over " + ("; ".join(carried) if carried else "nothing")
@@ -330,9 +337,17 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         default="",
         metavar="NAMES",
         help="--extra checkpoints that go beyond the paper, e.g. poaql-ctg (POAQL with the "
-        "cost-to-go heuristic): evaluated as --generalize policies and on den312d (also "
-        "poaql-w2, greedy and pibt where they are --generalize policies), and reported in a "
-        "section of their own after the paper's tables",
+        "cost-to-go heuristic): evaluated as --generalize policies and on the --story's own "
+        "maps (so are the policies the story compares them with, where they are --generalize "
+        "policies), and reported in a section of their own after the paper's tables",
+    )
+    p.add_argument(
+        "--story",
+        default=None,
+        metavar="FILE.yaml",
+        help="paper: what the report tells beyond the paper's tables: whom the --beyond "
+        "checkpoints are compared with, their maps, recipe, notes and goals, and the sections "
+        "of the crowd and lifelong experiments (configs/report/paper.yaml, this repository's)",
     )
     p.add_argument("--workers", type=int, default=0, help="Ray rollout workers per training (0)")
     p.add_argument("--parallel", type=int, default=1, help="trainings / eval processes at once")
@@ -385,8 +400,8 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="run only this stage (repeatable; default: train, eval, report). carry-over "
         "(never by default, run first) seeds --root from the committed report: the eval files "
         "from ARTIFACTS/episodes.parquet, the training and why-undone rows from "
-        "ARTIFACTS/training.parquet and unfinished.parquet, or from the tables of --results "
-        "where those do not exist yet; a method trained in --root replaces its carried rows",
+        "ARTIFACTS/training.parquet and unfinished.parquet (refused if either is missing), the "
+        "command list from --results; a method trained in --root replaces its carried rows",
     )
     p.add_argument(
         "--allow-dirty",

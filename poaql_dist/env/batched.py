@@ -8,7 +8,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from poaql_dist.env import kernels
+from poaql_dist.env import kernels, observation_spec
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.distances import bfs_distances, component_labels, distance_maps, lower_bound
 from poaql_dist.env.instance import Instance, InstanceError
@@ -25,23 +25,10 @@ class AgentObs(NamedTuple):
     """Compact observations of every agent of a batch (SPEC section 4).
 
     The network decodes these; nothing here is a float view. About 240 + 2K bytes per agent.
-
-    view: uint8 [B, N, F, F] cell codes (rules.CELL_*), centred on the agent.
-    obstacle_history: uint8 [B, N, P+1, ceil(F*F/8)] packed (np.packbits order) obstacle-only
-        views, index 0 = now, index d = d steps ago; before the first step the initial view is
-        repeated, so view differences start at exactly zero.
-    action_history: int8 [B, N, P] executed actions, index 0 = the last one, -1 = none yet.
-    goal_offset: int16 [B, N, 2] goal - position (the unit vector, the truncated distance and
-        the Manhattan heuristic all derive from it).
-    status: int8 [B, N] rules.MOVING / LOADING / IDLE.
-    position: int16 [B, N, 2] (row, col); pair relative positions derive from it.
-    valid: bool [B, N, 6] valid-action masks.
-    goal_dist: int16 [B, N, 5] shortest-path (BFS, obstacles only, agents ignored) distance
-        to the agent's own goal from the cell each of up, down, left, right leads to, and from
-        its own cell (index 4 = stop); -1 where that cell is an obstacle or off the map (or the
-        goal is unreachable, which a checked instance never has). Capped at 32767. The
-        cost-to-go heuristic reads it; 10 bytes per agent.
-    neighbors: int16 [B, N, K] indices of the agents inside the field of view (-1 padded).
+    One field per entry of `observation_spec.OBSERVATION`, in its order, each [B, N, *shape]
+    in the field's dtype: that table gives every field's dtype, shape, range and meaning
+    (view, obstacle_history, action_history, goal_offset, status, position, valid, goal_dist,
+    neighbors), and tests/test_observation_spec.py holds the two to each other.
     """
 
     view: np.ndarray
@@ -280,17 +267,19 @@ class WarehouseEnv:
         )
 
     def _obs(self) -> AgentObs:
-        return AgentObs(
-            view=self._view.copy(),
-            obstacle_history=self._obst_hist.copy(),
-            action_history=self._act_hist.copy(),
-            goal_offset=(self.goals - self.pos).astype(np.int16),
-            status=self.status.copy(),
-            position=self.pos.astype(np.int16),
-            valid=self._valid.copy(),
-            goal_dist=self._goal_distances(),
-            neighbors=self._neighbors.copy(),
-        )
+        # `cast` copies each array into its field's dtype (observation_spec.OBSERVATION).
+        arrays = observation_spec.cast({
+            "view": self._view,
+            "obstacle_history": self._obst_hist,
+            "action_history": self._act_hist,
+            "goal_offset": self.goals - self.pos,
+            "status": self.status,
+            "position": self.pos,
+            "valid": self._valid,
+            "goal_dist": self._goal_distances(),
+            "neighbors": self._neighbors,
+        })  # fmt: skip
+        return AgentObs(**arrays)
 
     def _goal_distances(self) -> np.ndarray:
         """int16 [B, N, 5]: each agent's goal distance from its 4 neighbour cells and its own."""

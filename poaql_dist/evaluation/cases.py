@@ -104,20 +104,11 @@ def scen_case(scen_file: str | Path, agents: int | None = None) -> EvalCase:
 # The real maps of the issue (`poaql experiment paper`), with 16, 32 and 64 agents each.
 REAL_MAPS = ("random-32-32-20.map", "room-32-32-4.map", "maze-32-32-2.map")
 REAL_MAP_AGENTS = (16, 32, 64)
-BEYOND_MAPS = ("den312d.map",)
-"""Real maps evaluated (at REAL_MAP_AGENTS) only for the policies beyond the paper (`--beyond`)
-and the policies they are compared with (plan.BEYOND_COMPARISON): too costly for the rest. The
-paper's real-map table leaves them out; the beyond-the-paper section shows them."""
 
 
 def map_stem(map_file: str | Path) -> str:
     """The map's name without folder and suffix: `den312d` for `.../den312d.map`."""
     return Path(map_file).stem
-
-
-def is_beyond_map(map_file: str | Path | None) -> bool:
-    """Whether a case's map file (None for a random map) is one of BEYOND_MAPS."""
-    return map_file is not None and Path(map_file).name in BEYOND_MAPS
 
 
 def table3_cases() -> list[EvalCase]:

@@ -19,9 +19,10 @@ from poaql_dist.env.rules import CELL_VALUES, MOVING, NUM_ACTIONS, NUM_STATUSES
 class AgentRecord(NamedTuple):
     """One agent's compact observation (AgentObs minus the neighbour list), any leading shape.
 
-    view uint8 [..., F, F]; obstacle_history uint8 [..., P+1, NB]; action_history int8 [..., P];
-    goal_offset int16 [..., 2]; status int8 [...]; position int16 [..., 2]; valid bool [..., 6];
-    goal_dist int16 [..., 5] BFS goal distances from the 4 neighbour cells and the own cell.
+    One field per `in_record` entry of `env.observation_spec.OBSERVATION` (`RECORD_NAMES`), in
+    its order, each [..., *shape] in the field's dtype (view uint8 [..., F, F], ..., goal_dist
+    int16 [..., 5]: the table has them all); tests/test_observation_spec.py holds the two to
+    each other.
     """
 
     view: np.ndarray
@@ -35,7 +36,8 @@ class AgentRecord(NamedTuple):
 
     @staticmethod
     def of(obs: AgentObs) -> AgentRecord:
-        return AgentRecord(*obs[:8])
+        """The record fields of `obs`, by name (the arrays themselves, not copies)."""
+        return AgentRecord._make(getattr(obs, name) for name in AgentRecord._fields)
 
     def select(self, *idx: np.ndarray | slice | int) -> AgentRecord:
         """`a[idx]` for every field (named `select`: a NamedTuple's `index` is tuple.index)."""

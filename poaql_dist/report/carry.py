@@ -7,12 +7,13 @@ docs/results/) the stage writes into the experiment folder (Plan.root):
 - eval/<policy>/<case>.parquet: the episodes of docs/results/episodes.parquet, one file per
   (policy, case), each marked in its parquet metadata (`CARRIED_KEY`) with its source; a file
   that exists is left alone;
-- carried-over/training.parquet: the training table's rows, from docs/results/training.parquet,
-  or where that file does not exist yet, parsed from RESULTS.md's training table;
-- carried-over/unfinished.parquet: the why-undone rows, likewise from
-  docs/results/unfinished.parquet or RESULTS.md;
+- carried-over/training.parquet: the training table's rows, from docs/results/training.parquet;
+- carried-over/unfinished.parquet: the why-undone rows, from docs/results/unfinished.parquet;
 - commands.txt: RESULTS.md's command list (the commands behind the carried rows) before the
   commands already logged, once.
+
+Every report writes both parquet files beside its figures, so a missing one is an error (one
+line naming it), never a reason to read the rows back from RESULTS.md's tables.
 
 The newer wins: a method that has a run of its own in the folder (a checkpoint under
 train/<method>/) is "fresh", and none of its carried rows count, neither in the report nor as a
@@ -23,7 +24,6 @@ writes the same file.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,22 +32,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poaql_dist.errors import UserError
-from poaql_dist.evaluation.provenance import file_revision
-from poaql_dist.evaluation.tables import TRAINING_SCHEMA, WHY_UNDONE_SCHEMA
-from poaql_dist.evaluation.unfinished import KINDS
-from poaql_dist.methods import METHODS
+from poaql_dist.report.provenance import file_revision
+from poaql_dist.report.tables import TRAINING_SCHEMA, WHY_UNDONE_SCHEMA
 from poaql_dist.storage import write_parquet
 
 if TYPE_CHECKING:
-    from poaql_dist.evaluation.plan import Plan
+    from poaql_dist.report.plan import Plan
 
 CARRIED_KEY = b"poaql.carried_over"
 """Parquet metadata key of a carried-over eval file: its source ("FILE at revision REV")."""
 FOLDER = "carried-over"
-TRAINING_HEADING = "## Training (the paper's Table II fps column, on this machine)"
-UNDONE_HEADING = "### Why tasks stay undone"
 HISTORY_MARK = ": the commands behind the carried-over rows"
-_LABEL_TO_NAME = {m.paper_label: m.name for m in METHODS}
 
 
 # ----------------------------------------------------------------------------- reading
@@ -99,93 +94,7 @@ def carried_unfinished(plan: Plan) -> list[dict[str, Any]]:
     return [r for r in rows if not fresh_run(plan, r["policy"])]
 
 
-# ------------------------------------------------------------------- parsing RESULTS.md
-def _name(label: str) -> str:
-    return _LABEL_TO_NAME.get(label, label)
-
-
-def _table(lines: list[str], heading: str, what: str) -> tuple[list[str], list[list[str]]]:
-    """(header cells, row cells) of the first markdown table after `heading`."""
-    try:
-        k = lines.index(heading)
-    except ValueError:
-        raise UserError(f"{what}: no {heading!r} section") from None
-    while k < len(lines) and not lines[k].startswith("|"):
-        k += 1
-    table = []
-    while k < len(lines) and lines[k].startswith("|"):
-        table.append([c.strip() for c in lines[k].strip().strip("|").split("|")])
-        k += 1
-    if len(table) < 2:
-        raise UserError(f"{what}: no table under {heading!r}")
-    return table[0], table[2:]
-
-
-def parse_training(text: str, what: str = "RESULTS.md") -> list[dict[str, Any]]:
-    """The rows of a report's training table (TRAINING_SCHEMA, without carried_over), as
-    printed: re-printed with the same formats they give the same table."""
-    head, rows = _table(text.splitlines(), TRAINING_HEADING, what)
-    want = ["method", "wall min", "env steps", "updates", "env steps/s", "updates/s"]
-    if head[:6] != want or len(head) != 7:
-        raise UserError(f"{what}: the training table's columns are not {want} + last eval")
-    out = []
-    for cells in rows:
-        label, minutes, steps, updates, steps_s, updates_s, last = cells
-        evals: list[float | None] = [None, None, None]
-        if last != "-":
-            evals = [float(v) for v in last.split(" / ")]
-        out.append(
-            {
-                "method": _name(label),
-                "minutes": float(minutes),
-                "env_steps": int(steps.replace(",", "")),
-                "updates": int(updates.replace(",", "")),
-                "env_steps_per_s": float(steps_s),
-                "updates_per_s": float(updates_s),
-                "eval_soc": evals[0],
-                "eval_complete_rate": evals[1],
-                "eval_success_rate": evals[2],
-            }
-        )
-    return out
-
-
-def parse_unfinished(text: str, what: str = "RESULTS.md") -> list[dict[str, Any]]:
-    """The rows of a report's why-undone table (WHY_UNDONE_SCHEMA, without carried_over);
-    [] when the report has none."""
-    lines = text.splitlines()
-    if UNDONE_HEADING not in lines:
-        return []
-    head, rows = _table(lines, UNDONE_HEADING, what)
-    want = ["method", "case", "episodes", "unfinished tasks", *KINDS, "circling", "alone"]
-    if head != want:
-        raise UserError(f"{what}: the why-undone table's columns are not {want}")
-    found = re.search(r"in its last ([0-9/]+) steps", text)
-    window = found.group(1) if found else ""
-
-    def share(cell: str) -> float:
-        return int(cell.removesuffix("%")) / 100
-
-    out = []
-    for cells in rows:
-        unfinished, _, tasks = cells[3].partition(" of ")
-        shares = [share(c) for c in cells[4:]]
-        out.append(
-            {
-                "policy": _name(cells[0]),
-                "case": cells[1],
-                "episodes": int(cells[2]),
-                "unfinished": int(unfinished),
-                "tasks": int(tasks),
-                **dict(zip(KINDS, shares[: len(KINDS)], strict=True)),
-                "circling": shares[-2],
-                "alone": shares[-1],
-                "window": window,
-            }
-        )
-    return out
-
-
+# ------------------------------------------------------------- RESULTS.md's command list
 def parse_commands(text: str) -> list[str]:
     """A report's command list without its last entry when that is the report itself."""
     lines = text.splitlines()
@@ -215,20 +124,31 @@ def _source(path: Path) -> str:
     return f"{path} at revision {file_revision(path)}"
 
 
-def _carry_rows(
-    plan: Plan, name: str, schema: pa.Schema, parse: Any, report: str | None
-) -> tuple[int, str | None]:
-    """Write carried-over/<name> from plan.artifacts/<name>, else from the report's table;
-    returns (rows, source) or (0, None) when neither has one."""
+# The files of the rows that RESULTS.md's training and why-undone tables show: (name under
+# Plan.artifacts, what they hold, their schema).
+_ROW_FILES = (
+    ("training.parquet", "training rows", TRAINING_SCHEMA),
+    ("unfinished.parquet", "why-undone rows", WHY_UNDONE_SCHEMA),
+)
+
+
+def _require_row_files(plan: Plan) -> None:
+    """A UserError naming the first of the row files that is missing."""
+    for name, what, _ in _ROW_FILES:
+        committed = plan.artifacts / name
+        if not committed.is_file():
+            raise UserError(
+                f"carry-over: {committed} is missing (the report's {what}, which every report "
+                f"stage writes beside {plan.results}'s figures)"
+            )
+
+
+def _carry_rows(plan: Plan, name: str, schema: pa.Schema) -> tuple[int, str | None]:
+    """Write carried-over/<name> from plan.artifacts/<name>; returns (rows, source), or
+    (0, None) when the file has no rows."""
     committed = plan.artifacts / name
-    if committed.is_file():
-        source = _source(committed)
-        rows = _rows(committed, schema)
-    elif report is not None:
-        source = _source(plan.results)
-        rows = parse(report, str(plan.results))
-    else:
-        return 0, None
+    source = _source(committed)
+    rows = _rows(committed, schema)
     if not rows:
         return 0, None
     rows = [{**r, "carried_over": source} for r in rows]
@@ -243,6 +163,7 @@ def carry_over(plan: Plan) -> list[str]:
     per kind of carried rows, for the command log."""
     from poaql_dist.evaluation.runner import read_episodes
 
+    _require_row_files(plan)  # before anything is written: a refused carry-over leaves nothing
     report = plan.results.read_text() if plan.results.is_file() else None
     notes = []
     episodes = plan.artifacts / "episodes.parquet"
@@ -264,11 +185,8 @@ def carry_over(plan: Plan) -> list[str]:
             write_parquet(part, out)
             carried += 1
         notes.append(f"{carried} of {len(groups)} (policy, case) evaluations from {source}")
-    for name, what, schema, parse in (
-        ("training.parquet", "training rows", TRAINING_SCHEMA, parse_training),
-        ("unfinished.parquet", "why-undone rows", WHY_UNDONE_SCHEMA, parse_unfinished),
-    ):
-        count, origin = _carry_rows(plan, name, schema, parse, report)
+    for name, what, schema in _ROW_FILES:
+        count, origin = _carry_rows(plan, name, schema)
         if origin is not None:
             notes.append(f"{count} {what} from {origin}")
     if report is not None:

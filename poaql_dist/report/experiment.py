@@ -31,7 +31,6 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from poaql_dist.evaluation.cases import (
-    BEYOND_MAPS,
     REAL_MAP_AGENTS,
     REAL_MAPS,
     EvalCase,
@@ -40,8 +39,8 @@ from poaql_dist.evaluation.cases import (
     table3_cases,
     train_case,
 )
-from poaql_dist.evaluation.plan import BEYOND_COMPARISON, FULL_MINUTES, METHODS, REFERENCES, Plan
 from poaql_dist.methods import METHODS as ALL_METHODS
+from poaql_dist.report.plan import FULL_MINUTES, METHODS, REFERENCES, Plan
 
 __all__ = [
     "FULL_MINUTES",
@@ -184,21 +183,23 @@ def _checkpoints(plan: Plan) -> dict[str, str]:
 def eval_jobs(plan: Plan) -> list[EvalJob]:
     """Every (policy, case) of the plan by tier, costliest first within a tier, skipping those
     already written: the training case and Table III for every policy, the 27 cases and the
-    real maps for the --generalize and --beyond policies, and den312d (BEYOND_MAPS) for the
-    --beyond policies and, when there are any, the BEYOND_COMPARISON policies in --generalize."""
+    real maps for the --generalize and --beyond policies, and the story's own maps
+    (`plan.story.beyond.maps`: den312d) for the --beyond policies and, when there are any, the
+    policies they are compared with (`plan.story.beyond.compare`) in --generalize."""
     checkpoints = _checkpoints(plan)
     policies = [*checkpoints, *REFERENCES]
     grid = paper_cases()
     table3 = table3_cases()
     maps = _map_cases(plan, REAL_MAPS)
-    # den312d only where there is a policy beyond the paper to evaluate on it.
-    beyond_maps = _map_cases(plan, BEYOND_MAPS) if plan.beyond else []
+    # The story's own maps only where there is a policy beyond the paper to evaluate on them.
+    story = plan.story.beyond
+    beyond_maps = _map_cases(plan, story.maps) if plan.beyond else []
     jobs: list[EvalJob] = []
     for policy in policies:
         cases = [train_case(), *table3]
         if policy in plan.generalize or policy in plan.beyond:
             cases += grid + maps
-        if policy in plan.beyond or (policy in BEYOND_COMPARISON and policy in plan.generalize):
+        if policy in plan.beyond or (policy in story.compare and policy in plan.generalize):
             cases += beyond_maps  # the beyond policies and what they are compared with
         for case in dict.fromkeys(cases):  # one job per case, first-seen order
             if case.map_file:
@@ -211,7 +212,7 @@ def eval_jobs(plan: Plan) -> list[EvalJob]:
                 episodes = plan.episodes
             out = plan.root / "eval" / policy / f"{case.name}.parquet"
             jobs.append(EvalJob(policy, case, episodes, checkpoints.get(policy), out))
-    from poaql_dist.evaluation.carry import written
+    from poaql_dist.report.carry import written
 
     # A carried-over file counts as written unless its policy has a run here (carry.py).
     todo = [j for j in jobs if not written(plan, j.out, j.policy)]
@@ -256,7 +257,7 @@ def run_eval_job(job: EvalJob) -> tuple[str, float]:
     start = time.perf_counter()
     job.out.parent.mkdir(parents=True, exist_ok=True)
     lock = job.out.with_suffix(".lock")
-    from poaql_dist.evaluation.carry import carried_note
+    from poaql_dist.report.carry import carried_note
 
     # A carried-over file is there to be replaced: eval_jobs lists it only when it is stale.
     if job.out.is_file() and carried_note(job.out) is None:

@@ -4,13 +4,13 @@ Pure: (policy, case) summary rows in, markdown lines out. Every threshold of the
 is one of the paper's figures, read from `cases.PAPER_FIGURES` (through `cases.paper_figure`):
 the POAQL row of Table II on the training case, and POAQL's complete rate on the larger Table
 III cases. The goals of the policies beyond the paper (`--beyond`, checked in their own
-section) are not the paper's: their thresholds are typed once, in `BEYOND_GOALS`.
+section) are not the paper's: their thresholds are the story's (`story.BeyondGoals`, typed
+once in configs/report/paper.yaml).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from poaql_dist.evaluation.cases import (
@@ -22,40 +22,13 @@ from poaql_dist.evaluation.cases import (
     train_case,
 )
 from poaql_dist.methods import IQL_TEAM, POAQL
+from poaql_dist.report.story import BeyondGoals, paper_story
 from poaql_dist.thresholds import SLACK, at_least, at_most
 
 Summary = Mapping[tuple[str, str], Mapping[str, Any]]
 
 RIVALS = ("greedy", IQL_TEAM.name)
 """Whom POAQL must beat on every criterion of the training case."""
-
-
-@dataclass(frozen=True)
-class BeyondGoals:
-    """The goals of a policy beyond the paper (POAQL with the cost-to-go heuristic), each
-    threshold in one place."""
-
-    train_soc: float = 101.0
-    train_complete: float = 0.99
-    train_success: float = 0.93
-    """On the training case no worse than `train_reference` was measured (RESULTS.md: SoC
-    101, complete 0.996, success 0.96): SoC at most, complete and success at least these."""
-    train_reference: str = "poaql-w2"
-    """Whom the training-case goal names (its figures are shown beside, when evaluated)."""
-    maps: tuple[str, ...] = ("maze-32-32-2", "room-32-32-4")
-    maps_complete: float = 0.95
-    """Complete rate at least this on these maps (by file stem), at every agent count
-    evaluated."""
-    dense: float = 0.3
-    dense_complete: float = 0.95
-    """Complete rate at least this on every case of the 27 with density `dense`."""
-    sparse: float = 0.2
-    soc_over_pibt: float = 1.15
-    """SoC at most this times PIBT's (same instances) on every case of the 27 with density at
-    most `sparse`."""
-
-
-BEYOND_GOALS = BeyondGoals()
 
 
 def table2_goal() -> tuple[float, float, float]:
@@ -166,13 +139,13 @@ def _cases_goal(
     check(label, False if short else None if missing else True, "; ".join(parts))
 
 
-def beyond_goal_lines(
-    summary: Summary, policy: str, goals: BeyondGoals = BEYOND_GOALS
-) -> list[str]:
-    """The four goals of a policy beyond the paper: the training case no worse than
-    `goals.train_reference`, `goals.maps` complete at every agent count evaluated, every dense
-    case of the 27 complete, and SoC within `goals.soc_over_pibt` of PIBT's on every sparse
-    case of the 27; "met", "NOT met" or "not measured" with the figures."""
+def beyond_goal_lines(summary: Summary, policy: str, goals: BeyondGoals | None = None) -> list[str]:
+    """The four goals of a policy beyond the paper (`goals`, by default the paper story's): the
+    training case no worse than `goals.train_reference`, `goals.maps` complete at every agent
+    count evaluated, every dense case of the 27 complete, and SoC within `goals.soc_over_pibt`
+    of PIBT's on every sparse case of the 27; "met", "NOT met" or "not measured" with the
+    figures."""
+    goals = paper_story().beyond.goals if goals is None else goals
     lines: list[str] = []
     name = paper_name(policy)
 

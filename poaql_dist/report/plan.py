@@ -1,7 +1,9 @@
 """What one `poaql experiment paper` invocation trains, evaluates and reports (`Plan`).
 
 Its own module, below experiment.py, carry.py and the report's modules, so that each of them
-can name it without importing the others."""
+can name it without importing the others. What the report tells beyond the paper (which
+checkpoints the beyond-the-paper section compares with, which other sections it shows) is the
+plan's `story` (story.py, configs/report/paper.yaml)."""
 
 from __future__ import annotations
 
@@ -9,13 +11,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from poaql_dist.methods import METHOD_NAMES, POAQL
+from poaql_dist.report.story import Story, paper_story
 
 METHODS = METHOD_NAMES  # trained in this order (poaql_dist/methods.py)
 REFERENCES = ("greedy", "pibt")
-BEYOND_COMPARISON = ("poaql-w2", *REFERENCES)
-"""What the policies beyond the paper (`Plan.beyond`) are compared with in their section of the
-report, where the plan evaluates them: the two-weight POAQL checkpoint (`--extra poaql-w2=...`)
-and the reference planners. Those of them in `generalize` also get the BEYOND_MAPS cases."""
 FULL_MINUTES = 120.0  # budget 1.0: the issue's "within 2 hours of training"
 
 
@@ -59,8 +58,9 @@ class Plan:
     """Further (name, checkpoint) policies, e.g. a longer-trained committed checkpoint."""
     beyond: tuple[str, ...] = ()
     """Extra checkpoints that go beyond the paper (e.g. POAQL with the cost-to-go heuristic):
-    evaluated as `generalize` policies and on the BEYOND_MAPS cases (den312d), and reported in
-    a section of their own beside BEYOND_COMPARISON, not in the paper's tables."""
+    evaluated as `generalize` policies and on the story's own maps (`story.beyond.maps`:
+    den312d), and reported in a section of their own beside `story.beyond.compare`, not in the
+    paper's tables."""
     maps_dir: Path | None = None
     """Folder of the MovingAI maps; None skips the real-map cases."""
     stages: tuple[str, ...] = ("train", "eval", "report")
@@ -70,6 +70,9 @@ class Plan:
     several processes or machines that share the experiment folder."""
     env: dict[str, str] = field(default_factory=dict)
     """Extra environment variables of the subprocesses."""
+    story: Story = field(default_factory=paper_story)
+    """What the report tells beyond the paper's tables (story.py): by default this
+    repository's, configs/report/paper.yaml."""
 
     @property
     def minutes(self) -> float:

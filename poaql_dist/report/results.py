@@ -3,9 +3,11 @@
 The IO side of the report: `write_results` reads what the earlier stages wrote (the eval
 files eval/<policy>/<case>.parquet, the unfinished agents unfinished/<policy>/<case>.parquet,
 the training runs' metrics, and the rows carried over by `--stage carry-over`, carry.py),
-builds the markdown with tables.py (pure) and goals.py (the goal checks), takes the revision
-and hardware from provenance.py, and writes RESULTS.md, its figures, and beside them the
-inputs of every table (Plan.artifacts: episodes.parquet, training.parquet, unfinished.parquet).
+builds the markdown with tables.py and beyond.py (pure) and goals.py (the goal checks), adds
+the sections of the crowd and lifelong experiments that the plan's story names (crowds.py,
+lifelong.py), takes the revision and hardware from provenance.py, and writes RESULTS.md, its
+figures, and beside them the inputs of every table (Plan.artifacts: episodes.parquet,
+training.parquet, unfinished.parquet).
 The report can be regenerated at any time, from partial results too: a missing job shows as
 "-" and the report says which jobs are missing.
 """
@@ -23,10 +25,13 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from poaql_dist.evaluation import carry, crowds, lifelong, provenance, tables
 from poaql_dist.evaluation.cases import table3_cases
-from poaql_dist.evaluation.experiment import REFERENCES, Plan, eval_jobs, trained_minutes
 from poaql_dist.evaluation.runner import read_episodes, summarize
+from poaql_dist.report import carry, crowds, lifelong, provenance, tables
+from poaql_dist.report.beyond import beyond_cases
+from poaql_dist.report.experiment import REFERENCES, Plan, eval_jobs, trained_minutes
+from poaql_dist.report.markdown import Block, report_text
+from poaql_dist.report.story import Section
 from poaql_dist.storage import write_parquet
 
 Summary = dict[tuple[str, str], dict[str, Any]]
@@ -119,7 +124,7 @@ def unfinished_rows(
     plan: Plan, summary: Summary, policies: Sequence[str]
 ) -> dict[tuple[str, str], dict[str, Any]]:
     """(policy, case) -> why-undone row on the Table III cases, and for the beyond policies
-    (plan.beyond) on every case of their section (tables.beyond_cases): from the eval jobs'
+    (plan.beyond) on every case of their section (beyond.beyond_cases): from the eval jobs'
     unfinished files (jobs written before those existed have none and are left out), else
     carried over."""
     rows: dict[tuple[str, str], dict[str, Any]] = {}
@@ -127,7 +132,8 @@ def unfinished_rows(
         rows.setdefault((r["policy"], r["case"]), r)
     wanted = [(p, c.name) for c in table3_cases() for p in policies]
     beyond = [p for p in plan.beyond if p in policies]
-    wanted += [(p, c) for c in tables.beyond_cases(summary, policies, beyond) for p in beyond]
+    cases = beyond_cases(plan.story.beyond, summary, policies, beyond)
+    wanted += [(p, c) for c in cases for p in beyond]
     for policy, case in dict.fromkeys(wanted):
         path = plan.root / "unfinished" / policy / f"{case}.parquet"
         if not path.is_file() or (policy, case) not in summary:
@@ -149,7 +155,8 @@ def undone_table_rows(
     cases' (every policy), then the beyond policies' on the other cases of their section."""
     keys = [(p, c.name) for c in table3_cases() for p in policies]
     beyond = [p for p in plan.beyond if p in policies]
-    keys += [(p, c) for c in tables.beyond_cases(summary, policies, beyond) for p in beyond]
+    cases = beyond_cases(plan.story.beyond, summary, policies, beyond)
+    keys += [(p, c) for c in cases for p in beyond]
     return [undone[k] for k in dict.fromkeys(keys) if k in undone]
 
 
@@ -200,6 +207,14 @@ def paper_extras(plan: Plan) -> list[str]:
     return tables.paper_policies([n for n, _ in plan.extra], plan.beyond)
 
 
+def section_block(plan: Plan, section: Section) -> Block:
+    """RESULTS.md's section of another experiment (the story's `sections`), rebuilt from its
+    rows under plan.artifacts; [] when there are none."""
+    writer = {"crowds": crowds.results_block, "lifelong": lifelong.results_block}
+    rows = plan.artifacts / section.rows
+    return writer[section.experiment](rows, section.report, plan.results)
+
+
 def outputs(plan: Plan) -> list[Path]:
     """What the report writes (and the folder it reads): a git tree changed only there is
     clean for the report (provenance.dirty_paths)."""
@@ -232,6 +247,7 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         rel,
         beyond=plan.beyond,
         links=os.path.relpath(".", out.parent),
+        story=plan.story,
     )
     blocks = [
         tables.header_block(
@@ -247,10 +263,8 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
         ),
         tables.commands_block(commands),
         *(b for _, b in table_blocks),
-        # Beyond the paper too: the crowd cases, from `poaql experiment crowds`' rows.
-        crowds.results_block(plan.artifacts / "crowds", crowds.CrowdPlan().report, out),
-        # ... and the lifelong cases, from `poaql experiment lifelong`' rows.
-        lifelong.results_block(plan.artifacts / "lifelong", lifelong.REPORT, out),
+        # Beyond the paper too: the story's sections of other experiments (crowds, lifelong).
+        *(section_block(plan, s) for s in plan.story.sections),
         tables.incomplete_block([f"{j.policy}/{j.case.name}" for j in eval_jobs(plan)]),
         tables.notes_block(notes),  # after the numbers: readers look at the tables first
     ]
@@ -277,5 +291,5 @@ def write_results(plan: Plan, commands: Sequence[str], notes: str = "") -> Path:
     if grid_rows:
         for key in ("soc", "complete_rate", "success_rate"):
             plot_criterion_grid(grid_rows, key, figures / f"fig4-{key}.png")
-    out.write_text(tables.report_text([b for b in blocks if b]))
+    out.write_text(report_text([b for b in blocks if b]))
     return out

@@ -2,23 +2,42 @@
 
 `RayParts.step` does not act or learn itself: rollout workers and the learner run on their
 own; each call waits a poll interval, then gathers what happened (env steps and episodes from
-the replay shards, updates and losses from the learner), restarts failed actor loops, and
-feeds the status page.
+the replay shards, updates and losses from the learner), restarts failed actor loops as the
+plain `Supervisor` decides, and feeds the status page. It reaches the actors through the plain
+handles of `ray_actors` (`RayActors`) and makes no Ray call itself, so tests hand it fakes
+(tests/test_supervisor.py).
 """
 
 from __future__ import annotations
 
-import math
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from poaql_dist.config import Config, ConfigError, resources_needed
-from poaql_dist.runtime.driver import Counters, Progress, Trainer
-from poaql_dist.runtime.supervisor import Rebuild, RunEnded, Supervisor
+from poaql_dist.runtime.driver import Counters, Trainer
+from poaql_dist.runtime.loops import Pending
+from poaql_dist.runtime.parts import Progress
+from poaql_dist.runtime.services import ShardStats
+from poaql_dist.runtime.supervisor import Rebuild, Supervisor
+
+if TYPE_CHECKING:
+    from poaql_dist.runtime.ray_actors import (
+        CoordinatorHandle,
+        LearnerGroup,
+        LearnerRankHandle,
+        RayCluster,
+        RolloutWorkerHandle,
+        RunCall,
+        ShardHandle,
+    )
+
+_T = TypeVar("_T")
 
 
 def check_resources(cfg: Config, available: dict[str, float]) -> None:
@@ -51,61 +70,76 @@ def check_resources(cfg: Config, available: dict[str, float]) -> None:
         )
 
 
+@dataclass
+class RayActors:
+    """A run's actors as `RayParts` reaches them: the plain handles of `ray_actors`
+    (`start_on_ray`), or fakes with the same methods (tests)."""
+
+    cluster: RayCluster
+    coordinator: CoordinatorHandle
+    shards: list[ShardHandle]
+    workers: list[RolloutWorkerHandle]
+    group: LearnerGroup
+    """The learner ranks: `RayParts` builds them (at `restore`, else at its first `step`) and
+    rebuilds them after a failure."""
+
+
+def start_on_ray(cfg: Config, run_dir: Path, resume: bool) -> RayActors:
+    """Join or start Ray, refuse a run the cluster cannot hold, and start its actors."""
+    from poaql_dist.runtime import ray_actors  # imports Ray: only the Ray mode pays for it
+
+    cluster = ray_actors.RayCluster(cfg)
+    if cluster.dashboard_url:
+        print(f"Ray dashboard: http://{cluster.dashboard_url}", file=sys.stderr)
+    check_resources(cfg, cluster.resources())
+    if resume:
+        # A shard that cannot load its snapshot would fail inside Ray and be restarted
+        # forever: refuse here, with the one-line error, before any actor starts.
+        from poaql_dist.learning.replay import Replay
+
+        replay_root = Path(run_dir) / "replay"
+        for snap in (replay_root, *sorted(replay_root.glob("shard-*"))):
+            Replay.check_layout(snap)
+    coordinator, shards, workers = ray_actors.start_actors(cfg, run_dir, resume=resume)
+    group = ray_actors.LearnerGroup(cfg, coordinator, shards)
+    return RayActors(cluster, coordinator, shards, workers, group)
+
+
+def _results(pending: Sequence[Pending[_T]]) -> list[_T]:
+    """The answers to calls already sent to every shard (they ran meanwhile)."""
+    return [p.result() for p in pending]
+
+
 class RayParts:
-    """The driver's parts on Ray: actors started by `ray_actors`, polled once a second, and
-    their failures handled as the plain `Supervisor` decides."""
+    """The driver's parts on Ray: actors polled every `poll_s` seconds, their failures handled
+    as the plain `Supervisor` decides.
 
-    POLL_S = 1.0
+    `RayParts(cfg, counters, run_dir)` starts the actors on Ray (`start_on_ray`; a run with
+    env steps counted is a resumed one); `actors` hands in handles made elsewhere, e.g. a test's
+    plain fakes.
+    """
 
-    def __init__(self, cfg: Config, counters: Counters, run_dir: Path) -> None:
-        from poaql_dist.runtime import ray_actors
-
-        ray = ray_actors.ray  # Ray is imported in ray_actors only (tests/test_layering.py)
-        self.ray = ray
+    def __init__(
+        self,
+        cfg: Config,
+        counters: Counters,
+        run_dir: Path,
+        actors: RayActors | None = None,
+        poll_s: float = 1.0,
+    ) -> None:
         self.cfg = cfg
         self.counters = counters
         self.run_dir = run_dir
-        self.started_ray = False
-        if not ray.is_initialized():
-            # On a cluster (RAY_ADDRESS set, e.g. under `ray job submit`) this connects;
-            # locally it starts a Ray instance with one logical CPU per actor.
-            import os
-
-            if os.environ.get("RAY_ADDRESS"):
-                context = ray.init(address="auto", log_to_driver=True)
-            else:
-                # Ray's GCS keeps the events of the last 100,000 tasks for its dashboard; a
-                # training makes millions of small calls, and in a 45-minute soak the GCS grew
-                # from 83 to 371 MB. 10,000 keeps the dashboard's task view useful. A user's
-                # own setting wins.
-                os.environ.setdefault("RAY_task_events_max_num_task_in_gcs", "10000")
-                # Logical CPUs for every actor's request (resources_needed, the rule the
-                # cluster check applies): a local instance never leaves an actor pending.
-                context = ray.init(
-                    num_cpus=math.ceil(resources_needed(cfg)["CPU"] - 1e-9),
-                    include_dashboard=True,
-                    dashboard_host="127.0.0.1",
-                    log_to_driver=True,
-                )
-            self.started_ray = True
-            if context.dashboard_url:
-                print(f"Ray dashboard: http://{context.dashboard_url}", file=sys.stderr)
-        check_resources(cfg, ray.cluster_resources())
-        if counters.env_steps > 0:
-            # A shard that cannot load its snapshot would fail inside Ray and be restarted
-            # forever: refuse here, with the one-line error, before any actor starts.
-            from poaql_dist.learning.replay import Replay
-
-            replay_root = Path(run_dir) / "replay"
-            for snap in (replay_root, *sorted(replay_root.glob("shard-*"))):
-                Replay.check_layout(snap)
-        self.actors = ray_actors.start_actors(cfg, run_dir, resume=counters.env_steps > 0)
-        self.coordinator = self.actors["coordinator"]
-        self.shards = self.actors["shards"]
-        self.workers = self.actors["workers"]
-        self.group = ray_actors.LearnerGroup(cfg)
-        self.worker_runs: dict[int, Any] = {}
-        self.learner_runs: list[Any] = []
+        self.poll_s = poll_s
+        if actors is None:
+            actors = start_on_ray(cfg, run_dir, resume=counters.env_steps > 0)
+        self.cluster = actors.cluster
+        self.coordinator = actors.coordinator
+        self.shards = actors.shards
+        self.workers = actors.workers
+        self.group = actors.group
+        self.worker_runs: dict[int, RunCall] = {}
+        self.learner_runs: list[RunCall] = []
         self.supervisor = Supervisor(
             workers=len(self.workers),
             ranks=cfg.runtime.learners,
@@ -114,17 +148,17 @@ class RayParts:
         self.rank_stats: list[dict[str, Any]] = [{} for _ in range(cfg.runtime.learners)]
         self.last_idle = float("nan")
         self.last_drain = time.perf_counter()
-        self.url = ray.get(self.coordinator.url.remote())
+        self.url = self.coordinator.url()
         print(f"status page: {self.url}  (JSON: {self.url}api/status)", file=sys.stderr)
         self._state: dict[str, Any] | None = None  # set by restore() on a resumed run
         self._launched = False
 
     @property
-    def learners(self) -> list[Any]:
+    def learners(self) -> list[LearnerRankHandle]:
         return self.group.ranks
 
     @property
-    def learner(self) -> Any:
+    def learner(self) -> LearnerRankHandle:
         """Rank 0: it publishes weights and its state is the run's checkpoint."""
         return self.group.ranks[0]
 
@@ -136,16 +170,16 @@ class RayParts:
     @property
     def restarts(self) -> dict[int, int]:
         """Rollout worker restarts, one per new process (the coordinator counts pids)."""
-        status = self.ray.get(self.coordinator.status.remote())
+        status = self.coordinator.status()
         counted = {int(w["worker"]): int(w.get("restarts", 0)) for w in status["workers"]}
         return {w: counted.get(w, 0) for w in range(len(self.workers))}
 
     def _launch(self) -> None:
         if not self.group.ranks:
             self.group.build(self._state)
-        self.learner_runs = [r.run.remote(self.coordinator, self.shards) for r in self.learners]
-        for w, actor in enumerate(self.workers):
-            self.worker_runs[w] = actor.run.remote(self.coordinator, self.shards)
+        self.learner_runs = [rank.run() for rank in self.learners]
+        for w, worker in enumerate(self.workers):
+            self.worker_runs[w] = worker.run()
         self._launched = True
 
     def restore(self, learner_state: dict[str, Any], replay_dir: Path) -> None:
@@ -154,34 +188,15 @@ class RayParts:
         self._state = {"learner": learner_state}
         self.group.build(self._state)
 
-    def _ended(self, ref: Any) -> RunEnded | None:
-        """How an actor's `run()` ended (None: still running). A learner's LearnerDiverged
-        propagates: the guard's verdict stops the run with its one-line error."""
-        from poaql_dist.learning.learner import LearnerDiverged
-
-        ray = self.ray
-        done, _ = ray.wait([ref], timeout=0)
-        if not done:
-            return None
-        try:
-            ray.get(ref)
-            return RunEnded.FINISHED
-        except LearnerDiverged:  # Ray's error is also an instance of the remote one
-            raise
-        except ray.exceptions.RayActorError:
-            return RunEnded.PROCESS_DIED
-        except ray.exceptions.RayTaskError:
-            return RunEnded.TASK_FAILED
-
     def _supervise(self) -> None:
-        for w, ref in list(self.worker_runs.items()):
-            how = self._ended(ref)
+        for w, run in list(self.worker_runs.items()):
+            how = run.ended()
             if how is not None and self.supervisor.worker_ended(w, how):
                 print(f"rollout worker {w} failed ({how.value}); Ray restarts it", file=sys.stderr)
-                self.coordinator.worker_restarted.remote(w)
-                self.worker_runs[w] = self.workers[w].run.remote(self.coordinator, self.shards)
-        ended = [(rank, how) for rank, ref in enumerate(self.learner_runs)
-                 if (how := self._ended(ref)) is not None]  # fmt: skip
+                self.coordinator.worker_restarted(w)
+                self.worker_runs[w] = self.workers[w].run()
+        ended = [(rank, how) for rank, run in enumerate(self.learner_runs)
+                 if (how := run.ended()) is not None]  # fmt: skip
         rebuild = self.supervisor.ranks_ended(ended, self.group.builds)
         if rebuild is not None:
             self._rebuild_group(rebuild)
@@ -198,95 +213,88 @@ class RayParts:
         self.group.kill()
         ckpt_dir = self.run_dir / "checkpoints"
         state = load_latest(ckpt_dir) if any(ckpt_dir.glob("ckpt-*.pt")) else self._state
-        self.coordinator.reset_version.remote()
+        self.coordinator.reset_version()
         self.group.build(state)
-        self.learner_runs = [r.run.remote(self.coordinator, self.shards) for r in self.learners]
+        self.learner_runs = [rank.run() for rank in self.learners]
 
-    def _restart_rejected_workers(self, stats: list[dict[str, Any]]) -> None:
+    def _restart_rejected_workers(self, stats: list[ShardStats]) -> None:
         """Restart the workers the supervisor names for their rejected chunks: Ray brings up
         a fresh process, which the coordinator counts as one restart when it reports."""
         restart = self.supervisor.rejected_workers(stats)
-        self.coordinator.set_rejected.remote(self.supervisor.rejected_by_reason)
+        self.coordinator.set_rejected(self.supervisor.rejected_by_reason)
         for w in restart:
             print(
                 f"rollout worker {w}: its last chunks were all rejected (reasons so far: "
                 f"{self.supervisor.rejected_by_reason}); restarting it",
                 file=sys.stderr,
             )
-            self.coordinator.worker_restarted.remote(w)
-            self.ray.kill(self.workers[w], no_restart=False)
+            self.coordinator.worker_restarted(w)
+            self.workers[w].restart()
 
     def step(self, epsilon: float) -> Progress:
-        ray = self.ray
         if not self._launched:
             self._launch()
-        self.coordinator.set_epsilon.remote(epsilon)
-        time.sleep(self.POLL_S)
+        self.coordinator.set_epsilon(epsilon)
+        time.sleep(self.poll_s)
         self._supervise()
-        self._restart_rejected_workers(ray.get([s.stats.remote() for s in self.shards]))
+        self._restart_rejected_workers(_results([s.stats() for s in self.shards]))
         prog = Progress()
-        for reply in ray.get([s.drain.remote() for s in self.shards]):
-            prog.env_steps += reply["env_steps"]
-            prog.episodes.extend(reply["episodes"])
-            prog.samples_inserted += reply["inserted"]
+        for took in _results([s.drain() for s in self.shards]):
+            prog.env_steps += took.env_steps
+            prog.episodes.extend(took.episodes)
+            prog.samples_inserted += took.inserted
         now = time.perf_counter()
         dt, self.last_drain = max(now - self.last_drain, 1e-9), now
-        replies = []
-        for actor in self.learners:
-            try:
-                replies.append(ray.get(actor.drain.remote(), timeout=30))
-            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
-                replies.append(None)
-        if replies and replies[0] is not None:
+        replies = [rank.drain(timeout_s=30) for rank in self.learners]
+        if replies and (first := replies[0]) is not None:
             # The ranks step together: rank 0's updates are the group's; draws add up.
-            prog.updates = replies[0]["updates"]
-            prog.metrics = replies[0]["metrics"]
-            self.last_idle = replies[0]["idle_fraction"]
+            prog.updates = first.updates
+            prog.metrics = first.metrics
+            self.last_idle = first.idle_fraction
         for rank, reply in enumerate(replies):
             if reply is None:
                 self.rank_stats[rank] = {**self.rank_stats[rank], "alive": False}
                 continue
-            prog.samples_drawn += reply["drawn"]
+            prog.samples_drawn += reply.drawn
             self.rank_stats[rank] = {
                 "rank": rank,
                 "alive": True,
-                "pid": reply["pid"],
-                "node": reply["node"],
-                "updates": reply["updates_total"],
-                "updates_per_s": reply["updates"] / dt,
-                "skipped": reply["skipped_total"],
-                "idle": reply["idle_fraction"],
+                "pid": reply.pid,
+                "node": reply.node,
+                "updates": reply.updates_total,
+                "updates_per_s": reply.updates / dt,
+                "skipped": reply.skipped_total,
+                "idle": reply.idle_fraction,
                 "restarts": self.supervisor.rank_restarts[rank],
             }
-        self.coordinator.report_learner.remote(
+        self.coordinator.report_learner(
             {"ranks": self.rank_stats, "group_rebuilds": self.learner_restarts}
         )
         return prog
 
     def weights(self) -> tuple[int, dict[str, np.ndarray]]:
-        return self.ray.get(self.learner.weights.remote())
+        return self.learner.weights()
 
     def learner_state(self) -> dict[str, Any]:
-        return self.ray.get(self.learner.state_dict.remote())
+        return self.learner.state_dict()
 
     def save_replay(self, directory: Path) -> None:
         if len(self.shards) == 1:
             dirs = [directory]
         else:
             dirs = [directory / f"shard-{k}" for k in range(len(self.shards))]
-        self.ray.get([s.snapshot.remote(str(d)) for s, d in zip(self.shards, dirs, strict=True)])
+        _results([s.snapshot(d) for s, d in zip(self.shards, dirs, strict=True)])
 
     def memory_estimate(self) -> str | None:
-        stats = self.ray.get(self.shards[0].stats.remote())
-        return stats["memory"] or None
+        return self.shards[0].stats().result().memory or None
 
     def replay_sizes(self) -> tuple[int, int]:
-        stats = self.ray.get([s.stats.remote() for s in self.shards])
+        stats = _results([s.stats() for s in self.shards])
         # (rejections are counted every step by _restart_rejected_workers)
-        return sum(s["ego"] for s in stats), sum(s["alt"] for s in stats)
+        return sum(s.ego for s in stats), sum(s.alt for s in stats)
 
     def extra_metrics(self) -> dict[str, float]:
-        status = self.ray.get(self.coordinator.status.remote())
+        status = self.coordinator.status()
         lags = [w.get("policy_lag", 0) for w in status["workers"]]
         return {
             "policy_lag": float(np.mean(lags)) if lags else float("nan"),
@@ -303,21 +311,20 @@ class RayParts:
         }
 
     def publish_row(self, row: dict[str, Any]) -> None:
-        self.coordinator.add_row.remote(row)
+        self.coordinator.add_row(row)
 
     def publish_evaluation(self, table: list[dict[str, Any]]) -> None:
-        self.coordinator.set_evaluation.remote(table)
+        self.coordinator.set_evaluation(table)
 
     def publish_quality(self, quality: dict[str, Any]) -> None:
-        self.coordinator.report_learner.remote({"quality": quality})
+        self.coordinator.report_learner({"quality": quality})
 
     def close(self) -> None:
-        ray = self.ray
         try:
             # Keep the final worker table (nodes, restarts, steps) with the run.
             import json
 
-            status = ray.get(self.coordinator.status.remote(), timeout=10)
+            status = self.coordinator.status(timeout_s=10)
             (self.run_dir / "workers.json").write_text(json.dumps(status["workers"], indent=1))
             # ... and the learner ranks (node, updates, restarts), with the group's rebuilds.
             ranks = {"ranks": self.rank_stats, "group_rebuilds": self.learner_restarts}
@@ -325,9 +332,8 @@ class RayParts:
         except Exception as exc:  # shutting down: report, never hang
             print(f"warning: could not save the worker table: {exc}", file=sys.stderr)
         try:
-            ray.get(self.coordinator.stop.remote(), timeout=10)
-            refs = list(self.worker_runs.values()) + list(self.learner_runs)
-            ray.wait(refs, num_returns=len(refs), timeout=30)
+            self.coordinator.stop(timeout_s=10)
+            self.cluster.wait_for_runs([*self.worker_runs.values(), *self.learner_runs], 30)
         except Exception as exc:  # shutting down: report, never hang
             print(f"warning while stopping actors: {exc}", file=sys.stderr)
         # End every actor of this run now: on a shared Ray instance (a cluster, or a test
@@ -335,11 +341,10 @@ class RayParts:
         self.group.kill()
         for actor in [*self.workers, *self.shards, self.coordinator]:
             try:
-                ray.kill(actor, no_restart=True)
+                actor.kill()
             except Exception as exc:  # already gone
                 print(f"warning while ending an actor: {exc}", file=sys.stderr)
-        if self.started_ray:
-            ray.shutdown()
+        self.cluster.shutdown()  # only a Ray this run started
 
 
 def train_distributed(

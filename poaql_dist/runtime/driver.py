@@ -1,8 +1,9 @@
 """The training driver loop, shared by the serial and the distributed modes.
 
 collect -> add to replay -> update (holding the replay ratio) -> publish weights -> log, evaluate,
-checkpoint. The loop talks to its parts through `Parts`; the serial mode builds them in this
-process, the Ray mode (runtime/ray_actors.py) would hand in proxies with the same methods.
+checkpoint. The loop talks to its parts through `Parts` (runtime/parts.py); the serial mode
+builds them in this process (`SerialParts`), the Ray mode runs them as actors and polls them
+(`distributed.RayParts`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,8 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,12 +26,12 @@ from poaql_dist.config import (
     parse_quality_target,
     save_config,
 )
-from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.learner import Learner
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.policies.qmodel import QModel
 from poaql_dist.runtime.checkpoint import load_checkpoint, load_latest, save_checkpoint
 from poaql_dist.runtime.metrics import MetricsWriter
+from poaql_dist.runtime.parts import Parts, Progress
 
 
 def epsilon_at(cfg: Config, env_steps: int) -> float:
@@ -43,19 +45,12 @@ class Counters:
     updates: int = 0
     episodes: int = 0
     samples_inserted: int = 0
-    samples_drawn: int = 0
+    samples_drawn: float = 0  # a float on Ray, as `Progress.samples_drawn`
 
 
-@dataclass
-class Progress:
-    """What the parts did since the previous `step` call."""
-
-    env_steps: int = 0
-    episodes: list[EpisodeStats] = field(default_factory=list)
-    samples_inserted: int = 0
-    samples_drawn: int = 0
-    updates: int = 0
-    metrics: list[dict[str, float]] = field(default_factory=list)
+PartsFactory = Callable[[Config, Counters, Path], Parts]
+"""Builds a run's parts from its config, counters (non-zero on a resumed run) and run folder:
+`SerialParts`, or `distributed.RayParts`."""
 
 
 class SerialParts:
@@ -237,7 +232,7 @@ class Trainer:
         cfg: Config,
         run_dir: str | Path,
         resume: bool = False,
-        parts_factory=None,
+        parts_factory: PartsFactory | None = None,
         init: str | Path | None = None,
     ) -> None:
         self.run_dir = Path(run_dir)
@@ -293,8 +288,8 @@ class Trainer:
         save_config(cfg, self.run_dir / "config.yaml")
         if state is not None:
             self.counters = Counters(**state["counters"])
-        factory = parts_factory or SerialParts
-        self.parts = factory(cfg, self.counters, self.run_dir)
+        factory: PartsFactory = parts_factory or SerialParts
+        self.parts: Parts = factory(cfg, self.counters, self.run_dir)
         if state is not None:
             self.parts.restore(state["learner"], self.run_dir / "replay")
         elif init_state is not None:

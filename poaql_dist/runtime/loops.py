@@ -6,7 +6,9 @@ in ports backed by actor handles; tests hand in ports backed by in-process `Coor
 `ReplayServer` objects, so the backpressure, prefetch and stop logic is tested without Ray.
 
 A remote call returns a `Pending` whose `result()` blocks; a part that died (a replay shard
-Ray is restarting) raises `PartLost` there, and the loops carry on without it.
+Ray is restarting) raises `PartLost` there, and the loops carry on without it. The driver's
+handles on the actors (`ray_actors`: shards' stats, drains, snapshots) answer with a `Pending`
+too, so it asks every shard before it waits on any.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, cast
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, cast
 
 from poaql_dist.learning.learner import Learner, Outcome, UpdateResult
 from poaql_dist.learning.rollout import Chunk, Rollout
@@ -30,8 +32,14 @@ class PartLost(RuntimeError):
     """The part behind a port died (Ray restarts it); the call's result is lost."""
 
 
-class Pending(Protocol):
-    def result(self) -> Any: ...
+_T = TypeVar("_T")
+_T_co = TypeVar("_T_co", covariant=True)
+
+
+class Pending(Protocol[_T_co]):
+    def result(self) -> _T_co:
+        """The call's value, waiting for it."""
+        ...
 
 
 class ReplayPort(Protocol):
@@ -60,12 +68,12 @@ class ControlPort(Protocol):
 
 
 @dataclass
-class Done:
-    """A `Pending` that is already resolved (in-process ports)."""
+class Done(Generic[_T]):
+    """A `Pending` that is already resolved (in-process ports, tests' fake handles)."""
 
-    value: Any
+    value: _T
 
-    def result(self) -> Any:
+    def result(self) -> _T:
         return self.value
 
 

@@ -1,5 +1,7 @@
-"""The one module that imports Ray: thin actor wrappers around the plain classes.
+"""The one module that imports Ray and calls it: thin actor wrappers around the plain classes,
+and the driver's plain handles on those actors.
 
+The actors:
 - RolloutWorker: a `Rollout` running a `RolloutLoop` (runtime/loops.py: backpressure, weight
   adoption, pausing while the learner is behind the replay ratio).
 - ReplayShard: a `ReplayServer`; restores from its last pyarrow snapshot when Ray restarts it.
@@ -11,22 +13,32 @@
 
 Weights and sampled batches travel through Ray's object store as numpy arrays (zero-copy
 reads); chunks travel as msgpack bytes so the replay can validate them (docs/distributed.md).
+
+The driver's side: `distributed.RayParts` runs against these and makes no Ray call itself
+(tests/test_layering.py), so tests drive it over plain fakes (tests/test_supervisor.py).
+- RayCluster: joins the cluster (RAY_ADDRESS) or starts a local Ray sized by `resources_needed`.
+- CoordinatorHandle, ShardHandle, RolloutWorkerHandle, LearnerRankHandle: one per actor; a
+  question blocks and returns a plain value (a shard's: a `Pending`, so the driver asks every
+  shard before it waits on one), a report or setting is sent without waiting.
+- RunCall: an actor's running `run()`; `ended()` says how it ended (`supervisor.RunEnded`).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar, cast
+from typing import Any, Generic, TypeVar, cast
 
 import ray
 from ray.actor import ActorClass
 from ray.util import metrics as ray_metrics
 
-from poaql_dist.config import Config, config_from_dict
-from poaql_dist.learning.learner import Learner, UpdateResult
+from poaql_dist.config import Config, config_from_dict, resources_needed
+from poaql_dist.learning.learner import Learner, LearnerDiverged, UpdateResult
 from poaql_dist.learning.learner_group import (
     ProcessGroupSync,
     backend_for,
@@ -35,7 +47,14 @@ from poaql_dist.learning.learner_group import (
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.runtime.dashboard import StatusServer
 from poaql_dist.runtime.loops import LearnerLoop, PartLost, RolloutLoop
-from poaql_dist.runtime.services import Coordinator, ReplayServer
+from poaql_dist.runtime.services import (
+    Coordinator,
+    LearnerDrain,
+    ReplayServer,
+    ShardDrain,
+    ShardStats,
+)
+from poaql_dist.runtime.supervisor import RunEnded
 from poaql_dist.runtime.wire import encode_chunk
 
 log = logging.getLogger("poaql.ray")
@@ -58,15 +77,23 @@ def _one_thread() -> None:
     torch.set_num_threads(1)
 
 
-class RayPending:
-    """A `Pending` over an ObjectRef: a dead actor surfaces as `PartLost`."""
+class RayReply(Generic[_T]):
+    """A `Pending` over an ObjectRef, for the driver: Ray's errors propagate as they are."""
 
     def __init__(self, ref: Any) -> None:
         self.ref = ref
 
-    def result(self) -> Any:
+    def result(self) -> _T:
+        return cast("_T", ray.get(self.ref))
+
+
+class RayPending(RayReply[_T]):
+    """A `Pending` over an ObjectRef, for the loops: a dead actor surfaces as `PartLost` (the
+    loop goes on without that call's result)."""
+
+    def result(self) -> _T:
         try:
-            return ray.get(self.ref)
+            return super().result()
         except ray.exceptions.RayActorError:
             raise PartLost("actor died") from None
 
@@ -77,15 +104,15 @@ class RayReplayPort:
     def __init__(self, shard: Any) -> None:
         self.shard = shard
 
-    def add_chunk(self, chunk: Chunk) -> RayPending:
+    def add_chunk(self, chunk: Chunk) -> RayPending[dict[str, Any]]:
         # Encoded here, in the worker's process: the shard validates what arrives.
         return RayPending(self.shard.add_encoded.remote(encode_chunk(chunk)))
 
-    def sample(self, batch: int) -> RayPending:
+    def sample(self, batch: int) -> RayPending[Any]:
         return RayPending(self.shard.sample.remote(batch))
 
     def lag(self) -> float:
-        return float(RayPending(self.shard.lag.remote()).result())
+        return float(RayPending[float](self.shard.lag.remote()).result())
 
 
 class RayControl:
@@ -161,7 +188,7 @@ class _ReplayShard(ReplayServer):
 class _LearnerRank:
     """One rank of the learner group: a `Learner` and its `LearnerLoop`.
 
-    Built by `build_learner_group`: `rendezvous` (rank 0's address and a free port), then
+    Built by `LearnerGroup.build`: `rendezvous` (rank 0's address and a free port), then
     `join` on every rank at once (the process group forms; rank 0's state, from the driver,
     is broadcast so all ranks start bit-identical), then `run`. Ranks are not restarted by
     Ray: when one dies the driver rebuilds the whole group from the latest checkpoint.
@@ -177,7 +204,11 @@ class _LearnerRank:
         self.lock = threading.Lock()
         self.loop: LearnerLoop | None = None
         self.restored_from: str | None = None
-        self._pending: dict[str, Any] = {"updates": 0, "drawn": 0, "metrics": []}
+        # Since the last drain (`drain`): updates stepped and skipped, samples drawn, metrics.
+        self._updates = 0
+        self._skipped = 0
+        self._drawn: float = 0
+        self._metrics: list[dict[str, float]] = []
 
     def rendezvous(self) -> tuple[str, int]:
         """Rank 0's node address (as Ray knows it) and a port free there."""
@@ -205,12 +236,12 @@ class _LearnerRank:
 
     def _on_update(self, result: UpdateResult, drawn: float) -> None:
         with self.lock:
-            p = self._pending
-            p["updates"] += 1 if result.stepped else 0
-            p["skipped"] = p.get("skipped", 0) + (0 if result.stepped else 1)
-            p["drawn"] += drawn
             if result.stepped:
-                p["metrics"].append(result.metrics)
+                self._updates += 1
+                self._metrics.append(result.metrics)
+            else:
+                self._skipped += 1
+            self._drawn += drawn
 
     def run(self, coordinator: Any, shards: list[Any]) -> int:
         """Update until the coordinator says stop, two sample requests always in flight."""
@@ -226,19 +257,26 @@ class _LearnerRank:
         )
         return self.loop.run()
 
-    def drain(self) -> dict[str, Any]:
+    def drain(self) -> LearnerDrain:
         with self.lock:
-            out = self._pending
-            self._pending = {"updates": 0, "drawn": 0, "metrics": []}
+            updates, skipped, drawn, metrics = (
+                self._updates, self._skipped, self._drawn, self._metrics
+            )  # fmt: skip
+            self._updates, self._skipped, self._drawn, self._metrics = 0, 0, 0, []
         loop = self.loop
         total = (loop.idle_s + loop.busy_s) if loop else 0.0
-        out["idle_fraction"] = loop.idle_s / total if loop and total > 0 else float("nan")
-        out["updates_total"] = self.learner.updates
-        out["skipped_total"] = self.learner.skipped
-        out["rank"] = self.rank
-        out["pid"] = os.getpid()
-        out["node"] = self.node
-        return out
+        return LearnerDrain(
+            rank=self.rank,
+            pid=os.getpid(),
+            node=self.node,
+            updates=updates,
+            skipped=skipped,
+            drawn=drawn,
+            metrics=metrics,
+            updates_total=self.learner.updates,
+            skipped_total=self.learner.skipped,
+            idle_fraction=loop.idle_s / total if loop and total > 0 else float("nan"),
+        )
 
     def weights(self) -> tuple[int, dict[str, Any]]:
         with self.lock:
@@ -331,14 +369,185 @@ LearnerRank = _actor_class(_LearnerRank, num_cpus=1, max_restarts=0, max_concurr
 CoordinatorActor = _actor_class(_CoordinatorActor, num_cpus=0, max_restarts=-1, max_concurrency=8)
 
 
+# ---- the driver's side: plain handles on the actors ------------------------------------------
+class RayCluster:
+    """The driver's Ray: the cluster's when RAY_ADDRESS is set (e.g. under `ray job submit`),
+    else a local instance started for this run; a Ray already running in this process (a test
+    session) is used as it is, and only one this object started is shut down."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.started = False
+        self.dashboard_url: str | None = None
+        if ray.is_initialized():
+            return
+        if os.environ.get("RAY_ADDRESS"):
+            context = ray.init(address="auto", log_to_driver=True)
+        else:
+            # Ray's GCS keeps the events of the last 100,000 tasks for its dashboard; a
+            # training makes millions of small calls, and in a 45-minute soak the GCS grew
+            # from 83 to 371 MB. 10,000 keeps the dashboard's task view useful. A user's
+            # own setting wins.
+            os.environ.setdefault("RAY_task_events_max_num_task_in_gcs", "10000")
+            # Logical CPUs for every actor's request (resources_needed, the rule the
+            # cluster check applies): a local instance never leaves an actor pending.
+            context = ray.init(
+                num_cpus=math.ceil(resources_needed(cfg)["CPU"] - 1e-9),
+                include_dashboard=True,
+                dashboard_host="127.0.0.1",
+                log_to_driver=True,
+            )
+        self.started = True
+        self.dashboard_url = context.dashboard_url or None
+
+    def resources(self) -> dict[str, float]:
+        """The cluster's resources in all ({"CPU": 16.0, "GPU": 1.0, ...})."""
+        return cast("dict[str, float]", ray.cluster_resources())
+
+    def wait_for_runs(self, runs: Sequence[RunCall], timeout_s: float) -> None:
+        """Wait until every one of `runs` has ended, or `timeout_s`."""
+        refs = [run.ref for run in runs]
+        ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
+
+    def shutdown(self) -> None:
+        """Shut down the local Ray this object started (nothing otherwise)."""
+        if self.started:
+            ray.shutdown()
+
+
+class RunCall:
+    """An actor's running `run()` call."""
+
+    def __init__(self, ref: Any) -> None:
+        self.ref = ref
+
+    def ended(self) -> RunEnded | None:
+        """How it ended; None while it runs. A learner's LearnerDiverged propagates: the
+        guard's verdict stops the run with its one-line error."""
+        done, _ = ray.wait([self.ref], timeout=0)
+        if not done:
+            return None
+        try:
+            ray.get(self.ref)
+            return RunEnded.FINISHED
+        except LearnerDiverged:  # Ray's error is also an instance of the remote one
+            raise
+        except ray.exceptions.RayActorError:
+            return RunEnded.PROCESS_DIED
+        except ray.exceptions.RayTaskError:
+            return RunEnded.TASK_FAILED
+
+
+class ActorHandle:
+    """A Ray actor behind a plain handle."""
+
+    def __init__(self, actor: Any) -> None:
+        self.actor = actor  # tests reach the actor's own methods through it
+
+    def kill(self) -> None:
+        """End the actor for good (Ray does not restart it)."""
+        ray.kill(self.actor, no_restart=True)
+
+
+class CoordinatorHandle(ActorHandle):
+    """The CoordinatorActor: questions block; reports and settings are sent without waiting."""
+
+    def url(self) -> str:
+        return cast("str", ray.get(self.actor.url.remote()))
+
+    def status(self, timeout_s: float | None = None) -> dict[str, Any]:
+        return cast("dict[str, Any]", ray.get(self.actor.status.remote(), timeout=timeout_s))
+
+    def stop(self, timeout_s: float) -> None:
+        """Raise the stop flag (every loop ends at its next look), waiting for the actor."""
+        ray.get(self.actor.stop.remote(), timeout=timeout_s)
+
+    def set_epsilon(self, epsilon: float) -> None:
+        self.actor.set_epsilon.remote(epsilon)
+
+    def worker_restarted(self, worker: int) -> None:
+        self.actor.worker_restarted.remote(worker)
+
+    def reset_version(self) -> None:
+        self.actor.reset_version.remote()
+
+    def set_rejected(self, by_reason: dict[str, int]) -> None:
+        self.actor.set_rejected.remote(by_reason)
+
+    def report_learner(self, stats: dict[str, Any]) -> None:
+        self.actor.report_learner.remote(stats)
+
+    def add_row(self, row: dict[str, Any]) -> None:
+        self.actor.add_row.remote(row)
+
+    def set_evaluation(self, table: list[dict[str, Any]]) -> None:
+        self.actor.set_evaluation.remote(table)
+
+
+class ShardHandle(ActorHandle):
+    """A ReplayShard actor. Its answers are `Pending`: ask every shard, then wait."""
+
+    def stats(self) -> RayReply[ShardStats]:
+        return RayReply(self.actor.stats.remote())
+
+    def drain(self) -> RayReply[ShardDrain]:
+        return RayReply(self.actor.drain.remote())
+
+    def snapshot(self, directory: Path) -> RayReply[None]:
+        return RayReply(self.actor.snapshot.remote(str(directory)))
+
+
+class _LoopHandle(ActorHandle):
+    """An actor whose `run()` loops against the run's coordinator and replay shards."""
+
+    def __init__(
+        self, actor: Any, coordinator: CoordinatorHandle, shards: Sequence[ShardHandle]
+    ) -> None:
+        super().__init__(actor)
+        self.coordinator = coordinator
+        self.shards = shards
+
+    def run(self) -> RunCall:
+        shards = [s.actor for s in self.shards]
+        return RunCall(self.actor.run.remote(self.coordinator.actor, shards))
+
+
+class RolloutWorkerHandle(_LoopHandle):
+    """A RolloutWorker actor."""
+
+    def restart(self) -> None:
+        """End the worker's process: Ray starts a fresh one (max_restarts=-1)."""
+        ray.kill(self.actor, no_restart=False)
+
+
+class LearnerRankHandle(_LoopHandle):
+    """A LearnerRank actor of the `LearnerGroup`."""
+
+    def drain(self, timeout_s: float) -> LearnerDrain | None:
+        """Its progress since the last drain; None if it died or did not answer in time."""
+        try:
+            return cast("LearnerDrain", ray.get(self.actor.drain.remote(), timeout=timeout_s))
+        except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+            return None
+
+    def weights(self) -> tuple[int, dict[str, Any]]:
+        return cast("tuple[int, dict[str, Any]]", ray.get(self.actor.weights.remote()))
+
+    def state_dict(self) -> dict[str, Any]:
+        return cast("dict[str, Any]", ray.get(self.actor.state_dict.remote()))
+
+
 class LearnerGroup:
     """N `LearnerRank` actors in one placement group (strategy `runtime.learner_placement`)
     forming one torch.distributed group. `build` starts them from a learner state (None:
     fresh); `kill` ends them all (a rebuild after a failure is `kill` then `build`)."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(
+        self, cfg: Config, coordinator: CoordinatorHandle, shards: Sequence[ShardHandle]
+    ) -> None:
         self.cfg = cfg
-        self.ranks: list[Any] = []
+        self.coordinator = coordinator
+        self.shards = shards
+        self.ranks: list[LearnerRankHandle] = []
         self.placement: Any = None
         self.builds = 0
 
@@ -370,7 +579,7 @@ class LearnerGroup:
                 PlacementGroupSchedulingStrategy(self.placement, placement_group_bundle_index=r)
                 for r in range(n)
             ]
-        self.ranks = [
+        actors: list[Any] = [
             LearnerRank.options(
                 scheduling_strategy=strategies[r],
                 num_cpus=rt.learner_cpus,
@@ -378,8 +587,9 @@ class LearnerGroup:
             ).remote(cfg_dict, r, n)
             for r in range(n)
         ]
+        self.ranks = [LearnerRankHandle(a, self.coordinator, self.shards) for a in actors]
         try:
-            address, port = ray.get(self.ranks[0].rendezvous.remote(), timeout=timeout_s)
+            address, port = ray.get(actors[0].rendezvous.remote(), timeout=timeout_s)
         except ray.exceptions.GetTimeoutError:
             raise RuntimeError(
                 f"learner rank 0 was not scheduled within {timeout_s:.0f} s: the Ray cluster "
@@ -387,8 +597,8 @@ class LearnerGroup:
             ) from None
         state_ref = ray.put(state)
         joined = [
-            rank.join.remote(address, port, state_ref if r == 0 else None)
-            for r, rank in enumerate(self.ranks)
+            actor.join.remote(address, port, state_ref if r == 0 else None)
+            for r, actor in enumerate(actors)
         ]
         restored = ray.get(joined, timeout=timeout_s)
         self.builds += 1
@@ -399,7 +609,7 @@ class LearnerGroup:
 
         for rank in self.ranks:
             try:
-                ray.kill(rank, no_restart=True)
+                rank.kill()
             except Exception as exc:  # already gone
                 log.debug("kill learner rank: %s", exc)
         self.ranks = []
@@ -408,7 +618,9 @@ class LearnerGroup:
             self.placement = None
 
 
-def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
+def start_actors(
+    cfg: Config, run_dir: Path, resume: bool
+) -> tuple[CoordinatorHandle, list[ShardHandle], list[RolloutWorkerHandle]]:
     """Create coordinator, replay shards and rollout workers for one run (the learner group
     is built by the driver, `LearnerGroup`, from the state it holds).
 
@@ -420,7 +632,9 @@ def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
     here = ray.get_runtime_context().get_node_id()
     near = NodeAffinitySchedulingStrategy(node_id=here, soft=True)
     rt = cfg.runtime
-    coordinator = CoordinatorActor.options(scheduling_strategy=near).remote(cfg_dict)
+    coordinator = CoordinatorHandle(
+        CoordinatorActor.options(scheduling_strategy=near).remote(cfg_dict)
+    )
     shards = []
     for k in range(cfg.runtime.replay_shards):
         snap = (
@@ -428,15 +642,18 @@ def start_actors(cfg: Config, run_dir: Path, resume: bool) -> dict[str, Any]:
             if cfg.runtime.replay_shards == 1
             else run_dir / "replay" / f"shard-{k}"
         )
-        shards.append(
-            ReplayShard.options(scheduling_strategy=near, num_cpus=rt.replay_cpus).remote(
-                cfg_dict, k, str(snap), resume
-            )
+        actor = ReplayShard.options(scheduling_strategy=near, num_cpus=rt.replay_cpus).remote(
+            cfg_dict, k, str(snap), resume
         )
+        shards.append(ShardHandle(actor))
     workers = [
-        RolloutWorker.options(scheduling_strategy="SPREAD", num_cpus=rt.worker_cpus).remote(
-            cfg_dict, w
+        RolloutWorkerHandle(
+            RolloutWorker.options(scheduling_strategy="SPREAD", num_cpus=rt.worker_cpus).remote(
+                cfg_dict, w
+            ),
+            coordinator,
+            shards,
         )
         for w in range(cfg.runtime.workers)
     ]
-    return {"coordinator": coordinator, "shards": shards, "workers": workers}
+    return coordinator, shards, workers

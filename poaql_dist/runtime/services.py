@@ -1,4 +1,5 @@
-"""The plain classes the Ray actors host: replay server, coordinator, and their bookkeeping.
+"""The plain classes the Ray actors host: replay server, coordinator, their bookkeeping, and
+the typed replies the driver polls (`ShardDrain`, `ShardStats`, `LearnerDrain`).
 
 Nothing here imports Ray; `ray_actors.py` wraps these classes and adds only the remote calls,
 so tests drive them directly.
@@ -10,15 +11,89 @@ import logging
 import threading
 import time
 from collections import Counter, deque
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from poaql_dist.config import Config
+from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Chunk
 from poaql_dist.runtime.wire import WireError, decode_chunk
 
 log = logging.getLogger("poaql.replay")
+
+
+@dataclass(frozen=True)
+class ShardDrain:
+    """What a replay shard took in since its previous drain (`ReplayServer.drain`)."""
+
+    env_steps: int = 0
+    """Env steps of the chunks it accepted."""
+    episodes: list[EpisodeStats] = field(default_factory=list)
+    """The episodes those chunks finished, in arrival order."""
+    inserted: int = 0
+    """Egoistic samples they inserted."""
+    chunks: int = 0
+    """Chunks accepted (rejected ones count nowhere here)."""
+    drawn_total: int = 0
+    """Samples drawn from the shard since it started (not reset by a drain)."""
+
+
+@dataclass(frozen=True)
+class ShardStats:
+    """A replay shard's totals (`ReplayServer.stats`): sizes, the ratio gate's counts, and the
+    rejected chunks the supervisor reads (`Supervisor.rejected_workers`)."""
+
+    shard: int
+    """The shard's index."""
+    ego: int
+    """Egoistic samples it holds."""
+    alt: int
+    """Altruistic samples it holds."""
+    inserted: int
+    """Egoistic samples inserted since it started (a restored shard: since the snapshot's run
+    started)."""
+    drawn: int
+    """Samples drawn (the ratio gate's count)."""
+    rejected: int
+    """Chunks rejected."""
+    rejected_by_reason: dict[str, int]
+    """Rejected chunks by `WireError.reason`."""
+    rejected_by_worker: dict[int | str, int]
+    """Rejected chunks by sender: chunk worker id, or 'unknown' where it could not be read."""
+    rejection_streaks: dict[int | str, int]
+    """Each sender's current run of rejections (0 after an accepted chunk)."""
+    restored: bool
+    """Whether it started from a snapshot."""
+    memory: str
+    """The replay's memory estimate line ('' while it holds nothing)."""
+
+
+@dataclass(frozen=True)
+class LearnerDrain:
+    """What a learner rank did since its previous drain (`ray_actors` `_LearnerRank.drain`)."""
+
+    rank: int
+    """The rank in the learner group."""
+    pid: int
+    """Its process id."""
+    node: str
+    """Its Ray node id."""
+    updates: int
+    """Updates it stepped."""
+    skipped: int
+    """Updates it skipped (a non-finite loss or gradient)."""
+    drawn: float
+    """Samples it drew: a batch per update, stepped or skipped."""
+    metrics: list[dict[str, float]]
+    """The metrics of each stepped update, in order."""
+    updates_total: int
+    """Updates stepped since the learner started (a restored one: since its run started)."""
+    skipped_total: int
+    """Updates skipped since the learner started."""
+    idle_fraction: float
+    """The share of its loop's time spent waiting for batches (NaN before the loop ran)."""
 
 
 class ReplayServer:
@@ -47,7 +122,7 @@ class ReplayServer:
         self.rejected_by_worker: Counter[int | str] = Counter()
         self._consecutive: dict[int | str, int] = {}
         self.restored = False
-        self._pending: dict[str, Any] = {"env_steps": 0, "episodes": [], "inserted": 0, "chunks": 0}
+        self._pending = ShardDrain()  # what the next drain returns
         self._versions: deque[tuple[int, int]] = deque(maxlen=64)  # (worker, policy version)
         if snapshot_dir and Replay.has_snapshot(snapshot_dir):
             self.restore(snapshot_dir)
@@ -75,10 +150,13 @@ class ReplayServer:
         n = int(chunk.ego.ret.shape[0]) if chunk.ego is not None else 0
         self.inserted += n
         p = self._pending
-        p["env_steps"] += chunk.env_steps
-        p["episodes"].extend(chunk.episodes)
-        p["inserted"] += n
-        p["chunks"] += 1
+        self._pending = replace(
+            p,
+            env_steps=p.env_steps + chunk.env_steps,
+            episodes=[*p.episodes, *chunk.episodes],
+            inserted=p.inserted + n,
+            chunks=p.chunks + 1,
+        )
         self._versions.append((chunk.worker, chunk.policy_version))
         return {"accepted": True, "lag": self.lag()}
 
@@ -92,7 +170,7 @@ class ReplayServer:
         if first:  # one line per reason: a flood of bad chunks must not flood the log
             log.warning(
                 "replay shard %d: rejected a chunk from worker %s: %s (further '%s' "
-                "rejections are only counted: stats()['rejected_by_reason'])",
+                "rejections are only counted: stats().rejected_by_reason)",
                 self.shard, worker, exc, exc.reason,
             )  # fmt: skip
 
@@ -113,27 +191,25 @@ class ReplayServer:
         self.drawn += batch
         return self.replay.sample(batch)
 
-    def drain(self) -> dict[str, Any]:
+    def drain(self) -> ShardDrain:
         """Progress since the last drain (env steps, episodes, inserted samples)."""
-        out = self._pending
-        self._pending = {"env_steps": 0, "episodes": [], "inserted": 0, "chunks": 0}
-        out["drawn_total"] = self.drawn
+        out, self._pending = replace(self._pending, drawn_total=self.drawn), ShardDrain()
         return out
 
-    def stats(self) -> dict[str, Any]:
-        return {
-            "shard": self.shard,
-            "ego": self.replay.ego.size,
-            "alt": self.replay.alt.size,
-            "inserted": self.inserted,
-            "drawn": self.drawn,
-            "rejected": self.rejected,
-            "rejected_by_reason": dict(self.rejected_by_reason),
-            "rejected_by_worker": dict(self.rejected_by_worker),
-            "rejection_streaks": dict(self._consecutive),
-            "restored": self.restored,
-            "memory": self.replay.memory_estimate() if self.replay.ego.storage else "",
-        }
+    def stats(self) -> ShardStats:
+        return ShardStats(
+            shard=self.shard,
+            ego=self.replay.ego.size,
+            alt=self.replay.alt.size,
+            inserted=self.inserted,
+            drawn=self.drawn,
+            rejected=self.rejected,
+            rejected_by_reason=dict(self.rejected_by_reason),
+            rejected_by_worker=dict(self.rejected_by_worker),
+            rejection_streaks=dict(self._consecutive),
+            restored=self.restored,
+            memory=self.replay.memory_estimate() if self.replay.ego.storage else "",
+        )
 
     def snapshot(self, directory: str) -> None:
         self.replay.save(directory)

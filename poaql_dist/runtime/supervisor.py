@@ -1,7 +1,8 @@
 """The distributed run's supervision policy as a plain class (issue 20): which rollout worker
 to restart, when to rebuild the learner group and when to give up, decided from what the
-actors report. `distributed.RayParts` asks it and carries out its answers with Ray calls;
-`tests/test_services.py` drives it with plain values, without Ray.
+actors report. `distributed.RayParts` asks it and carries out its answers through the actor
+handles of `ray_actors`; `tests/test_supervisor.py` drives it with plain values, and
+`RayParts` over fake handles, without Ray.
 """
 
 from __future__ import annotations
@@ -9,11 +10,14 @@ from __future__ import annotations
 import enum
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from poaql_dist.runtime.services import ShardStats
 
 
 class RunEnded(enum.Enum):
-    """How an actor's `run()` ended, as the Ray layer reads it."""
+    """How an actor's `run()` ended, as the Ray layer reads it (`ray_actors.RunCall.ended`)."""
 
     FINISHED = "finished"
     """It returned: the coordinator said stop."""
@@ -62,7 +66,7 @@ class Supervisor:
         self.worker_failures += 1
         return True
 
-    def rejected_workers(self, shard_stats: Sequence[dict[str, Any]]) -> list[int]:
+    def rejected_workers(self, shard_stats: Sequence[ShardStats]) -> list[int]:
         """Workers to restart for their rejected chunks, from every replay shard's stats: a
         worker whose last `max_rejected_chunks` chunks were all rejected by every shard it sent
         to (its streak is > 0 on each and they add up to the limit), with that many rejected
@@ -71,15 +75,15 @@ class Supervisor:
         limit = self.max_rejected_chunks
         by_reason: dict[str, int] = {}
         for st in shard_stats:
-            for reason, n in st.get("rejected_by_reason", {}).items():
+            for reason, n in st.rejected_by_reason.items():
                 by_reason[reason] = by_reason.get(reason, 0) + n
         self.rejected_by_reason = by_reason
-        self.rejected = sum(st.get("rejected", 0) for st in shard_stats)
+        self.rejected = sum(st.rejected for st in shard_stats)
         out = []
         for w in range(self.workers):
             wid = w + 1  # chunk ids: worker index + 1 (0 is the serial rollout)
-            streaks = [st.get("rejection_streaks", {}).get(wid, 0) for st in shard_stats]
-            total = sum(st.get("rejected_by_worker", {}).get(wid, 0) for st in shard_stats)
+            streaks = [st.rejection_streaks.get(wid, 0) for st in shard_stats]
+            total = sum(st.rejected_by_worker.get(wid, 0) for st in shard_stats)
             fresh = total - self._rejected_at_restart.get(w, 0)
             if sum(streaks) >= limit and min(streaks, default=0) > 0 and fresh >= limit:
                 self._rejected_at_restart[w] = total

@@ -6,7 +6,9 @@ rejected at the replay's front door instead of crashing the learner or poisoning
 Tables drive it, so that a new field is one line:
 
 - `FIELD_RULES`: one range rule per array (record fields by their own name, `view`, `status`,
-  ..., wherever they sit: `obs.view`, `next_obs.view`);
+  ..., wherever they sit: `obs.view`, `next_obs.view`); the record fields' rules are made from
+  the observation spec (`env.observation_spec`: each field's value range and padding bits), a
+  sample field's is written here;
 - `RECORD_RULES` and `SAMPLE_RULES`: rules across fields (a valid mask that agrees with the
   view and the status, goal distances that agree with the goal offset and with each other, a
   goal that stays put between t and t+n, an action valid where taken);
@@ -31,15 +33,15 @@ from typing import Any
 import numpy as np
 
 from poaql_dist.config import Config
+from poaql_dist.env import observation_spec
+from poaql_dist.env.observation_spec import ObsField, ValueRange
 from poaql_dist.env.rules import (
-    CELL_MOVING,
     CELL_OBSTACLE,
     IDLE,
     LOAD,
     LOADING,
     MOVING,
     NUM_ACTIONS,
-    NUM_STATUSES,
     STATUS_CELL_CODE,
 )
 from poaql_dist.learning.rollout import Chunk
@@ -69,6 +71,7 @@ class Limits:
     height: int
     width: int
     fov: int
+    history: int
     num_agents: int
     neighbor_slots: int
     all_neighbors: bool
@@ -163,12 +166,10 @@ def _limits(cfg: Config) -> Limits:
     k = e.neighbor_slots
     n = e.num_agents
     # Largest array: one record field of the largest sample count (the view or the history).
-    nb = (e.fov * e.fov + 7) // 8
-    record_bytes = max(e.fov * e.fov, (e.history + 1) * nb, 6, 4, e.history, 10)
-    # All arrays of one sample: two records (view, history, actions, goal, status, position,
-    # valid, goal distances) and the scalars (actions, return, discount; a pair's relatives
-    # and flag).
-    record = e.fov * e.fov + (e.history + 1) * nb + e.history + 4 + 1 + 4 + 6 + 10
+    record_bytes = max(f.nbytes(e) for f in observation_spec.RECORD)
+    # All arrays of one sample: two records and the scalars (actions, return, discount; a
+    # pair's relatives and flag).
+    record = observation_spec.record_bytes(e)
     ego_sample = (n if spec.joint else 1) * (2 * record + 2) + 8
     alt_sample = 2 * record + 2 + 8 + 4 + 4 + 1
     windows = max_env_steps + t.num_envs * t.n_step
@@ -179,6 +180,7 @@ def _limits(cfg: Config) -> Limits:
         height=e.height,
         width=e.width,
         fov=e.fov,
+        history=e.history,
         num_agents=n,
         neighbor_slots=k,
         all_neighbors=k >= min(n - 1, e.fov * e.fov - 1),
@@ -248,28 +250,28 @@ def _booleans(name: str, a: np.ndarray, lim: Limits) -> None:
     _in_range(name, raw, 0, 1, "not a boolean byte")
 
 
-def _padding_bits(name: str, a: np.ndarray, lim: Limits) -> None:
-    spare = 8 * a.shape[-1] - lim.fov * lim.fov
-    if spare:
-        pad = (1 << spare) - 1
-        bad = (a[..., -1] & pad) != 0
-        _fail("obstacle_history", name, bad, a[..., -1], "padding bits set")
+def _spec_rule(field: ObsField) -> Rule:
+    """The range rule of a record field, from the observation spec: its padding bits are zero,
+    its values (a bool's raw bytes) inside its range, or each component's inside its own."""
 
+    def rule(name: str, a: np.ndarray, lim: Limits) -> None:
+        if field.bits is not None:
+            spare = 8 * a.shape[-1] - field.bits(lim)
+            if spare:
+                pad = (1 << spare) - 1
+                bad = (a[..., -1] & pad) != 0
+                _fail(field.name, name, bad, a[..., -1], "padding bits set")
+        if field.bounds is None:
+            return
+        values = a.view(np.uint8) if a.dtype == np.bool_ else a
+        bounds = field.bounds(lim)
+        if isinstance(bounds, ValueRange):
+            _in_range(name, values, bounds.low, bounds.high, bounds.what)
+        else:  # one range per component of the last axis
+            for k, r in enumerate(bounds):
+                _in_range(name, values[..., k], r.low, r.high, r.what)
 
-def _goal_offset(name: str, a: np.ndarray, lim: Limits) -> None:
-    _in_range(name, a[..., 0], -(lim.height - 1), lim.height - 1, "goal row offset off the map")
-    _in_range(name, a[..., 1], -(lim.width - 1), lim.width - 1, "goal column offset off the map")
-
-
-def _position(name: str, a: np.ndarray, lim: Limits) -> None:
-    _in_range(name, a[..., 0], 0, lim.height - 1, "row off the map")
-    _in_range(name, a[..., 1], 0, lim.width - 1, "column off the map")
-
-
-def _goal_dist(name: str, a: np.ndarray, lim: Limits) -> None:
-    # A BFS distance on the map is below height x width; -1 marks an obstacle or off the map.
-    cells = lim.height * lim.width
-    _in_range(name, a, -1, cells, f"goal distance outside [-1, {cells}]")
+    return rule
 
 
 def _ret(name: str, a: np.ndarray, lim: Limits) -> None:
@@ -297,14 +299,7 @@ def _next_relative(name: str, a: np.ndarray, lim: Limits) -> None:
 
 FIELD_RULES: dict[str, Rule] = {
     # AgentRecord fields, wherever they sit (obs.*, next_obs.*)
-    "view": _codes(0, CELL_MOVING, "cell code"),
-    "obstacle_history": _padding_bits,
-    "action_history": _codes(-1, NUM_ACTIONS - 1, "action code (-1 = none)"),
-    "goal_offset": _goal_offset,
-    "status": _codes(0, NUM_STATUSES - 1, "status code"),
-    "position": _position,
-    "valid": _booleans,
-    "goal_dist": _goal_dist,
+    **{f.name: _spec_rule(f) for f in observation_spec.RECORD},
     # sample fields
     "action": _codes(0, NUM_ACTIONS - 1, "action code"),
     "next_action": _codes(0, NUM_ACTIONS - 1, "action code"),

@@ -1,23 +1,25 @@
 """The versioned msgpack format in which rollout chunks travel to the replay.
 
 A message is a msgpack map:
-    {"schema": 2, "kind": "chunk",
+    {"schema": 3, "kind": "chunk",
      "meta": {"env_steps", "policy_version", "worker", "act_seconds", "episodes": [...]},
      "ego": {"count": S, "arrays": [[name, dtype, shape, bytes], ...]} | None,
      "alt": {...} | None}
-Arrays are raw little-endian bytes with their dtype string and shape. `decode_chunk` checks
-everything against the layout the config implies (names, dtypes, trailing shapes, a common
-sample count, byte lengths), then every value against what the env can produce
-(`validation.py`), and raises `WireError` on any defect, so a malformed, truncated, forged or
-wrong-version message can be counted and dropped without touching the replay. msgpack decodes
-under explicit size limits derived from the config, so a forged length cannot allocate more
-than the largest legal array.
+Arrays are raw little-endian bytes with their dtype string and shape; an agent record's arrays
+are the fields of `env.observation_spec.RECORD`, in its order, so a change to that table is a
+change of layout and needs a new schema version (tests/test_wire.py holds today's layout
+written out). `decode_chunk` checks everything against the layout the config implies (names,
+dtypes, trailing shapes, a common sample count, byte lengths), then every value against what
+the env can produce (`validation.py`), and raises `WireError` on any defect, so a malformed,
+truncated, forged or wrong-version message can be counted and dropped without touching the
+replay. msgpack decodes under explicit size limits derived from the config, so a forged length
+cannot allocate more than the largest legal array.
 
 Schema versions (a message of any other version is rejected with reason `schema`):
     1: the first layout (agent records of view, obstacle and action history, goal offset,
        status, position, valid mask);
     2: every agent record also carries `goal_dist` (int16 [..., 5]), the BFS distances to the
-       agent's goal from its 4 neighbour cells and its own (`env.batched.AgentObs`);
+       agent's goal from its 4 neighbour cells and its own (`env.observation_spec`);
     3: every episode's statistics also carry `agents`, the episode's agent count (a source's
        `agents` range leaves the env's slots above it empty; docs/env.md, "Agent slots"), and
        `tasks`, the tasks completed (one per complete agent, or many under env.tasks =
@@ -33,6 +35,7 @@ import msgpack
 import numpy as np
 
 from poaql_dist.config import Config
+from poaql_dist.env import observation_spec
 from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.rollout import Chunk
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, unflatten
@@ -56,27 +59,13 @@ class WireError(ValueError):
         self.worker = worker
 
 
-def _record_layout(cfg: Config, lead: tuple[int, ...]) -> list[tuple[str, str, tuple[int, ...]]]:
-    e = cfg.env
-    nb = (e.fov * e.fov + 7) // 8
-    return [
-        ("view", "|u1", (*lead, e.fov, e.fov)),
-        ("obstacle_history", "|u1", (*lead, e.history + 1, nb)),
-        ("action_history", "|i1", (*lead, e.history)),
-        ("goal_offset", "<i2", (*lead, 2)),
-        ("status", "|i1", lead),
-        ("position", "<i2", (*lead, 2)),
-        ("valid", "|b1", (*lead, 6)),
-        ("goal_dist", "<i2", (*lead, 5)),
-    ]
-
-
 def expected_layout(cfg: Config, kind: str) -> list[tuple[str, str, tuple[int, ...]]]:
-    """(name, dtype, trailing shape) of every flattened array of a sample kind."""
+    """(name, dtype, trailing shape) of every flattened array of a sample kind: its agent
+    records as the observation spec lays them out, and the sample's own arrays."""
     lead = cfg.train.descriptor.wire_lead(cfg.env.num_agents)
 
     def rec(prefix: str, lead_: tuple[int, ...]) -> list[tuple[str, str, tuple[int, ...]]]:
-        return [(f"{prefix}.{n}", d, s) for n, d, s in _record_layout(cfg, lead_)]
+        return [(f"{prefix}.{n}", d, s) for n, d, s in observation_spec.layout(cfg.env, lead_)]
 
     if kind == "ego":
         return [
