@@ -134,8 +134,10 @@ def test_killed_worker_restarts_and_training_goes_on(ray_session, tmp_path):
         assert shard.stats().result().rejected == good.rejected + 3
 
         # A crashed replay shard restores from its latest snapshot.
-        parts.save_replay(tmp_path / "faults" / "replay")
+        # (its size is read before the snapshot: the workers go on adding chunks, so a size
+        # read after it can exceed what the snapshot holds; CI failed on that, 2,259 < 2,338)
         saved = shard.stats().result().ego
+        parts.save_replay(tmp_path / "faults" / "replay")
         os.kill(get_when_up(shard.actor.pid), signal.SIGKILL)
         restored = get_when_up(shard.actor.stats)
         assert restored.restored is True and restored.ego >= saved
