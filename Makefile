@@ -7,7 +7,9 @@ STAMP   := $(VENV)/.installed
 WORKERS ?= 2
 # Data-parallel learner ranks (runtime.learners); README "Scaling the learner" says why 1.
 LEARNERS ?= 1
-CONFIG  ?= configs/local.yaml
+# The 2-core recipe (batch 256, lr 4e-4): chosen by time to quality, docs/scaling.md "Batch
+# size"; CONFIG=configs/local.yaml trains the paper's Table I recipe (batch 64).
+CONFIG  ?= configs/local-b256.yaml
 # Extra `poaql train` options, e.g. ARGS="--set train.max_minutes=120".
 ARGS    ?=
 

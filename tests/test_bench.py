@@ -25,14 +25,27 @@ def test_bench_learner_json(capsys: pytest.CaptureFixture[str]) -> None:
     keys = {"method", "learners", "batch_per_rank", "buffers", "updates_per_s", "samples_per_s"}
     for (method, n), c in cases.items():
         assert keys <= c.keys()
-        assert c["batch_per_rank"] == 64 and c["threads"] == 1 and c["repeats"] == 1
+        assert c["batch_per_rank"] == 256 and c["threads"] == 1 and c["repeats"] == 1
         assert c["updates_per_s"] > 0 and c["device"] == "cpu" and c["backend"] == "gloo"
-        assert c["samples_per_s"] == pytest.approx(n * c["buffers"] * 64 * c["updates_per_s"])
+        assert c["samples_per_s"] == pytest.approx(n * c["buffers"] * 256 * c["updates_per_s"])
         assert c["buffers"] == (2 if method == "poaql" else 1)
         one = cases[(method, 1)]["samples_per_s"]
         assert c["speedup"] == pytest.approx(c["samples_per_s"] / one)
     assert cases[("vdn", 1)]["agents_per_sample"] == 10
     assert cases[("poaql", 1)]["agents_per_sample"] == 1
+
+
+def test_the_learner_bench_measures_what_make_train_local_trains() -> None:
+    """The bench's default config is the Makefile's CONFIG: "the default settings" are one."""
+    import re
+    from pathlib import Path
+
+    from poaql_dist.bench.learning_bench import RECIPE
+
+    root = Path(__file__).resolve().parents[1]
+    make_default = re.search(r"^CONFIG\s*\?=\s*(\S+)$", (root / "Makefile").read_text(), re.M)
+    assert make_default is not None
+    assert (root / make_default.group(1)).resolve() == RECIPE.resolve()
 
 
 def test_bench_learner_batches(capsys: pytest.CaptureFixture[str]) -> None:

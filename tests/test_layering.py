@@ -40,7 +40,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "poaql_dist"
 
 FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("bottom", ("errors", "storage", "thresholds")),
+    ("bottom", ("allocator", "errors", "storage", "thresholds")),
     ("env", ("env",)),
     ("config", ("config", "methods")),
     ("policies", ("policies", "pettingzoo_env", "")),

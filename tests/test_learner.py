@@ -17,6 +17,7 @@ from poaql_dist.learning.learner import Learner, learner_device, load_weights
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.learning.samples import AltSamples, EgoSamples, flatten, take, unflatten
+from poaql_dist.learning.targets import altruistic_target, egoistic_target
 from poaql_dist.policies.features import AgentRecord, decode
 from poaql_dist.policies.qmodel import ACTION_HISTORY_DISCOUNT, QModel, padded_size
 from tests.conftest import TINY
@@ -347,3 +348,64 @@ def test_poaql_values_skip_masked_rows_and_equal_the_dense_sum() -> None:
     got = model.agent_values(obs).reshape(-1, 6)
     assert (status != MOVING).sum() > 20 and i_idx.size > 100
     torch.testing.assert_close(got, dense, rtol=1e-5, atol=1e-5)
+
+
+def _dense_poaql_loss(online: QModel, target: QModel, ego: EgoSamples, alt: AltSamples):
+    """POAQL's loss with every target forward over every row (before issue 23)."""
+    assert online.alt is not None and target.alt is not None
+
+    def at(q: torch.Tensor, a: np.ndarray) -> torch.Tensor:
+        return q.gather(-1, torch.from_numpy(a).long().unsqueeze(-1)).squeeze(-1)
+
+    def t(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a))
+
+    q = at(online.ego(online.inputs(ego.obs)), ego.action)
+    rel = t(alt.relative).float() / online.radius
+    qa = at(online.alt(online.inputs(alt.obs), rel), alt.action)
+    with torch.no_grad():
+        xn, xan = target.inputs(ego.next_obs), target.inputs(alt.next_obs)
+        y = egoistic_target(
+            t(ego.ret), t(ego.discount), at(target.ego(xn), ego.next_action), xn.moving
+        )
+        rel_n = t(alt.next_relative).float() / online.radius
+        ya = altruistic_target(
+            t(alt.ret),
+            t(alt.discount),
+            at(target.alt(xan, rel_n), alt.next_action),
+            at(target.ego(xan), alt.next_action),
+            t(alt.observed),
+            xan.moving,
+        )
+    return torch.nn.functional.mse_loss(q, y) + torch.nn.functional.mse_loss(qa, ya)
+
+
+def test_poaql_targets_skip_unused_rows_and_keep_the_dense_loss_bit_for_bit() -> None:
+    """The target networks run only on the rows a target reads (eq. 4 rows: Q_a; eq. 5 rows
+    and the egoistic buffer: Q_e; none where j or i stopped), and the loss and every gradient
+    are those of the dense computation, bit for bit."""
+    cfg = load_config(None, SMALL)  # the paper's 10x10 case: neighbours leave the 9x9 view
+    chunk = Rollout(cfg).collect(40, epsilon=0.8)
+    replay = Replay(5000, seed=2)
+    replay.add(chunk.ego, chunk.alt)
+    learner = Learner(cfg)
+    torch.manual_seed(5)
+    with torch.no_grad():  # a target net unlike the online one
+        for p in learner.target.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    for batch in (3, 64, 256):
+        ego, alt = replay.sample(batch)
+        assert alt is not None
+        grads = []
+        for loss_fn in (learner.loss_fn, _dense_poaql_loss):
+            learner.online.zero_grad(set_to_none=True)
+            loss = loss_fn(learner.online, learner.target, ego, alt)
+            loss = loss[0] if isinstance(loss, tuple) else loss
+            loss.backward()
+            grads.append((loss.detach(), [p.grad.clone() for p in learner.params]))
+        (fast, fast_grads), (dense, dense_grads) = grads
+        assert torch.equal(fast, dense), batch
+        assert all(torch.equal(a, b) for a, b in zip(fast_grads, dense_grads, strict=True))
+    # The last batch holds every kind of row the skipping tells apart.
+    live = alt.next_obs.status == MOVING
+    assert (live & alt.observed).any() and (live & ~alt.observed).any()

@@ -40,6 +40,7 @@ class TableNets:
         self.radius = RADIUS
         self.alt = self._alt
         self.relatives: list[torch.Tensor] = []
+        self.seen: list[tuple[str, list[int]]] = []  # (head, ids) of every call
 
     def inputs(self, rec: AgentRecord) -> TableInputs:
         return TableInputs(
@@ -48,10 +49,12 @@ class TableNets:
         )
 
     def ego(self, x: TableInputs) -> torch.Tensor:
+        self.seen.append(("ego", x.ids.tolist()))
         return torch.tensor([self.ego_rows[int(i)] for i in x.ids])
 
     def _alt(self, x: TableInputs, relative: torch.Tensor) -> torch.Tensor:
         self.relatives.append(relative)
+        self.seen.append(("alt", x.ids.tolist()))
         return torch.tensor([self.alt_rows[int(i)] for i in x.ids])
 
 
@@ -119,7 +122,11 @@ def test_poaql_loss_golden() -> None:
     assert metrics == {"loss_ego": 7.625, "q_ego": 1.75, "loss_alt": 3.125, "q_alt": 0.5}
     # The altruistic head sees relative positions in view radii (online at t, target at t+n).
     assert online.relatives[0].tolist() == [[1.0, 0.0], [-0.5, 0.5]]
-    assert target.relatives[0].tolist() == [[0.25, 0.25], [1.25, 0.0]]
+    # The target heads run only on rows whose bootstrap a target uses (issue 23): Q_e at 10
+    # (sample 0, i moving) and at 31 (eq. 5), not at 11 (i loads) nor at 30 (eq. 4 reads Q_a);
+    # Q_a only at 30. Picked rows are padded to 4 with copies of the last.
+    assert target.seen == [("ego", [10, 31, 31, 31]), ("alt", [30, 30, 30, 30])]
+    assert target.relatives[0].tolist() == [[0.25, 0.25]] * 4
 
 
 def test_vdn_loss_golden() -> None:

@@ -1,7 +1,8 @@
 """`poaql bench learner` and `poaql bench replay`: throughput of the learning side.
 
-learner: Adam updates per second at batch 64 per buffer per rank on the local config (the
-paper's training case), one torch thread per rank, for `poaql` (egoistic + altruistic batch)
+learner: Adam updates per second per rank on the recipe `make train-local` trains
+(`configs/local-b256.yaml`: the paper's training case at batch 256 per buffer; `--batch`
+measures others), one torch thread per rank, for `poaql` (egoistic + altruistic batch)
 and `vdn` (one batch of joint samples), for each learner-group size N: N processes in a real
 torch.distributed group (gloo; NCCL with --device cuda). Each update is what a learner rank
 does: `Replay.sample` then `Learner.update` (forward of online and target nets, backward,
@@ -33,7 +34,11 @@ from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import size
 from poaql_dist.methods import POAQL, VDN
 
-LOCAL = Path(__file__).resolve().parents[2] / "configs" / "local.yaml"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+LOCAL = CONFIGS / "local.yaml"
+RECIPE = CONFIGS / "local-b256.yaml"
+"""What the learner bench measures by default: the recipe `make train-local` trains (the
+Makefile's CONFIG), chosen by time to quality (docs/scaling.md, "Batch size")."""
 # The learner bench measures one altruistic and one joint method.
 METHODS = (POAQL.name, VDN.name)
 
@@ -86,11 +91,13 @@ class ReplayBenchResult:
     seconds: float
 
 
-def _config(method: str, config: str | Path | None, batch: int | None = None) -> Config:
+def _config(
+    method: str, config: str | Path | None, batch: int | None = None, default: Path = LOCAL
+) -> Config:
     overrides = [f"train.method={method}"]
     if batch is not None:
         overrides.append(f"train.batch_size={batch}")
-    return load_config(config or LOCAL, overrides)
+    return load_config(config or default, overrides)
 
 
 def _chunks(cfg: Config, count: int) -> list[Chunk]:
@@ -143,7 +150,7 @@ def _bench_rank(
     takes the same number of updates and none waits on a collective."""
     import torch.distributed as dist
 
-    cfg = _config(method, config, batch_size)
+    cfg = _config(method, config, batch_size, default=RECIPE)
     replay = _fill(cfg, capacity=50_000, fill_chunks=fill_chunks)
     replay.rng = np.random.default_rng(cfg.train.seed + 1000 * sync.rank)  # own batches
     learner = Learner(cfg, device=torch.device(device), sync=sync)

@@ -1,6 +1,6 @@
 """The `poaql` command line: one module per command, the parser assembled here, in
 `build_parser`. Each command imports its heavy modules lazily, so `--help` is fast; `main()`
-applies the thread defaults before any command runs.
+applies the thread and allocator defaults before any command runs.
 
 Exit codes: 0 success, 1 a run that failed, 2 bad input (config key, map file, checkpoint...),
 130 interrupted.
@@ -65,7 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from poaql_dist.allocator import keep_freed_memory
+
     apply_thread_defaults()
+    keep_freed_memory()  # every command's tensors: docs/scaling.md, issue 23
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # recorded by `poaql experiment`

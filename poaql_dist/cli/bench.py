@@ -215,8 +215,8 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="benchmarks that print JSON figures",
         description="env: agent-steps/s of the batched env with greedy proposals, bans and "
         "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
-        "learner: updates/s and samples/s (in all, per buffer and per core) at batch 64 per "
-        "buffer (or each --batch) on the local config, one thread, for poaql and vdn. "
+        "learner: updates/s and samples/s (in all, per buffer and per core) at batch 256 per "
+        "buffer (or each --batch) on configs/local-b256.yaml, what make train-local trains, one thread, for poaql and vdn. "
         "replay: samples/s through Replay.add of rollout chunks, "
         "sampled batches/s, bytes per stored sample. pipeline: end-to-end training throughput "
         "for each --workers x --learners setting (workers 0 = serial, one learner) at the same "

@@ -194,7 +194,10 @@ class GradientBuckets:
 def _rank_main(
     rank: int, world: int, port: int, backend: str, target: Any, args: tuple, queue: Any
 ) -> None:
+    from poaql_dist.allocator import keep_freed_memory
+
     torch.set_num_threads(1)
+    keep_freed_memory()
     sync = ProcessGroupSync(rank, world, "127.0.0.1", port, backend=backend)
     try:
         queue.put((rank, target(sync, *args)))

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
+from poaql_dist.env.rules import NUM_ACTIONS
 from poaql_dist.learning.samples import AltSamples, EgoSamples
 from poaql_dist.learning.targets import (
     altruistic_target,
@@ -19,7 +20,7 @@ from poaql_dist.learning.targets import (
     vdn_target,
 )
 from poaql_dist.policies.features import AgentRecord, Inputs, to_tensor
-from poaql_dist.policies.qmodel import QModel
+from poaql_dist.policies.qmodel import QModel, padded_size
 
 Metrics = dict[str, float]
 LossFn = Callable[[QModel, QModel, EgoSamples, AltSamples | None], tuple[torch.Tensor, Metrics]]
@@ -45,17 +46,23 @@ def poaql_loss(
     q = _at(online.ego(x), ego.action)
     with torch.no_grad():
         xn = target.inputs(ego.next_obs)
+        disc = _t(ego.discount, dev)
+        # Bootstrap values only where a target uses them (issue 23): i still moving at t+n
+        # and the episode not over; every other row's target is its return.
+        boot = xn.moving & (disc > 0)
         if pairs is not None:
             xan = target.inputs(pairs.next_obs)
-            # eq. 4 / eq. 5 need Q_e of j at its next observation: one egoistic forward over
-            # both buffers' next observations (rows are independent, the values those of two
-            # forwards) costs less than two on a CPU (issue 23).
-            q_ego_all = target.ego(_cat(xn, xan))
+            disc_a = _t(pairs.discount, dev)
+            observed = _t(pairs.observed, dev).bool()
+            live = xan.moving & (disc_a > 0)
+            # eq. 5 needs Q_e of j at its next observation where j left the view: one
+            # egoistic forward over both buffers' rows that need it.
+            q_ego_all = values_where(torch.cat([boot, live & ~observed]), target.ego, _cat(xn, xan))
             q_ego_n, q_ego_an = q_ego_all[: len(ego.ret)], q_ego_all[len(ego.ret) :]
         else:
-            q_ego_n = target.ego(xn)
+            q_ego_n = values_where(boot, target.ego, xn)
         qn = _at(q_ego_n, ego.next_action)
-        y = egoistic_target(_t(ego.ret, dev), _t(ego.discount, dev), qn, xn.moving)
+        y = egoistic_target(_t(ego.ret, dev), disc, qn, xn.moving)
     loss_ego = F.mse_loss(q, y)
     metrics = {"loss_ego": loss_ego.item(), "q_ego": q.mean().item()}
     loss = loss_ego
@@ -66,20 +73,47 @@ def poaql_loss(
         qa = _at(online.alt(xa, rel), pairs.action)
         with torch.no_grad():
             rel_n = _t(pairs.next_relative, dev).float() / radius
-            q_alt_next = _at(target.alt(xan, rel_n), pairs.next_action)
-            q_ego_next = _at(q_ego_an, pairs.next_action)
+            # eq. 4: Q_a at t+n only where j is still in view and moving.
+            q_alt_n = values_where(live & observed, target.alt, xan, rel_n)
             ya = altruistic_target(
                 _t(pairs.ret, dev),
-                _t(pairs.discount, dev),
-                q_alt_next,
-                q_ego_next,
-                _t(pairs.observed, dev),
+                disc_a,
+                _at(q_alt_n, pairs.next_action),
+                _at(q_ego_an, pairs.next_action),
+                observed,
                 xan.moving,
             )
         loss_alt = F.mse_loss(qa, ya)
         loss = loss + loss_alt
         metrics.update(loss_alt=loss_alt.item(), q_alt=qa.mean().item())
     return loss, metrics
+
+
+def values_where(need: torch.Tensor, forward: Callable[..., torch.Tensor], *inputs) -> torch.Tensor:
+    """forward(*inputs) [S, 6] at the rows where `need` [S] is True, zeros elsewhere.
+
+    A target network's forward is most of the cost of a target, and many rows never use it
+    (eq. 4 and eq. 5 each need one of the two bootstraps of a pair; nothing once j stopped).
+    The picked rows are padded to `padded_size` (at least 4) with copies of the last: a
+    bounded set of batch shapes for oneDNN's kernel cache, and from 4 rows up a row's values
+    do not depend on how many rows share the forward (tests/test_learner.py), so the targets
+    are those of the forward over every row, bit for bit."""
+    rows = need.nonzero().squeeze(1)
+    n = rows.numel()
+    out = torch.zeros(need.shape[0], NUM_ACTIONS, device=need.device)
+    if n == 0:
+        return out
+    pad = max(padded_size(n), 4) - n
+    picked = torch.cat([rows, rows[-1:].expand(pad)]) if pad else rows
+    out[rows] = forward(*(_take(a, picked) for a in inputs))[:n]
+    return out
+
+
+def _take(a, rows: torch.Tensor):
+    """Rows of a tensor, or of every field of a NamedTuple of tensors (Inputs)."""
+    if isinstance(a, torch.Tensor):
+        return a.index_select(0, rows)
+    return type(a)(*(t.index_select(0, rows) for t in a))
 
 
 def _cat(a: Inputs, b: Inputs) -> Inputs:

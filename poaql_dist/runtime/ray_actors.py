@@ -72,9 +72,13 @@ def _restarted() -> bool:
 
 
 def _one_thread() -> None:
+    """What every actor process sets first: one torch thread, glibc keeping freed pages."""
     import torch
 
+    from poaql_dist.allocator import keep_freed_memory
+
     torch.set_num_threads(1)
+    keep_freed_memory()
 
 
 class RayReply(Generic[_T]):
