@@ -5,7 +5,7 @@
 # At replay ratio 1 a batch of 256 takes a quarter of the Adam steps of batch 64 per env step:
 # lr x 4 (the linear scaling rule) and a target copy every 250 updates keep the step size per
 # sample and the target period in samples those of the Table I recipe. One rank draws 8,366
-# samples/s at batch 256, 1.84x the December 17 learner at batch 64 (docs/scaling.md).
+# samples/s at batch 256, 1.80-1.84x the December 17 learner at batch 64 (docs/scaling.md).
 base: local.yaml
 name: local-b256
 train:

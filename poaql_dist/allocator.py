@@ -5,10 +5,12 @@ caching allocator in between. glibc serves a block above its mmap threshold (128
 adjusted upwards as such blocks are freed, to at most 32 MiB) with a fresh mmap, and gives
 freed memory at the heap's top back once more than the trim threshold lies there. An update
 at batch 256 allocates and frees activations of 1-3 MiB hundreds of times, so many of its
-tensors arrive as fresh pages that the kernel must fault in and zero: a 16-channel 3 x 3
-convolution over 512 views took 2.6x as long as with the pages kept, the whole view encoder
-3.5x. Both thresholds raised once per process make those pages stay: the process's resident
-memory becomes its high-water mark (the learner's is its steady state), in exchange for time.
+tensors arrive as fresh pages that the kernel must fault in and zero: with a training on the
+other core, a 16-channel 3 x 3 convolution over 512 views took 2.6x as long as with the pages
+kept, the whole view encoder 3.5x, a learner update at batch 256 1.35x (1.07x on an idle
+machine). Both thresholds raised once per process make those pages stay: the process's
+resident memory becomes its high-water mark (the learner's is its steady state), in exchange
+for time.
 
 Linux with glibc only; elsewhere (macOS, musl) nothing changes. `POAQL_MALLOC=default` in the
 environment leaves glibc's defaults in place (to compare, or where memory is tighter than time).
