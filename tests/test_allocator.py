@@ -50,8 +50,10 @@ def test_poaql_malloc_default_leaves_glibc_alone() -> None:
     assert _probe("keep", POAQL_MALLOC="default") == ("False", 1)
 
 
-def test_it_applies_once_per_process() -> None:
+def test_it_applies_once_per_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A later call returns the first answer: the opt-out read afterwards changes nothing."""
     from poaql_dist.allocator import keep_freed_memory
 
-    first = keep_freed_memory()
-    assert keep_freed_memory() is first
+    assert keep_freed_memory() is True  # this process (pytest on glibc) has it applied
+    monkeypatch.setenv("POAQL_MALLOC", "default")
+    assert keep_freed_memory() is True

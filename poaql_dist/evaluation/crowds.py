@@ -16,13 +16,12 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 from poaql_dist.evaluation.cases import EvalCase, load_cases
+from poaql_dist.evaluation.jobs import run_in_processes
 
 CASES_FILE = Path("configs/cases/crowds.yaml")
 MODES = ("bans", "pibt")
@@ -158,26 +157,9 @@ def run_all(plan: CrowdPlan) -> int:
     # Costliest first (agents x horizon), so the long den312d jobs do not trail at the end.
     todo.sort(key=lambda j: -j.case.agents * j.case.width)
     print(f"crowds: {len(todo)} (play, case) jobs to run", file=sys.stderr)
-    failed = 0
-    if not todo:
-        return 0
-    start = time.perf_counter()
-    # spawn, not fork, as the paper experiment's eval stage: no torch or numba state copied.
-    with ProcessPoolExecutor(plan.parallel, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(run_job, j): j for j in todo}
-        for done, fut in enumerate(as_completed(futures), 1):
-            job = futures[fut]
-            try:
-                what, took = fut.result()
-                print(
-                    f"crowds [{done}/{len(todo)}, {time.perf_counter() - start:.0f} s]: "
-                    f"{what} in {took:.0f} s",
-                    file=sys.stderr,
-                )
-            except Exception as exc:  # one job's failure must not lose the others
-                failed += 1
-                print(f"crowds: {job.play.name} {job.case.name} FAILED: {exc}", file=sys.stderr)
-    return failed
+    return run_in_processes(
+        run_job, todo, plan.parallel, "crowds", lambda j: f"{j.play.name} {j.case.name}"
+    )
 
 
 # ---------------------------------------------------------------------------- reading back

@@ -25,9 +25,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 from poaql_dist.evaluation.cases import (
@@ -39,6 +37,7 @@ from poaql_dist.evaluation.cases import (
     table3_cases,
     train_case,
 )
+from poaql_dist.evaluation.jobs import run_in_processes
 from poaql_dist.methods import METHODS as ALL_METHODS
 from poaql_dist.report.plan import FULL_MINUTES, METHODS, REFERENCES, Plan
 
@@ -311,23 +310,6 @@ def eval_all(plan: Plan, jobs: Sequence[EvalJob] | None = None) -> int:
     """Run the missing evaluation jobs; returns how many failed."""
     todo = list(eval_jobs(plan) if jobs is None else jobs)
     print(f"eval: {len(todo)} (policy, case) jobs to run", file=sys.stderr)
-    failed = 0
-    if not todo:
-        return 0
-    start = time.perf_counter()
-    # spawn, not fork: torch and numba state must not be copied into the children.
-    with ProcessPoolExecutor(plan.parallel, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(run_eval_job, j): j for j in todo}
-        for done, fut in enumerate(as_completed(futures), 1):
-            job = futures[fut]
-            try:
-                line, took = fut.result()
-                print(
-                    f"[{done}/{len(todo)} {time.perf_counter() - start:6.0f}s] {line} "
-                    f"({took:.0f} s)",
-                    file=sys.stderr,
-                )
-            except Exception as exc:  # one bad job must not lose the others' results
-                failed += 1
-                print(f"eval {job.policy} {job.case.name}: FAILED: {exc}", file=sys.stderr)
-    return failed
+    return run_in_processes(
+        run_eval_job, todo, plan.parallel, "eval", lambda j: f"{j.policy} {j.case.name}"
+    )

@@ -71,7 +71,7 @@ def _restarted() -> bool:
         return bool(ray.get_runtime_context().was_current_actor_reconstructed)
 
 
-def _one_thread() -> None:
+def _process_defaults() -> None:
     """What every actor process sets first: one torch thread, glibc keeping freed pages."""
     import torch
 
@@ -142,7 +142,7 @@ class RayControl:
 
 class _RolloutWorker:
     def __init__(self, cfg_dict: dict[str, Any], worker: int) -> None:
-        _one_thread()
+        _process_defaults()
         self.cfg = config_from_dict(cfg_dict)
         if self.cfg.runtime.worker_nice:
             os.nice(self.cfg.runtime.worker_nice)  # see RuntimeConfig.worker_nice
@@ -199,7 +199,7 @@ class _LearnerRank:
     """
 
     def __init__(self, cfg_dict: dict[str, Any], rank: int, world_size: int) -> None:
-        _one_thread()
+        _process_defaults()
         self.cfg = config_from_dict(cfg_dict)
         self.rank = rank
         self.world_size = world_size

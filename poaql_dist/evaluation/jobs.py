@@ -1,0 +1,47 @@
+"""Evaluation jobs in parallel processes: what `poaql experiment paper` (its eval stage) and
+`poaql experiment crowds` share."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from typing import TypeVar
+
+_Job = TypeVar("_Job")
+
+
+def run_in_processes(
+    run: Callable[[_Job], tuple[str, float]],
+    jobs: Sequence[_Job],
+    parallel: int,
+    label: str,
+    name: Callable[[_Job], str],
+) -> int:
+    """`run(job)` for every job, `parallel` processes at a time; returns how many failed.
+
+    `run` (importable: the processes are spawned) returns (a line saying what it did, its
+    seconds); each line is printed to stderr with `label` and the progress as the job ends, a
+    failure as `label: name(job) FAILED: error`."""
+    failed = 0
+    if not jobs:
+        return 0
+    start = time.perf_counter()
+    # spawn, not fork: torch and numba state must not be copied into the children.
+    with ProcessPoolExecutor(parallel, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(run, j): j for j in jobs}
+        for done, fut in enumerate(as_completed(futures), 1):
+            job = futures[fut]
+            try:
+                line, took = fut.result()
+                print(
+                    f"{label} [{done}/{len(jobs)}, {time.perf_counter() - start:.0f} s]: "
+                    f"{line} in {took:.0f} s",
+                    file=sys.stderr,
+                )
+            except Exception as exc:  # one bad job must not lose the others' results
+                failed += 1
+                print(f"{label}: {name(job)} FAILED: {exc}", file=sys.stderr)
+    return failed
