@@ -24,6 +24,9 @@ from poaql_dist.env.sources import resolve_env
 from poaql_dist.methods import METHOD_NAMES, POAQL, Method, method_of_name
 from poaql_dist.thresholds import at_least, at_most
 
+PRECISIONS = ("fp32", "bf16", "auto")
+"""`train.precision` values (poaql_dist/learning/precision.py)."""
+
 # The `train.method` strings, in the one order of poaql_dist.methods.METHODS.
 METHODS = METHOD_NAMES
 PLACEMENTS = ("PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD")
@@ -115,6 +118,11 @@ class TrainConfig:
     max_minutes: float = 0.0
     """Also stop after this much training wall-clock time, summed over resumed pieces (a run
     trained in pieces with --resume gets the same budget as one trained at once); 0 = none."""
+    precision: str = "fp32"
+    """The learner's compute precision: `fp32`; `bf16` (mixed: convolutions and linear layers
+    of the forward and backward in bfloat16, the parameters, Adam, GRU, dueling heads and loss
+    in fp32; learning/precision.py); `auto` = bf16 where the learner's device multiplies it in
+    hardware (a CPU with AVX512-BF16 or AMX, a bf16 GPU), else fp32. Acting is always fp32."""
     grad_clip: float = 10.0
     """Gradient norm clip; 0 disables."""
     eval_every: int = 20_000
@@ -212,6 +220,10 @@ class Config:
             raise ConfigError(f"train.method must be one of {', '.join(METHODS)}, got {t.method!r}")
         if t.bootstrap not in ("taken", "greedy"):
             raise ConfigError(f"train.bootstrap must be taken or greedy, got {t.bootstrap!r}")
+        if t.precision not in PRECISIONS:
+            raise ConfigError(
+                f"train.precision must be one of {', '.join(PRECISIONS)}, got {t.precision!r}"
+            )
         # A bans method also trains under the PIBT shield (both learn the executed action,
         # docs/env.md); a penalty method's loss needs the penalty.
         allowed = ("bans", "pibt") if t.conflict_mode == "bans" else (t.conflict_mode,)

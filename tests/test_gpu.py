@@ -47,3 +47,21 @@ def test_bench_learner_runs_on_cuda(capsys: pytest.CaptureFixture[str]) -> None:
     data = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {c["device"] for c in data["cases"]} == {"cuda"}
     assert all(c["backend"] == "nccl" and c["updates_per_s"] > 0 for c in data["cases"])
+
+
+def test_bf16_on_the_gpu_is_within_the_cpu_test_tolerance_of_fp32() -> None:
+    """The recipe's `precision: auto` picks bf16 on a GPU with bf16 (Ampere and later): the
+    same bounds as tests/test_precision.py on the CPU."""
+    from tests.test_precision import GRAD_COSINE, LOSS_RTOL, _batch, _loss_and_grad
+
+    if not torch.cuda.is_bf16_supported():
+        pytest.skip("this GPU has no bf16")
+    ego, alt = _batch("poaql")
+    gpu = ["runtime.learner_num_gpus=1", "train.method=poaql"]
+    fp32 = Learner(load_config(None, [*TINY, *gpu, "train.precision=fp32"]))
+    auto = Learner(load_config(None, [*TINY, *gpu, "train.precision=auto"]))
+    assert auto.compute_dtype == torch.bfloat16
+    loss32, grad32 = _loss_and_grad(fp32, ego, alt)
+    loss16, grad16 = _loss_and_grad(auto, ego, alt)
+    assert abs(loss16 - loss32) <= LOSS_RTOL * abs(loss32)
+    assert torch.nn.functional.cosine_similarity(grad16, grad32, dim=0) >= GRAD_COSINE

@@ -29,6 +29,7 @@ import torch
 
 from poaql_dist.config import Config, load_config
 from poaql_dist.learning.learner import Learner, Outcome
+from poaql_dist.learning.precision import name_of
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Chunk, Rollout
 from poaql_dist.learning.samples import size
@@ -68,6 +69,8 @@ class LearnerBenchResult:
     threads: int
     repeats: int
     seconds: float
+    precision: str = "fp32"
+    """What the rank computed in: `bf16` (mixed precision) or `fp32` (`train.precision`)."""
 
     @property
     def batch(self) -> int:
@@ -92,9 +95,13 @@ class ReplayBenchResult:
 
 
 def _config(
-    method: str, config: str | Path | None, batch: int | None = None, default: Path = LOCAL
+    method: str,
+    config: str | Path | None,
+    batch: int | None = None,
+    default: Path = LOCAL,
+    extra: tuple[str, ...] = (),
 ) -> Config:
-    overrides = [f"train.method={method}"]
+    overrides = [*extra, f"train.method={method}"]
     if batch is not None:
         overrides.append(f"train.batch_size={batch}")
     return load_config(config or default, overrides)
@@ -144,13 +151,14 @@ def _bench_rank(
     fill_chunks: int,
     device: str,
     batch_size: int | None = None,
+    extra: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """One rank of `learner_bench` (a spawned process): updates per second, median over the
     repeats. Rank 0 keeps the time and ends each repeat with `Learner.leave`, so every rank
     takes the same number of updates and none waits on a collective."""
     import torch.distributed as dist
 
-    cfg = _config(method, config, batch_size, default=RECIPE)
+    cfg = _config(method, config, batch_size, default=RECIPE, extra=extra)
     replay = _fill(cfg, capacity=50_000, fill_chunks=fill_chunks)
     replay.rng = np.random.default_rng(cfg.train.seed + 1000 * sync.rank)  # own batches
     learner = Learner(cfg, device=torch.device(device), sync=sync)
@@ -179,6 +187,7 @@ def _bench_rank(
         "batch": batch,
         "agents": int(ego.action.shape[1]) if ego.action.ndim > 1 else 1,
         "threads": torch.get_num_threads(),
+        "precision": name_of(learner.compute_dtype),
     }
 
 
@@ -197,10 +206,12 @@ def learner_bench(
     learners: tuple[int, ...] = (1,),
     device: str = "cpu",
     batches: tuple[int, ...] | None = None,
+    overrides: tuple[str, ...] = (),
 ) -> list[LearnerBenchResult]:
     """Each (method, batch, N) in a fresh group of N processes: what `runtime.learners=N`
     ranks do per update (sample from a filled replay, forward, backward, all_reduce, clip,
-    step). `batches`: batch sizes per buffer per rank (None: the config's)."""
+    step). `batches`: batch sizes per buffer per rank (None: the config's); `overrides`:
+    `--set` keys on top of the config (e.g. `train.precision=fp32`)."""
     from poaql_dist.learning.learner_group import backend_for, run_ranks
 
     backend = backend_for(torch.device(device))
@@ -211,7 +222,7 @@ def learner_bench(
             for n in learners:
                 ranks = run_ranks(
                     n, _bench_rank, method, config, seconds, repeats, fill_chunks, device,
-                    batch, backend=backend, timeout_s=_timeout(seconds, repeats, batch),
+                    batch, overrides, backend=backend, timeout_s=_timeout(seconds, repeats, batch),
                 )  # fmt: skip
                 r0 = ranks[0]
                 ups = r0["updates_per_s"]
@@ -235,6 +246,7 @@ def learner_bench(
                         threads=r0["threads"],
                         repeats=repeats,
                         seconds=seconds,
+                        precision=r0["precision"],
                     )
                 )
     return results

@@ -61,6 +61,7 @@ def _bench_learner(args: argparse.Namespace) -> int:
         learners=ranks,
         device=args.device,
         batches=batches,
+        overrides=tuple(args.set),
     )
     if not args.json:
         for lr in learners:
@@ -68,7 +69,8 @@ def _bench_learner(args: argparse.Namespace) -> int:
                 f"{lr.method:>6} x{lr.learners}: {lr.updates_per_s:8.1f} updates/s  "
                 f"{lr.samples_per_s:10,.0f} samples/s, {lr.samples_per_s_per_core:8,.0f} per "
                 f"core ({lr.speedup:.2f}x one rank; batch "
-                f"{lr.batch_per_rank} x {lr.buffers} buffer(s) per rank, {lr.device}/{lr.backend})"
+                f"{lr.batch_per_rank} x {lr.buffers} buffer(s) per rank, {lr.device}/{lr.backend}, "
+                f"{lr.precision})"
             )
     print(json.dumps({"benchmark": "learner", "cases": [asdict(r) for r in learners]}))
     return 0
@@ -216,7 +218,9 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="env: agent-steps/s of the batched env with greedy proposals, bans and "
         "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
         "learner: updates/s and samples/s (in all, per buffer and per core) at batch 256 per "
-        "buffer (or each --batch) on configs/local-b256.yaml, what make train-local trains, one thread, for poaql and vdn. "
+        "buffer (or each --batch) on configs/local-b256.yaml, what make train-local trains "
+        "(bf16 mixed precision where the CPU has it; --set train.precision=fp32 to compare), "
+        "one thread, for poaql and vdn. "
         "replay: samples/s through Replay.add of rollout chunks, "
         "sampled batches/s, bytes per stored sample. pipeline: end-to-end training throughput "
         "for each --workers x --learners setting (workers 0 = serial, one learner) at the same "
@@ -259,15 +263,15 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--batch",
         default=None,
         help="learner: batch sizes per buffer per rank to measure, e.g. 64,128,256,512 "
-        "(default: the config's, 64)",
+        "(default: the config's; 256 for learner)",
     )
     p.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="pipeline, soak: a config override (keys listed below) for every setting, e.g. "
-        "--set runtime.worker_nice=10",
+        help="learner, pipeline, soak: a config override (keys listed below) for every "
+        "setting, e.g. --set runtime.worker_nice=10 or --set train.precision=fp32",
     )
     p.add_argument(
         "--replay-ratio", type=float, default=1.0, help="pipeline: replay ratio held (1.0)"

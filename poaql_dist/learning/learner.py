@@ -14,6 +14,7 @@ import torch
 from poaql_dist.config import Config
 from poaql_dist.learning.learner_group import GradientBuckets, GradientSync
 from poaql_dist.learning.losses import LOSSES, Metrics
+from poaql_dist.learning.precision import compute_dtype, mixed_precision, name_of
 from poaql_dist.learning.samples import AltSamples, EgoSamples
 from poaql_dist.policies.qmodel import QModel
 
@@ -27,6 +28,17 @@ def learner_device(cfg: Config) -> torch.device:
         print("learner: runtime.learner_num_gpus > 0 but torch sees no GPU; using the CPU",
               file=sys.stderr)  # fmt: skip
     return torch.device("cpu")
+
+
+def learner_precision(cfg: Config) -> str:
+    """What the run log says of `train.precision`, e.g. `bf16 mixed precision
+    (train.precision=auto)`. A GPU learner decides `auto` on its own machine."""
+    p = cfg.train.precision
+    if cfg.runtime.learner_num_gpus > 0 and p == "auto":
+        return "train.precision=auto: bf16 mixed precision if the learner's GPU has bf16"
+    name = name_of(compute_dtype(p, torch.device("cpu")))
+    what = "bf16 mixed precision" if name == "bf16" else "fp32"
+    return f"{what} (train.precision={p})"
 
 
 class Outcome(Enum):
@@ -78,6 +90,8 @@ class Learner:
         # the CPU Adam looped over the 40 tensors one op at a time (issue 23, docs/scaling.md).
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.train.lr, fused=True)
         self.loss_fn = LOSSES[cfg.train.descriptor.loss]
+        self.compute_dtype = compute_dtype(cfg.train.precision, self.device)
+        """bfloat16 under bf16 mixed precision (`train.precision`), else float32."""
         self.sync: GradientSync | None = None
         self.buckets: GradientBuckets | None = None
         if sync is not None:
@@ -99,7 +113,9 @@ class Learner:
     def update(self, ego: EgoSamples, alt: AltSamples | None) -> UpdateResult:
         """One update on this rank's batch: stepped, skipped (non-finite) or stopped (another
         rank is leaving)."""
-        loss, metrics = self.loss_fn(self.online, self.target, ego, alt)
+        # The forward under autocast; backward then runs each op in its forward's dtype.
+        with mixed_precision(self.device, self.compute_dtype):
+            loss, metrics = self.loss_fn(self.online, self.target, ego, alt)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         return self._step(loss.detach(), metrics, stop=False)

@@ -8,6 +8,8 @@ Q_a = 0 unless j is moving) are applied by the callers as masks, never learned.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import nn
 
@@ -15,6 +17,15 @@ from poaql_dist.config import ModelConfig
 from poaql_dist.env.config import EnvConfig
 from poaql_dist.env.rules import NUM_ACTIONS, NUM_STATUSES
 from poaql_dist.policies.features import Inputs, goal_features
+
+
+def full_precision(x: torch.Tensor) -> contextlib.AbstractContextManager[None]:
+    """A block that runs in fp32 even inside the learner's bf16 autocast
+    (learning/precision.py): autocast off for x's device. A no-op outside autocast, so acting
+    pays nothing for it."""
+    if torch.is_autocast_enabled(x.device.type):
+        return torch.autocast(x.device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 class ResidualViewEncoder(nn.Module):
@@ -34,7 +45,9 @@ class ResidualViewEncoder(nn.Module):
 
 
 class DuelingHead(nn.Module):
-    """Features -> V + (A - mean A): [S, 6]."""
+    """Features -> V + (A - mean A): [S, 6], always in fp32 (under the learner's bf16 mixed
+    precision too: the values and the targets they make keep fp32's resolution; the heads
+    are about 2 % of an update's products, learning/precision.py)."""
 
     def __init__(self, in_dim: int, hidden: int) -> None:
         super().__init__()
@@ -44,8 +57,10 @@ class DuelingHead(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a = self.advantage(x)
-        return self.value(x) + a - a.mean(-1, keepdim=True)
+        with full_precision(x):
+            x = x.float()
+            a = self.advantage(x)
+            return self.value(x) + a - a.mean(-1, keepdim=True)
 
 
 class EgoisticNet(nn.Module):

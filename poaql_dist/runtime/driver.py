@@ -26,7 +26,7 @@ from poaql_dist.config import (
     parse_quality_target,
     save_config,
 )
-from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.learner import Learner, learner_precision
 from poaql_dist.learning.rollout import Rollout
 from poaql_dist.policies.qmodel import QModel
 from poaql_dist.runtime.checkpoint import load_checkpoint, load_latest, save_checkpoint
@@ -369,6 +369,7 @@ class Trainer:
         print(f"replay: capacity {t.replay_capacity:,} samples per buffer", file=sys.stderr)
         counts = QModel(cfg).parameter_counts()
         print(f"method {t.method}: parameters {counts}", file=sys.stderr)
+        print(f"learner: {learner_precision(cfg)}", file=sys.stderr)
         # Ctrl-C stops cleanly with a final checkpoint; signals only reach the main thread.
         main = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, self._on_sigint) if main else None
