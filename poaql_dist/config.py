@@ -119,10 +119,11 @@ class TrainConfig:
     """Also stop after this much training wall-clock time, summed over resumed pieces (a run
     trained in pieces with --resume gets the same budget as one trained at once); 0 = none."""
     precision: str = "fp32"
-    """The learner's compute precision: `fp32`; `bf16` (mixed: convolutions and linear layers
-    of the forward and backward in bfloat16, the parameters, Adam, GRU, dueling heads and loss
-    in fp32; learning/precision.py); `auto` = bf16 where the learner's device multiplies it in
-    hardware (a CPU with AVX512-BF16 or AMX, a bf16 GPU), else fp32. Acting is always fp32."""
+    """The learner's compute precision: `fp32`; `bf16` (mixed: convolutions, linear layers and,
+    on the CPU, the GRU's products in bfloat16; the parameters, Adam, dueling heads and loss in
+    fp32; learning/precision.py); `auto` = bf16 where the learner's device multiplies it in
+    hardware (a CPU with AVX512-BF16 or AMX, an Ampere-or-later GPU), else fp32. Acting is
+    always fp32."""
     grad_clip: float = 10.0
     """Gradient norm clip; 0 disables."""
     eval_every: int = 20_000

@@ -62,6 +62,23 @@ def test_bench_learner_batches(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--batch expects batch sizes >= 1" in capsys.readouterr().err
 
 
+def test_bench_learner_reports_and_takes_the_precision(capsys: pytest.CaptureFixture[str]) -> None:
+    import torch
+
+    from poaql_dist.learning.precision import compute_dtype, name_of
+
+    argv = ["bench", "learner", "--json", "--seconds", "0.2", "--repeats", "1", "--batch", "32"]
+    assert main([*argv, "--set", "train.precision=fp32"]) == 0
+    assert {c["precision"] for c in _last_json(capsys)["cases"]} == {"fp32"}
+    assert main(argv) == 0  # the recipe's `auto`: what this machine's CPU resolves it to
+    expected = name_of(compute_dtype("auto", torch.device("cpu")))
+    assert {c["precision"] for c in _last_json(capsys)["cases"]} == {expected}
+    assert main([*argv, "--set", "train.precision=half"]) == 2
+    assert "train.precision must be one of fp32, bf16, auto" in capsys.readouterr().err
+    assert main([*argv, "--set", "train.method=vdn"]) == 2
+    assert "drop --set train.method" in capsys.readouterr().err
+
+
 def test_bench_rejects_bad_lists(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "learner", "--learners", "one"]) == 2
     assert "--learners expects a list like 1,2" in capsys.readouterr().err

@@ -50,12 +50,13 @@ def test_bench_learner_runs_on_cuda(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_bf16_on_the_gpu_is_within_the_cpu_test_tolerance_of_fp32() -> None:
-    """The recipe's `precision: auto` picks bf16 on a GPU with bf16 (Ampere and later): the
-    same bounds as tests/test_precision.py on the CPU."""
-    from tests.test_precision import GRAD_COSINE, LOSS_RTOL, _batch, _loss_and_grad
+    """The recipe's `precision: auto` picks bf16 on a GPU with native bf16 (Ampere and
+    later): the convolutions in bfloat16, the GRU and the heads in fp32 (CUDA's autocast
+    would run cuDNN's GRU in fp16), and the CPU test's bounds."""
+    from tests.test_precision import GRAD_COSINE, LOSS_RTOL, _batch, _dtypes_seen, _loss_and_grad
 
-    if not torch.cuda.is_bf16_supported():
-        pytest.skip("this GPU has no bf16")
+    if not torch.cuda.is_bf16_supported(including_emulation=False):
+        pytest.skip("this GPU has no native bf16")
     ego, alt = _batch("poaql")
     gpu = ["runtime.learner_num_gpus=1", "train.method=poaql"]
     fp32 = Learner(load_config(None, [*TINY, *gpu, "train.precision=fp32"]))
@@ -63,5 +64,9 @@ def test_bf16_on_the_gpu_is_within_the_cpu_test_tolerance_of_fp32() -> None:
     assert auto.compute_dtype == torch.bfloat16
     loss32, grad32 = _loss_and_grad(fp32, ego, alt)
     loss16, grad16 = _loss_and_grad(auto, ego, alt)
+    assert loss16 != loss32
     assert abs(loss16 - loss32) <= LOSS_RTOL * abs(loss32)
     assert torch.nn.functional.cosine_similarity(grad16, grad32, dim=0) >= GRAD_COSINE
+    seen = _dtypes_seen(Learner(load_config(None, [*TINY, *gpu, "train.precision=bf16"])), ego, alt)
+    assert seen["conv"] == torch.bfloat16
+    assert seen["gru_state"] == seen["ego_head"] == seen["alt_head"] == torch.float32

@@ -2,8 +2,10 @@
 
 fp32 is the default and changes nothing (the golden tables of test_losses.py and the
 bit-for-bit tests of test_learner.py run in it). bf16 must really run the convolutions and
-linear layers in bfloat16, keep the values (dueling heads) and everything after them in fp32,
-and give a loss and gradients within the stated tolerance of fp32's on a training batch.
+linear layers in bfloat16, keep the values (dueling heads), the GRU's state and everything
+after them in fp32, and give a loss and gradients within the stated tolerance of fp32's on a
+training batch. `auto`'s probe is replaced here by both answers: what it reads is the CPU's
+own bf16 instructions (AVX512-BF16, AMX), which a test cannot choose.
 """
 
 from __future__ import annotations
@@ -84,11 +86,12 @@ def _dtypes_seen(learner: Learner, ego, alt) -> dict[str, torch.dtype]:
         modules["alt_head"] = learner.online.alt.head
 
     def hook(name: str):
-        def record(_module, _inputs, out: torch.Tensor) -> None:  # None: keep the output
-            seen.setdefault(name, out.dtype)
+        def record(_module, _inputs, out) -> None:  # returns None: keeps the output
+            seen.setdefault(name, out[1].dtype if isinstance(out, tuple) else out.dtype)
 
         return record
 
+    modules["gru_state"] = learner.online.ego.gru  # (output, h): the hidden state's dtype
     handles = [m.register_forward_hook(hook(name)) for name, m in modules.items()]
     learner.update(ego, alt)
     for h in handles:
@@ -101,7 +104,7 @@ def test_bf16_runs_the_features_in_bfloat16_and_the_values_in_fp32(method: str) 
     ego, alt = _batch(method)
     seen = _dtypes_seen(Learner(_cfg(method, "bf16")), ego, alt)
     assert seen["conv"] == seen["view_linear"] == torch.bfloat16
-    assert seen["ego_head"] == torch.float32
+    assert seen["ego_head"] == seen["gru_state"] == torch.float32
     if method == "poaql":
         assert seen["alt_head"] == torch.float32
     fp32 = _dtypes_seen(Learner(_cfg(method, "fp32")), ego, alt)
@@ -114,9 +117,24 @@ def test_bf16_runs_the_features_in_bfloat16_and_the_values_in_fp32(method: str) 
     assert {s["exp_avg"].dtype for s in state.values()} == {torch.float32}
 
 
+def test_on_the_cpu_autocast_reaches_the_grus_products_and_keeps_its_state_fp32() -> None:
+    """What docs/scaling.md and learning/precision.py say of the GRU on the CPU: its matrix
+    products run in bf16 (its output moves), its hidden state comes back as fp32."""
+    torch.manual_seed(0)
+    gru = torch.nn.GRU(81, 64, batch_first=True)
+    diffs = torch.randint(-1, 2, (32, 10, 81)).float()
+    _, h32 = gru(diffs)
+    with mixed_precision(CPU, torch.bfloat16):
+        _, h16 = gru(diffs)
+    assert h16.dtype == torch.float32
+    assert not torch.equal(h16, h32)
+    assert torch.allclose(h16, h32, atol=0.05)
+
+
 def _loss_and_grad(learner: Learner, ego, alt) -> tuple[float, torch.Tensor]:
     with mixed_precision(learner.device, learner.compute_dtype):
         loss, _ = learner.loss_fn(learner.online, learner.target, ego, alt)
+    assert loss.dtype == torch.float32
     learner.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grad = torch.cat([p.grad.flatten() for p in learner.params if p.grad is not None])

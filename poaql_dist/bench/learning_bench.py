@@ -215,6 +215,8 @@ def learner_bench(
     from poaql_dist.learning.learner_group import backend_for, run_ranks
 
     backend = backend_for(torch.device(device))
+    for method in methods:  # a bad --set key: a one-line ConfigError here, not in a rank
+        _config(method, config, None, RECIPE, overrides)
     results = []
     for method in methods:
         for batch in batches or (None,):

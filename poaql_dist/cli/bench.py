@@ -55,6 +55,8 @@ def _bench_learner(args: argparse.Namespace) -> int:
     batches = _int_list(args.batch, "--batch") if args.batch else None
     if batches is not None and min(batches) < 1:
         raise UserError(f"--batch expects batch sizes >= 1, got {args.batch!r}")
+    if any(kv.split("=", 1)[0].strip() == "train.method" for kv in args.set):
+        raise UserError("bench learner measures poaql and vdn itself; drop --set train.method")
     learners = learner_bench(
         seconds=args.seconds or 2.0,
         repeats=args.repeats,
@@ -219,7 +221,8 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         "full observations, at (10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100) x B in {1, 16}. "
         "learner: updates/s and samples/s (in all, per buffer and per core) at batch 256 per "
         "buffer (or each --batch) on configs/local-b256.yaml, what make train-local trains "
-        "(bf16 mixed precision where the CPU has it; --set train.precision=fp32 to compare), "
+        "(bf16 mixed precision where the CPU or GPU has it in hardware; --set "
+        "train.precision=fp32 to compare), "
         "one thread, for poaql and vdn. "
         "replay: samples/s through Replay.add of rollout chunks, "
         "sampled batches/s, bytes per stored sample. pipeline: end-to-end training throughput "

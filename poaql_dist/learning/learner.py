@@ -32,13 +32,15 @@ def learner_device(cfg: Config) -> torch.device:
 
 def learner_precision(cfg: Config) -> str:
     """What the run log says of `train.precision`, e.g. `bf16 mixed precision
-    (train.precision=auto)`. A GPU learner decides `auto` on its own machine."""
+    (train.precision=auto, on this machine)`. `auto` is decided where each rank runs: a GPU
+    rank, or a rank on another node, may decide otherwise."""
     p = cfg.train.precision
     if cfg.runtime.learner_num_gpus > 0 and p == "auto":
-        return "train.precision=auto: bf16 mixed precision if the learner's GPU has bf16"
+        return "train.precision=auto: bf16 mixed precision if the learner's GPU has native bf16"
     name = name_of(compute_dtype(p, torch.device("cpu")))
     what = "bf16 mixed precision" if name == "bf16" else "fp32"
-    return f"{what} (train.precision={p})"
+    where = ", on this machine's CPU" if p == "auto" else ""
+    return f"{what} (train.precision={p}{where})"
 
 
 class Outcome(Enum):

@@ -2,17 +2,20 @@
 
 Why (issue 23, docs/scaling.md): at batch 256 an update is the networks' arithmetic, and the
 convolutions and matrix products run close to what one core gives in fp32. Where the hardware
-multiplies bfloat16 natively (AVX512-BF16 or AMX on x86 CPUs, any bf16 CUDA GPU) oneDNN and
-cuBLAS do twice the products per instruction and move half the bytes: a 16-channel conv
-forward + backward over 256 views took 0.55x the fp32 time on this project's 2-core machine.
+multiplies bfloat16 natively (AVX512-BF16 or AMX on x86 CPUs, a GPU of the Ampere generation
+or later) oneDNN and cuBLAS do twice the products per instruction and move half the bytes: a
+16-channel conv forward + backward over 256 views took 0.55x the fp32 time on this project's
+2-core machine.
 
 What bf16 means here is the usual mixed precision: `torch.autocast` runs the convolutions and
 linear layers of the forward (and so their backward) on bfloat16 copies of the inputs and
-weights, accumulating in fp32. Everything else stays fp32: the parameters, Adam and its
-moments, the gradients' sum, the GRU (torch's CPU kernel has no bf16 autocast path), the
-dueling heads (the values: `networks.DuelingHead` runs in `networks.full_precision`), the heuristics, the targets and the loss.
-So the values a target reads differ from fp32 by bfloat16's rounding of the features (about
-2^-8 relative), which tests/test_precision.py bounds on a training batch.
+weights, accumulating in fp32. On the CPU autocast also reaches inside torch's GRU: its matrix
+products and gates run in bf16, its hidden state is carried in fp32 (on CUDA the GRU stays
+fp32: `networks.EgoisticNet` says why). Everything else stays fp32: the parameters, Adam and
+its moments, the gradients, the dueling heads (the values: `networks.DuelingHead` runs in
+`networks.full_precision`), the heuristics, the targets and the loss. So the values a target
+reads differ from fp32's by bfloat16's rounding of the features, which tests/test_precision.py
+bounds on a training batch.
 
 Acting (rollout workers, evaluation) always runs in fp32: the precision is the learner's.
 """
@@ -29,17 +32,22 @@ from poaql_dist.config import PRECISIONS
 
 def native_bf16(device: torch.device) -> bool:
     """Whether `device` multiplies bfloat16 in hardware (else torch emulates it, slower than
-    fp32): CUDA with bf16 support, or a CPU whose oneDNN has a bf16 kernel (AVX512-BF16, AMX)."""
+    fp32): a CUDA GPU with native bf16 (Ampere and later), or a CPU with AVX512-BF16 or AMX."""
     if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
     if device.type == "cpu":
         return bool(torch.backends.mkldnn.is_available() and _cpu_bf16_probe())
     return False
 
 
 def _cpu_bf16_probe() -> bool:
-    # torch's own check (the one its bf16 tests use): the CPU has avx512_bf16 or amx_bf16.
-    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    # The CPU's own bf16 instructions. Not mkldnn's `_is_mkldnn_bf16_supported`, which says
+    # True from AVX-512 up (Skylake, Ice Lake), where oneDNN emulates bf16 slower than fp32.
+    # Private torch helpers (torch 2.x): a torch without them gets fp32.
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def compute_dtype(precision: str, device: torch.device) -> torch.dtype:

@@ -84,7 +84,12 @@ class EgoisticNet(nn.Module):
         self.head = DuelingHead(d * (5 if with_status else 4), model.head_hidden)
 
     def forward(self, x: Inputs) -> torch.Tensor:
-        _, h = self.gru(x.diffs)
+        # Under the learner's bf16 autocast, torch's CPU GRU runs its matrix products and
+        # gates in bf16 and carries the hidden state in fp32 (what the bf16 training was
+        # measured with). On CUDA autocast would run cuDNN's GRU in fp16 whatever the
+        # autocast dtype, with no loss scaling here: there it stays fp32.
+        with full_precision(x.diffs) if x.diffs.is_cuda else contextlib.nullcontext():
+            _, h = self.gru(x.diffs.float())
         parts = [
             self.view(x.view),
             torch.relu(self.history(h[-1])),
