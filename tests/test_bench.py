@@ -125,3 +125,15 @@ def test_bench_crowd_json(capsys: pytest.CaptureFixture[str]) -> None:
     k4 = by_k[4]
     assert k4["alt_samples_per_env_step"] <= 4 * k4["ego_samples_per_env_step"] + 1e-9
     assert k4["learner_s_per_env_step"] > 0 and k4["env_steps_per_s"] > 0
+    assert {c["precision"] for c in data["cases"]} == {"fp32"}  # configs/crowd.yaml's
+
+
+def test_bench_crowd_takes_a_precision(capsys: pytest.CaptureFixture[str]) -> None:
+    from poaql_dist.cli import main
+
+    argv = ["bench", "crowd", "--agents", "8", "--seconds", "0.1", "--repeats", "1", "--json"]
+    assert main([*argv, "--set", "train.precision=bf16"]) == 0
+    cases = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["cases"]
+    assert {c["precision"] for c in cases} == {"bf16"}
+    assert main([*argv, "--set", "train.precison=bf16"]) == 2
+    assert "unknown config key 'train.precison'" in capsys.readouterr().err

@@ -28,6 +28,7 @@ import torch
 
 from poaql_dist.config import Config, load_config
 from poaql_dist.learning.learner import Learner
+from poaql_dist.learning.precision import name_of
 from poaql_dist.learning.replay import Replay
 from poaql_dist.learning.rollout import Rollout
 
@@ -52,9 +53,13 @@ class CrowdBenchResult:
     """Learning seconds per env step at replay ratio 1."""
     repeats: int
     seconds: float
+    precision: str = "fp32"
+    """What the learner computed in (`train.precision`, resolved on this machine)."""
 
 
-def _config(agents: int, max_neighbors: int, conflict_mode: str) -> tuple[Config, str]:
+def _config(
+    agents: int, max_neighbors: int, conflict_mode: str, overrides: tuple[str, ...] = ()
+) -> tuple[Config, str]:
     from poaql_dist.env.movingai import benchmark_maps_dir
 
     room = benchmark_maps_dir() / "random-32-32-20.map"
@@ -67,6 +72,7 @@ def _config(agents: int, max_neighbors: int, conflict_mode: str) -> tuple[Config
             f"env.conflict_mode={conflict_mode}",
             f"env.instances={source}",
             "train.num_envs=4",
+            *overrides,
         ],
     )
     return cfg, room.stem if room.is_file() else "random-32x32-d0.2"
@@ -74,9 +80,9 @@ def _config(agents: int, max_neighbors: int, conflict_mode: str) -> tuple[Config
 
 def measure(
     agents: int, max_neighbors: int = 4, conflict_mode: str = "pibt", seconds: float = 2.0,
-    repeats: int = 3,
+    repeats: int = 3, overrides: tuple[str, ...] = (),
 ) -> CrowdBenchResult:  # fmt: skip
-    cfg, name = _config(agents, max_neighbors, conflict_mode)
+    cfg, name = _config(agents, max_neighbors, conflict_mode, overrides)
     rollout = Rollout(cfg)
     replay = Replay(50_000, seed=0)
     eps = 0.1
@@ -120,6 +126,7 @@ def measure(
         learner_s_per_env_step=(ego_per + alt_per) / samples_per_s,
         repeats=repeats,
         seconds=seconds,
+        precision=name_of(learner.compute_dtype),
     )
 
 
@@ -128,6 +135,9 @@ def run(
     neighbors: tuple[int, ...] = (4, 0),
     seconds: float = 2.0,
     repeats: int = 3,
+    overrides: tuple[str, ...] = (),
 ) -> list[CrowdBenchResult]:
+    """`overrides`: `--set` keys on top of configs/crowd.yaml (e.g. train.precision=auto)."""
     torch.set_num_threads(1)
-    return [measure(n, k, "pibt", seconds, repeats) for n in agents for k in neighbors]
+    _config(agents[0], neighbors[0], "pibt", overrides)  # a bad key fails here, in one line
+    return [measure(n, k, "pibt", seconds, repeats, overrides) for n in agents for k in neighbors]

@@ -178,7 +178,9 @@ def _bench_crowd(args: argparse.Namespace) -> int:
     agents = _int_list(args.agents, "--agents")
     if min(agents) < 1:
         raise UserError(f"--agents expects positive counts, got {args.agents!r}")
-    results = run(agents, seconds=args.seconds or 2.0, repeats=args.repeats)
+    results = run(
+        agents, seconds=args.seconds or 2.0, repeats=args.repeats, overrides=tuple(args.set)
+    )
     if not args.json:
         for r in results:
             print(
@@ -186,7 +188,7 @@ def _bench_crowd(args: argparse.Namespace) -> int:
                 f"{r.env_steps_per_s:8.1f} env steps/s, {r.ego_samples_per_env_step:.0f} + "
                 f"{r.alt_samples_per_env_step:.0f} samples/env step, learner "
                 f"{r.learner_samples_per_s:,.0f} samples/s = "
-                f"{1000 * r.learner_s_per_env_step:.1f} ms of learning per env step"
+                f"{1000 * r.learner_s_per_env_step:.1f} ms of learning per env step ({r.precision})"
             )
     print(json.dumps({"cases": [asdict(r) for r in results]}))
     return 0
@@ -273,7 +275,7 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="learner, pipeline, soak: a config override (keys listed below) for every "
+        help="learner, pipeline, soak, crowd: a config override (keys listed below) for every "
         "setting, e.g. --set runtime.worker_nice=10 or --set train.precision=fp32",
     )
     p.add_argument(
