@@ -20,7 +20,7 @@ from poaql_dist.learning.targets import (
     vdn_target,
 )
 from poaql_dist.policies.features import AgentRecord, Inputs, to_tensor
-from poaql_dist.policies.qmodel import QModel, padded_size
+from poaql_dist.policies.qmodel import QModel, padded_rows, take_rows
 
 Metrics = dict[str, float]
 LossFn = Callable[[QModel, QModel, EgoSamples, AltSamples | None], tuple[torch.Tensor, Metrics]]
@@ -103,17 +103,9 @@ def values_where(need: torch.Tensor, forward: Callable[..., torch.Tensor], *inpu
     out = torch.zeros(need.shape[0], NUM_ACTIONS, device=need.device)
     if n == 0:
         return out
-    pad = max(padded_size(n), 4) - n
-    picked = torch.cat([rows, rows[-1:].expand(pad)]) if pad else rows
-    out[rows] = forward(*(_take(a, picked) for a in inputs))[:n]
+    picked = padded_rows(rows, at_least=4)
+    out[rows] = forward(*(take_rows(a, picked) for a in inputs))[:n]
     return out
-
-
-def _take(a, rows: torch.Tensor):
-    """Rows of a tensor, or of every field of a NamedTuple of tensors (Inputs)."""
-    if isinstance(a, torch.Tensor):
-        return a.index_select(0, rows)
-    return type(a)(*(t.index_select(0, rows) for t in a))
 
 
 def _cat(a: Inputs, b: Inputs) -> Inputs:

@@ -89,7 +89,7 @@ class EgoisticNet(nn.Module):
         # measured with). On CUDA autocast would run cuDNN's GRU in fp16 whatever the
         # autocast dtype, with no loss scaling here: there it stays fp32.
         with full_precision(x.diffs) if x.diffs.is_cuda else contextlib.nullcontext():
-            _, h = self.gru(x.diffs.float())
+            _, h = self.gru(x.diffs)
         parts = [
             self.view(x.view),
             torch.relu(self.history(h[-1])),

@@ -7,6 +7,8 @@ One batched forward evaluates every agent and every neighbour pair of a batch of
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 import torch
 from torch import nn
@@ -19,6 +21,8 @@ from poaql_dist.policies.networks import AltruisticNet, EgoisticNet, parameter_c
 from poaql_dist.policies.selection import epsilon_greedy, rank_actions
 
 ACTION_HISTORY_DISCOUNT = 0.9
+
+_Rows = TypeVar("_Rows", torch.Tensor, Inputs)
 
 
 class QModel(nn.Module):
@@ -104,14 +108,23 @@ def padded_size(n: int) -> int:
     return -(-n // step) * step
 
 
+def padded_rows(rows: torch.Tensor, at_least: int = 0) -> torch.Tensor:
+    """Row indices [n] (n >= 1) padded to max(padded_size(n), at_least) with copies of the
+    last one: a forward over `take_rows(x, padded_rows(rows))` keeps its first n outputs."""
+    pad = max(padded_size(rows.numel()), at_least) - rows.numel()
+    return torch.cat([rows, rows[-1:].expand(pad)]) if pad > 0 else rows
+
+
+def take_rows(x: _Rows, index: torch.Tensor) -> _Rows:
+    """The rows `index` of a tensor, or of every field of a NamedTuple of tensors (Inputs)."""
+    if isinstance(x, torch.Tensor):
+        return x.index_select(0, index)
+    return type(x)(*(t.index_select(0, index) for t in x))
+
+
 def _rows(x: Inputs, rows: np.ndarray, device: torch.device) -> Inputs:
-    """The inputs of the given rows only, padded to `padded_size` rows with copies of the
-    last one (callers keep the first len(rows) outputs)."""
-    pad = padded_size(rows.size) - rows.size
-    if pad:
-        rows = np.concatenate([rows, np.full(pad, rows[-1], dtype=rows.dtype)])
-    index = torch.from_numpy(rows).to(device)
-    return Inputs(*(t.index_select(0, index) for t in x))
+    """The inputs of the given rows only, padded to `padded_size` rows (`padded_rows`)."""
+    return take_rows(x, padded_rows(torch.from_numpy(rows).to(device)))
 
 
 class LearnedPolicy:
