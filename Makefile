@@ -37,13 +37,13 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"
 
 lint: $(STAMP)
-	$(BIN)/ruff check poaql_dist tests benchmarks
-	$(BIN)/ruff format --check poaql_dist tests benchmarks
+	$(BIN)/ruff check poaql_dist tests
+	$(BIN)/ruff format --check poaql_dist tests
 	$(BIN)/mypy
 
 format: $(STAMP)
-	$(BIN)/ruff format poaql_dist tests benchmarks
-	$(BIN)/ruff check --fix poaql_dist tests benchmarks
+	$(BIN)/ruff format poaql_dist tests
+	$(BIN)/ruff check --fix poaql_dist tests
 
 bench: $(STAMP)
 	$(BIN)/poaql bench env --json

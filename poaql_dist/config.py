@@ -18,7 +18,16 @@ from typing import Any
 
 import yaml
 
-from poaql_dist.env.config import CASE_FIELDS, EnvConfig
+from poaql_dist.env.config import (
+    BANS_MODE,
+    CASE_FIELDS,
+    LIFELONG,
+    ONE_SHOT,
+    PENALTY_MODE,
+    PIBT_MODE,
+    STAY_RULE,
+    EnvConfig,
+)
 from poaql_dist.env.instance import InstanceError
 from poaql_dist.env.sources import resolve_env
 from poaql_dist.methods import METHOD_NAMES, POAQL, Method, method_of_name
@@ -99,6 +108,11 @@ class TrainConfig:
     """Updates between hard copies into the target networks."""
     bootstrap: str = "taken"
     """Bootstrap action at t+T: `taken` (the executed one) or `greedy` (subteam argmax)."""
+    returns_end_on_goal: bool = False
+    """One-shot `stay` only (env.goal_rule: stay, env.tasks: one_shot): an agent's returns end
+    at the first step that ends on its goal, and POAQL learns no egoistic value of an agent
+    standing on its goal (docs/learning.md, "One-shot stay"). Off: the returns run until the
+    whole team stands on its goals."""
     replay_capacity: int = 200_000
     """Samples per replay buffer."""
     learning_starts: int = 2_000
@@ -232,7 +246,7 @@ class Config:
             )
         # A bans method also trains under the PIBT shield (both learn the executed action,
         # docs/env.md); a penalty method's loss needs the penalty.
-        allowed = ("bans", "pibt") if t.conflict_mode == "bans" else (t.conflict_mode,)
+        allowed = (BANS_MODE, PIBT_MODE) if t.conflict_mode == BANS_MODE else (t.conflict_mode,)
         if self.env.conflict_mode not in allowed:
             raise ConfigError(
                 f"train.method {t.method} needs env.conflict_mode="
@@ -245,12 +259,23 @@ class Config:
                 f"train.method {t.method} learns joint samples of env.num_agents agents: "
                 f"env.instances cannot vary the agent count (an agents range)"
             )
-        if method_of_name(t.method).team_reward and self.env.tasks == "lifelong":
+        if method_of_name(t.method).team_reward and self.env.tasks == LIFELONG:
             # Each agent's returns end with its task; a team's never do (docs/learning.md).
             raise ConfigError(
                 f"train.method {t.method} learns the team reward, which has no end under "
                 f"env.tasks=lifelong: use poaql, iql-penalty or poaql-penalty"
             )
+        if t.returns_end_on_goal:
+            if (self.env.goal_rule, self.env.tasks) != (STAY_RULE, ONE_SHOT):
+                raise ConfigError(
+                    "train.returns_end_on_goal needs env.goal_rule=stay and env.tasks=one_shot, "
+                    f"got {self.env.goal_rule} and {self.env.tasks}"
+                )
+            if method_of_name(t.method).team_reward:
+                raise ConfigError(
+                    f"train.returns_end_on_goal cuts each agent's own returns: train.method "
+                    f"{t.method} learns the team reward"
+                )
         for name in ("n_step", "batch_size", "num_envs", "chunk_steps", "target_update"):
             if getattr(t, name) < 1:
                 raise ConfigError(f"train.{name} must be >= 1, got {getattr(t, name)}")
@@ -346,6 +371,8 @@ def parse_quality_target(text: str, method: str) -> QualityTarget | None:
 # --------------------------------------------------------------------------------------------
 def _coerce(value: Any, annotation: Any, where: str) -> Any:
     kind = annotation if isinstance(annotation, type) else typing.get_origin(annotation)
+    if kind is typing.Literal:  # a rule name (env/config.py): its type here, its value there
+        kind = type(typing.get_args(annotation)[0])
     if annotation is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if annotation is float and isinstance(value, str):
@@ -388,8 +415,45 @@ def _build(cls: type, data: Any, where: str) -> Any:
         raise ConfigError(str(exc)) from None
 
 
-def _parse_value(text: str) -> Any:
-    return yaml.safe_load(text)
+def _yaml_problem(exc: yaml.YAMLError, text: str) -> str:
+    """What is wrong with a YAML text, in one line, and where (line and column)."""
+    problem = " ".join(str(getattr(exc, "problem", None) or str(exc).splitlines()[0]).split())
+    mark = getattr(exc, "problem_mark", None)
+    if mark is not None:
+        return f"{problem}, line {mark.line + 1} column {mark.column + 1}"
+    position = getattr(exc, "position", None)  # a ReaderError (a control character)
+    if isinstance(position, int):
+        before = text[:position]
+        line, column = before.count("\n") + 1, position - before.rfind("\n")
+        return f"{problem}, line {line} column {column}"
+    return problem
+
+
+def _parse_value(text: str, key: str = "") -> Any:
+    """A `--set KEY=VALUE` value as YAML reads it; YAML that cannot be read (a control
+    character, an unclosed bracket) is one ConfigError line naming the key."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        hint = ""
+        if isinstance(exc, yaml.reader.ReaderError):
+            hint = '; a control character can be written as an escape in double quotes ("\\x1b")'
+        raise ConfigError(
+            f"--set {key or 'value'!r}: not valid YAML ({_yaml_problem(exc, text)}){hint}"
+        ) from None
+
+
+def _read_yaml(path: Path) -> Any:
+    """A config file's YAML; a file that is not UTF-8 text or not YAML (a control character,
+    an unclosed bracket) is one ConfigError line naming the file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte offset {exc.start})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({_yaml_problem(exc, text)})") from None
 
 
 def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -409,10 +473,7 @@ def _with_base(data: dict[str, Any], path: Path, depth: int = 0) -> dict[str, An
     base_path = path.parent / str(base)
     if not base_path.is_file():
         raise ConfigError(f"{path}: base config not found: {base_path}")
-    try:
-        loaded = yaml.safe_load(base_path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{base_path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    loaded = _read_yaml(base_path) or {}
     if not isinstance(loaded, dict):
         raise ConfigError(f"{base_path}: the top level must be a mapping")
     loaded.pop("name", None)
@@ -431,10 +492,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"config file not found: {p}")
-        try:
-            loaded = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        loaded = _read_yaml(p) or {}
         if not isinstance(loaded, dict):
             raise ConfigError(f"{p}: the top level must be a mapping")
         data = _with_base(loaded, p)
@@ -448,12 +506,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
         parts = key.strip().split(".")
         for part in parts[:-1]:
             cursor = cursor.setdefault(part, {})
-        cursor[parts[-1]] = _parse_value(text)
+        cursor[parts[-1]] = _parse_value(text, key.strip())
         data = _merge(data, node)
     # Penalty methods imply the penalty conflict mode unless the file says otherwise.
     method = data.get("train", {}).get("method", TrainConfig.method)
-    if method in METHODS and method_of_name(method).conflict_mode == "penalty":
-        data = _merge({"env": {"conflict_mode": "penalty"}}, data)
+    if method in METHODS and method_of_name(method).conflict_mode == PENALTY_MODE:
+        data = _merge({"env": {"conflict_mode": PENALTY_MODE}}, data)
     cfg = config_from_dict(data)
     # env.map_file / env.instances: read the maps here, where the user's config is built, and
     # set height x width to their canvas (a saved config is already resolved, so loading a
@@ -489,7 +547,7 @@ def parse_env_overrides(settings: Sequence[str]) -> dict[str, Any]:
                 f"--set {item!r}: env.{name} cannot be set for a play "
                 f"(settable: {', '.join(settable)}; the case gives the map, size and agents)"
             )
-        out[name] = _coerce(_parse_value(text), hints[name], key)
+        out[name] = _coerce(_parse_value(text, key), hints[name], key)
     try:
         EnvConfig(**out)  # the values' own checks (ranges, choices), on the defaults
     except ValueError as exc:

@@ -22,7 +22,7 @@ from matplotlib.colors import ListedColormap
 from matplotlib.patches import Rectangle
 
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import LIFELONG, ONE_SHOT, STAY_RULE, EnvConfig
 from poaql_dist.env.rules import IDLE
 from poaql_dist.policies.reference import make_policy
 
@@ -48,6 +48,9 @@ class Frame(NamedTuple):
     goals: np.ndarray
     tasks: int | None = None
     """Tasks completed so far (lifelong episodes; None: one-shot, the title counts idle)."""
+    done_label: str = "complete"
+    """The title's word for the idle agents it counts: `on goal` under one-shot `stay`, where
+    the frame's status shows an agent standing on its goal as idle (nobody is idle there)."""
 
 
 def _agent_colors(n: int) -> np.ndarray:
@@ -65,9 +68,11 @@ def draw_frame(
     step: int,
     title: str = "",
     tasks: int | None = None,
+    done_label: str = "complete",
 ) -> None:
     """Draw one state on `ax` (cleared first): obstacles [H,W] bool, pos/goals [N,2] (row,
-    col), status [N]. The title line adds the step and the number of completed tasks."""
+    col), status [N]. The title line adds the step and the number of completed tasks (one-shot:
+    the idle agents, counted as `done_label`)."""
     ax.clear()
     h, w = obstacles.shape
     n = pos.shape[0]
@@ -109,7 +114,7 @@ def draw_frame(
             )  # fmt: skip
     done = int((np.asarray(status) == IDLE).sum())
     head = f"{title} | " if title else ""
-    tail = f"tasks done {tasks}" if tasks is not None else f"complete {done}/{n}"
+    tail = f"tasks done {tasks}" if tasks is not None else f"{done_label} {done}/{n}"
     ax.set_title(f"{head}step {step} | {tail}", fontsize=9)
 
 
@@ -119,11 +124,19 @@ def _rollout(env: WarehouseEnv, act_fn: ActFn, seed: int) -> list[Frame]:
         raise ValueError(f"rendering runs one env; got a batch of {env.batch}")
     obs = env.reset(seed=seed)
     k = int(env.count[0])  # the episode's agents (the env's slots above it are empty)
-    lifelong = env.config.tasks == "lifelong"
+    lifelong = env.config.tasks == LIFELONG
     tasks = 0 if lifelong else None
-    frames = [
-        Frame(env.pos[0, :k].copy(), env.status[0, :k].copy(), 0, env.goals[0, :k].copy(), tasks)
-    ]
+    # One-shot `stay`: every agent stays moving; one standing on its goal is drawn as idle.
+    stay = env.config.goal_rule == STAY_RULE and env.config.tasks == ONE_SHOT
+    label = "on goal" if stay else "complete"
+
+    def frame(pos: np.ndarray, status: np.ndarray, goals: np.ndarray) -> Frame:
+        if stay:
+            status = np.where((pos == goals).all(-1), IDLE, status).astype(status.dtype)
+        return Frame(pos, status, len(frames), goals, tasks, label)
+
+    frames: list[Frame] = []
+    frames.append(frame(env.pos[0, :k].copy(), env.status[0, :k].copy(), env.goals[0, :k].copy()))
     while True:
         proposed, ranking = act_fn(env, obs)
         res = env.step(proposed, ranking)
@@ -134,7 +147,7 @@ def _rollout(env: WarehouseEnv, act_fn: ActFn, seed: int) -> list[Frame]:
         goals = pos + last.goal_offset[0, :k].astype(np.int64)
         if tasks is not None and res.task_done is not None:
             tasks += int(res.task_done[0].sum())
-        frames.append(Frame(pos, last.status[0, :k].copy(), len(frames), goals, tasks))
+        frames.append(frame(pos, last.status[0, :k].copy(), goals))
         if res.episodes:
             return frames
         obs = res.obs
@@ -204,7 +217,10 @@ def render_rollout(
     if suffix == ".png":
         fig, axes = plt.subplots(1, 2, figsize=(2 * side, side))
         for ax, fr in zip(axes, (frames[0], frames[-1]), strict=True):
-            draw_frame(ax, obstacles, fr.pos, fr.goals, fr.status, fr.step, title, fr.tasks)
+            draw_frame(
+                ax, obstacles, fr.pos, fr.goals, fr.status, fr.step, title, fr.tasks,
+                fr.done_label,
+            )  # fmt: skip
         fig.tight_layout()
         fig.savefig(out, dpi=100)
         plt.close(fig)
@@ -213,7 +229,9 @@ def render_rollout(
 
     def update(k: int) -> list:
         fr = frames[k]
-        draw_frame(ax, obstacles, fr.pos, fr.goals, fr.status, fr.step, title, fr.tasks)
+        draw_frame(
+            ax, obstacles, fr.pos, fr.goals, fr.status, fr.step, title, fr.tasks, fr.done_label
+        )
         return []
 
     anim = FuncAnimation(fig, update, frames=len(frames), blit=False)

@@ -18,7 +18,8 @@ import torch
 
 from poaql_dist.cli import main
 from poaql_dist.config import load_config
-from poaql_dist.runtime.driver import Trainer, epsilon_at
+from poaql_dist.learning.rollout import epsilon_at
+from poaql_dist.runtime.driver import Trainer
 from poaql_dist.storage import (
     FORMAT_VERSION,
     CheckpointError,
@@ -275,7 +276,7 @@ def test_resume_continues_where_the_run_stopped(run: dict[str, Any], tmp_path: P
         assert torch.equal(learner.online.state_dict()[name], value), name
     assert trainer.parts.rollout.version == c0["updates"]
     assert (trainer.parts.replay.ego.size, trainer.parts.replay.alt.size) == run["replay"]
-    eps0 = epsilon_at(cfg, c0["env_steps"])
+    eps0 = epsilon_at(cfg.train, c0["env_steps"])
     assert eps0 < cfg.train.epsilon_start
 
     trainer.run()
@@ -289,7 +290,7 @@ def test_resume_continues_where_the_run_stopped(run: dict[str, Any], tmp_path: P
     assert rows[: len(old)] == old  # appended, not replaced
     new = rows[len(old) :]
     assert all(r["env_steps"] > c0["env_steps"] for r in new)
-    assert all(r["epsilon"] == pytest.approx(epsilon_at(cfg, r["env_steps"])) for r in new)
+    assert all(r["epsilon"] == pytest.approx(epsilon_at(cfg.train, r["env_steps"])) for r in new)
     assert all(r["epsilon"] < eps0 for r in new)  # exploration was not reset
     assert load_latest(run_dir)["counters"] == c1
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
+import typing
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -82,7 +83,9 @@ def test_train_help_lists_every_key_with_type_default_and_doc(capsys) -> None:
     for key, cls, f in _leaves():
         doc = field_docs(cls).get(f.name)
         assert doc, f"{key}: no docstring in {cls.__name__}"
-        entry = f"{key} ({f.type}, {show_default(_default(f))}): {doc}"
+        # env/config.py's rule names (Literal types) are listed as the type of their values.
+        literal = typing.get_origin(typing.get_type_hints(cls)[f.name]) is typing.Literal
+        entry = f"{key} ({'str' if literal else f.type}, {show_default(_default(f))}): {doc}"
         assert entry in flat, f"{key} missing from `poaql train --help`: {entry}"
     assert "train.lr (float, 0.0001): Adam learning rate." in flat
     assert "env.conflict_mode (str, bans): `bans`" in flat

@@ -32,7 +32,9 @@ training job is one more test: `_training_job(c, name, ["key=value", ...])`, `_w
 `_assert_run_dir` / `_assert_on_both_nodes` on its run folder, placed before the `ray down`
 test (the last one). Two fault tests (issue 34) poll a job's status page on the head while
 they SIGKILL node2's Ray processes (a node lost) or take node2's link down for 30 s (a
-partition), then stop the job and check its chunk accounting (docs/distributed.md).
+partition), then stop the job and check its chunk accounting (docs/distributed.md). A third
+kills node2 under a learner group that needs both nodes: the run stops with one line, and
+`poaql train --resume` continues once node2 is back.
 """
 
 from __future__ import annotations
@@ -851,6 +853,75 @@ def test_a_30_s_partition_loses_no_chunk_and_counts_none_twice(
         subprocess.run(["ip", "-n", c.namespaces["node2"], "link", "set", link, "up"],
                        capture_output=True)  # fmt: skip
         _ray_job(c, "stop", job_id)
+        with contextlib.suppress(AssertionError):
+            c._map_nodes()
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_a_group_that_cannot_fit_without_node2_stops_and_resumes(
+    two_node_cluster: TwoNodeCluster,
+) -> None:
+    """runtime.learners=2 placed STRICT_SPREAD (a rank on each node), node2's Ray processes
+    SIGKILLed after a checkpoint: the group cannot be rebuilt on the head alone, so the driver
+    stops with one line naming `--resume` (the CLI's exit 2: the job FAILED) and the latest
+    checkpoint stands; with node2 back, `poaql train --resume` continues past that checkpoint."""
+    from poaql_dist.storage import load_latest
+
+    c = two_node_cluster
+    _needs_namespaces(c)
+    group = ["runtime.workers=1", "runtime.learners=2", "runtime.learner_placement=STRICT_SPREAD"]
+    sets = [*FAULT_RUN, *group, "runtime.learner_timeout_s=20"]  # the rebuild's wait
+    job_id, run_dir = _training_job(c, "nofit", sets)
+    link = _node2_link(c)
+    restarted = False
+    try:
+        url = _status_url(c, job_id)
+        _poll(c, job_id, url, "a checkpoint written",
+              lambda s: any(r.get("last_checkpoint") for r in s["rows"]), 180)  # fmt: skip
+        killed_at = time.time()
+        _kill_node2(c)
+        # node2 stays away until the run stopped: in launcher mode the head's autoscaler
+        # restarts Ray there (40-80 s after a kill, over SSH), and the group would fit again.
+        _set_link(c, link, "down")
+        status, logs = _wait(c, job_id, timeout=300)
+        stopped = time.time() - killed_at
+        assert status == "FAILED", f"job {job_id}: {status}\n{logs}"
+        errors = [line for line in logs.splitlines() if line.startswith("poaql train: error:")]
+        assert len(errors) == 1, logs
+        assert "the learner group cannot be rebuilt on the nodes left" in errors[0], logs
+        assert f"`poaql train --resume {run_dir}` continues from ckpt-" in errors[0], logs
+        driver = [line for line in logs.splitlines() if not line.startswith("(")]
+        assert not any("Traceback" in line for line in driver), logs  # (not an actor's log)
+        checkpoint = load_latest(run_dir)  # the latest one stands, readable
+        at = checkpoint["counters"]["env_steps"]
+        assert at > 0 and errors[0].endswith(f"from ckpt-{at:012d}.pt"), (at, errors[0])
+        _set_link(c, link, "up")
+        _start_node2_again(c)
+        restarted = True
+        c._wait_for_nodes(timeout=240)  # (launcher mode: the autoscaler reaches node2 again)
+        c._map_nodes()
+        back = time.time() - killed_at
+        entry = ["python", "-m", "poaql_dist.cli", "train", "--resume", str(run_dir)]
+        resume_id = _submit(c, "resume", [*entry, *_sets([f"train.total_env_steps={at + 1000}"])])
+        status, logs = _wait(c, resume_id, timeout=300)
+        assert status == "SUCCEEDED", f"job {resume_id}: {status}\n{logs}"
+        assert f"resuming from {run_dir / 'checkpoints' / f'ckpt-{at:012d}.pt'}" in logs, logs
+        _assert_run_dir(run_dir, logs)
+        resumed = load_latest(run_dir)["counters"]["env_steps"]
+        assert resumed >= at + 1000, (at, resumed)
+        print(
+            f"\ngroup that cannot fit ({c.mode}): the job stopped (exit 2) {stopped:.0f} s "
+            f"after the kill, latest checkpoint at {at} env steps; node2 back {back:.0f} s after "
+            f"the kill; the resume ran from {at} to {resumed} env steps",
+            file=sys.stderr,
+        )
+    finally:
+        subprocess.run(["ip", "-n", c.namespaces["node2"], "link", "set", link, "up"],
+                       capture_output=True)  # fmt: skip
+        _ray_job(c, "stop", job_id)
+        if not restarted:
+            _start_node2_again(c)
         with contextlib.suppress(AssertionError):
             c._map_nodes()
 

@@ -200,6 +200,49 @@ def test_the_cli_exits_2_with_one_line_on_stderr(
     assert not any(tmp_path.iterdir())  # nothing was started
 
 
+@pytest.mark.parametrize(
+    ("value", "problem"),
+    [
+        (
+            "a\x1bb",  # YAML reads no control character, even in a plain scalar
+            "unacceptable character #x001b: special characters are not allowed, line 1 column 2)"
+            '; a control character can be written as an escape in double quotes ("\\x1b")',
+        ),
+        ("[a", "expected ',' or ']', but got '<stream end>', line 1 column 3)"),
+    ],
+)
+def test_a_set_value_yaml_cannot_read_is_one_line_naming_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], value: str, problem: str
+) -> None:
+    argv = ["train", "--config", str(CONFIGS / "debug.yaml"), "--set", f"name={value}"]
+    assert main([*argv, "--runs", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"poaql train: error: --set 'name': not valid YAML ({problem}\n"
+    assert not any(tmp_path.iterdir())
+    # The escape the line suggests is read as the control character itself.
+    assert load_config(None, ['name="a\\x1bb"']).name == "a\x1bb"
+
+
+def test_a_config_file_with_a_control_character_or_bad_bytes_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "esc.yaml").write_text("name: x\ntrain:\n  lr: 1\x07\n")
+    (tmp_path / "child.yaml").write_text("base: esc.yaml\n")
+    (tmp_path / "latin1.yaml").write_bytes("name: caf\xe9\n".encode("latin-1"))
+    for name, problem in [
+        ("esc.yaml", "esc.yaml: not valid YAML (unacceptable character #x0007: special "
+                     "characters are not allowed, line 3 column 8)"),
+        ("child.yaml", "esc.yaml: not valid YAML (unacceptable character #x0007"),
+        ("latin1.yaml", "latin1.yaml: not UTF-8 text (byte offset 9)"),
+    ]:  # fmt: skip
+        argv = ["train", "--config", str(tmp_path / name), "--runs", str(tmp_path / "runs")]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert len(err.splitlines()) == 1 and err.startswith("poaql train: error: "), err
+        assert problem in err, err
+    assert not (tmp_path / "runs").exists()
+
+
 def test_config_is_frozen() -> None:
     cfg = load_config()
     with pytest.raises(dataclasses.FrozenInstanceError):

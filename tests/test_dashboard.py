@@ -16,6 +16,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from html.parser import HTMLParser
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -24,7 +25,7 @@ from poaql_dist.config import Config, load_config
 from poaql_dist.errors import UserError
 from poaql_dist.runtime.services import Coordinator
 from poaql_dist.status.client import api_url, fetch_status, format_status
-from poaql_dist.status.server import CHARTS, StatusServer
+from poaql_dist.status.server import CHARTS, StatusServer, ensure_port_free
 from tests.browser import dump_dom, find_chromium
 from tests.conftest import TINY
 
@@ -407,6 +408,45 @@ def test_browser_shows_rejected_chunks_by_reason(coordinator: Coordinator) -> No
         srv.close()
 
 
+# A node-loss run's status (the shape RayParts reports: tests/test_cluster.py's node-loss test):
+# node2 (b7c2...) lost 75 s in, a rank there rebuilt on the head, node2 back as c9d4... at 131 s.
+NODE_LOST = Path(__file__).parent / "data" / "status" / "node_lost.json"
+
+
+@pytest.mark.slow
+@pytest.mark.requires(CHROMIUM is not None, "no chromium/chromium-browser/google-chrome on PATH")
+def test_browser_shows_a_dead_node_and_the_restarts() -> None:
+    status = json.loads(NODE_LOST.read_text())
+    srv = StatusServer(lambda: status)
+    try:
+        dom, html = _dom(srv.url)
+    finally:
+        srv.close()
+    assert dom.tables["nodes"] == [
+        ["node", "address", "state", "cpus", "workers", "learner_ranks"],
+        ["a3f100000000", "10.77.0.1", "alive", "2", "0", "0, 1"],
+        ["b7c211111111", "10.77.0.2", "dead since 1m15s", "2", "1", ""],
+        ["c9d422222222", "10.77.0.2", "alive, joined at 2m11s", "2", "", ""],
+    ]
+    rows = re.findall(r'<tr class="([^"]*)"><td>(\w{12})</td>', html.split('id="nodes"')[1])
+    assert rows == [("", "a3f100000000"), ("dead", "b7c211111111"), ("", "c9d422222222")]
+    assert dom.text["restarts"] == (
+        "rollout workers 1 \u00b7 replay shards 0 \u00b7 learner group rebuilds 1 \u00b7 "
+        "nodes lost 1, joined 1"
+    )
+    assert '<h2 style="font-size: 1em;" id="nodes-title">' in html  # shown
+    # A run without Ray nodes (serial, or a local Ray before its first poll): no nodes table.
+    status.pop("cluster")
+    srv = StatusServer(lambda: status)
+    try:
+        dom, html = _dom(srv.url)
+    finally:
+        srv.close()
+    assert dom.tables["nodes"] == []
+    assert '<h2 style="font-size:1em;display:none" id="nodes-title">' in html
+    assert dom.text["restarts"] == "rollout workers 1 \u00b7 learner group rebuilds 1"
+
+
 # ---- a real browser -----------------------------------------------------------------------------
 class _Dom(HTMLParser):
     """Text of every element with an id, and the cell texts of every table with an id."""
@@ -751,7 +791,7 @@ def _hostile_status(cfg: Config) -> dict[str, Any]:
     texts, table keys and worker fields all carry markup and terminal control sequences."""
     import dataclasses
 
-    # (YAML refuses control characters in --set; a config made in code can hold them)
+    # (--set takes a control character as a quoted escape, name="\x1b", not raw: one line)
     coordinator = Coordinator(dataclasses.replace(cfg, name=HOSTILE.strip()))
     coordinator.add_row(
         _row(
@@ -769,7 +809,14 @@ def _hostile_status(cfg: Config) -> dict[str, Any]:
         {"ranks": [{"rank": 0, "alive": True, "node": HOSTILE}],
          "quality": {"quality_minute": 1.0, "quality_env_steps": 5.0, "target": HOSTILE}}
     )  # fmt: skip
-    return coordinator.status()
+    status = coordinator.status()
+    # The Ray nodes (the coordinator actor adds them): a node id and an address of the same.
+    status["cluster"] = {
+        "nodes": [{"node": HOSTILE, "address": HOSTILE, "alive": False, "cpus": 2.0,
+                   "lost_at_s": 75.2, "joined_at_s": None}],
+        "alive": 0, "lost": 1, "joined": 0, "shard_restarts": 0,
+    }  # fmt: skip
+    return status
 
 
 def test_hostile_values_stay_data_in_the_json(cfg: Config) -> None:
@@ -833,11 +880,18 @@ def test_the_page_escapes_hostile_values(cfg: Config) -> None:
     # ... and every innerHTML holds it only escaped: no element, attribute or entity of it.
     escaped = HOSTILE.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
     escaped = escaped.replace('"', "&quot;")
-    for ident in ("workers", "learners", "evaluation", "rejected", "charts"):
+    for ident in ("workers", "learners", "evaluation", "rejected", "charts", "nodes"):
         html = els[ident]["innerHTML"]
         assert "<script" not in html and "<img" not in html, (ident, html)
-    for ident in ("evaluation", "rejected", "learners"):
+    for ident in ("evaluation", "rejected", "learners", "nodes"):
         assert escaped in els[ident]["innerHTML"], ident
+    # The node's id is cut to 12 characters before it is escaped; its workers are listed.
+    assert els["nodes"]["innerHTML"].startswith(
+        "<tr><th>node</th><th>address</th><th>state</th><th>cpus</th><th>workers</th>"
+        '<th>learner_ranks</th></tr><tr class="dead"><td>&lt;script&gt;aler</td>'
+        f"<td>{escaped}</td><td>dead since 1m15s</td><td>2</td><td>0</td><td>0</td></tr>"
+    ), els["nodes"]["innerHTML"]
+    assert els["restarts"]["textContent"].endswith("nodes lost 1, joined 0")
     assert f"map {escaped}" in els["evaluation"]["innerHTML"]
     assert f"<th>{escaped}</th>" in els["evaluation"]["innerHTML"]  # a hostile column name
     # A page opened with a token asks for the data with it.
@@ -872,7 +926,11 @@ def test_poaql_status_escapes_control_characters(cfg: Config, capsys) -> None:
         text = text.replace(json.dumps(value)[1:-1], "x")
     benign = format_status(json.loads(text))
     assert "run x  method poaql" in benign and "\\x" not in benign
-    assert len(lines) == len(benign.split("\n")) == 15
+    assert len(lines) == len(benign.split("\n")) == 18
+    # The nodes table: the node id cut to 12 characters, the address whole, both escaped.
+    node_row = next(line for line in lines if "1m15s" in line)
+    assert node_row.split()[0] == "<script>aler" and f"{shown}\\x0d\\x0a" in node_row
+    assert node_row.split()[-4:] == ["no", "2", "1m15s", "-"]
     from poaql_dist.status.client import printable
 
     assert printable("ok \u202eevil\u2066 \x9b31m") == "ok \\u202eevil\\u2066 \\x9b31m"
@@ -950,3 +1008,21 @@ def test_client_rules() -> None:
     lan = ClientCheck("0.0.0.0", ("10.0.0.0/8", "2001:db8::/32"))
     assert lan.allows("10.1.2.3") and lan.allows("2001:db8::5")
     assert not lan.allows("127.0.0.1") and not lan.allows("192.168.0.1")
+
+
+def test_a_status_port_in_use_is_one_line_before_any_actor_starts() -> None:
+    """A port another process listens on (another run's status page, typically) is refused by
+    the driver with one line naming the key and the way out, instead of the coordinator
+    actor's bind traceback; port 0 and a free port pass."""
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with pytest.raises(UserError) as err:
+            ensure_port_free("127.0.0.1", port)
+        assert str(err.value) == (
+            f"runtime.dashboard_port: cannot bind the status page to 127.0.0.1:{port} "
+            "(Address already in use); set runtime.dashboard_port=0 to take a free port"
+        )
+    ensure_port_free("127.0.0.1", 0)
+    ensure_port_free("127.0.0.1", port)  # free again once the listener is closed

@@ -81,8 +81,10 @@ def test_end_to_end_training_writes_the_run_directory(ray_session, tmp_path):
     assert (run / "replay" / "ego.arrow").is_file()
     import pyarrow.parquet as pq
 
+    from poaql_dist.metric_names import columns
+
     table = pq.read_table(run / "metrics.parquet")
-    assert {"env_steps", "updates_per_s", "policy_lag", "learner_idle"} <= set(table.column_names)
+    assert tuple(table.column_names) == columns(serial=False)  # the table's, in its order
     assert trainer.counters.env_steps >= 800
     assert trainer.counters.updates > 0
     import json

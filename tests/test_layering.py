@@ -8,9 +8,9 @@ method's `.remote(...)`), so a module cannot borrow Ray from ray_actors (`ray_ac
 
 The floors, bottom first:
 
-0. bottom: `errors` (the user-error type), `storage` (fsync, checkpoint files) and
-   `thresholds` (the one "meets a threshold" rule): every floor may raise a user error, read a
-   checkpoint or check a goal.
+0. bottom: `errors` (the user-error type), `metric_names` (the columns of metrics.parquet),
+   `storage` (fsync, checkpoint files) and `thresholds` (the one "meets a threshold" rule):
+   every floor may raise a user error, name a metric, read a checkpoint or check a goal.
 1. env: `env/*` (rules, instances, the step kernel, the batched env).
 2. config: `config` and `methods` (the `Method` descriptors). `config.Config` composes
    `env.config.EnvConfig`, so config sits just above env and below everything that reads a
@@ -43,7 +43,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "poaql_dist"
 
 FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("bottom", ("allocator", "errors", "storage", "thresholds")),
+    ("bottom", ("allocator", "errors", "metric_names", "storage", "thresholds")),
     ("env", ("env",)),
     ("config", ("config", "methods")),
     ("policies", ("policies", "pettingzoo_env", "")),

@@ -116,13 +116,13 @@ def test_rollout_loop_adopts_weights_also_of_an_older_version(cfg: Config) -> No
     """A learner group rebuilt from a checkpoint publishes an older version: adopt it."""
     coordinator = Coordinator(cfg)
     weights = Learner(cfg).weights()[1]
-    coordinator.publish(50, [weights])
+    coordinator.publish(50, weights)
     control = LocalControl(coordinator, stop_after=2)
     rollout = Rollout(cfg)
     RolloutLoop(rollout, control, [LocalShard(ReplayServer(cfg))], 0, 4, 1e9).run()
     assert rollout.version == 50
     coordinator.reset_version()
-    coordinator.publish(20, [weights])
+    coordinator.publish(20, weights)
     coordinator.stopped = False
     RolloutLoop(
         rollout, LocalControl(coordinator, 1), [LocalShard(ReplayServer(cfg))], 0, 4, 1e9

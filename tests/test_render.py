@@ -8,10 +8,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 from PIL import Image
 
-from poaql_dist.env.batched import AgentObs, WarehouseEnv
+from poaql_dist.env.batched import AgentObs, WarehouseEnv, fixed_source
 from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.rules import IDLE, MOVING
 from poaql_dist.policies.reference import GreedyPolicy
-from poaql_dist.render import draw_frame, render_episode, render_rollout
+from poaql_dist.render import _rollout, draw_frame, render_episode, render_rollout
+from tests.drawing import instance
 
 SMALL = EnvConfig(height=6, width=6, density=0.1, num_agents=4)
 
@@ -51,4 +53,22 @@ def test_draw_frame_on_a_caller_axis() -> None:
     goals = np.array([[2, 2], [0, 3]])
     draw_frame(ax, obstacles, pos, goals, np.array([0, 2]), step=7, title="learned")
     assert ax.get_title() == "learned | step 7 | complete 1/2"
+    plt.close(fig)
+
+
+def test_under_one_shot_stay_agents_on_their_goal_are_drawn_done() -> None:
+    # B is on b after step 1, A on a after step 3, which ends the episode (all on goal).
+    inst = instance("b B . A . . a")
+    config = EnvConfig(height=1, width=7, density=0.0, num_agents=2, goal_rule="stay")
+    env = WarehouseEnv(config, batch=1, source=fixed_source([inst]), autoreset=False)
+    frames = _rollout(env, GreedyPolicy().act, seed=0)
+    assert [f.status.tolist() for f in frames] == [
+        [MOVING, MOVING], [MOVING, IDLE], [MOVING, IDLE], [IDLE, IDLE]
+    ]  # fmt: skip
+    assert {f.done_label for f in frames} == {"on goal"}
+    fig, ax = plt.subplots()
+    last = frames[-1]
+    draw_frame(ax, inst.obstacles, last.pos, last.goals, last.status, last.step, "pibt",
+               done_label=last.done_label)  # fmt: skip
+    assert ax.get_title() == "pibt | step 3 | on goal 2/2"
     plt.close(fig)

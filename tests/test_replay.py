@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -251,10 +252,16 @@ def test_a_kill_at_random_times_during_snapshots_leaves_a_loadable_one(
         for k in itertools.count(1):
             states[k % 3].save(directory)
 
+    # Kills spread over about four saves' time, as long as a save takes on this machine now
+    # (a fixed window falls inside the first save on a loaded one).
+    start = time.perf_counter()
+    for k in range(3):
+        states[k].save(tmp_path / "timing")
+    window = max(0.08, 4 * (time.perf_counter() - start) / 3)
     rng = np.random.default_rng(0)
     seen = set()
     for _ in range(12):
-        assert run_killed(save_forever, after_s=float(rng.uniform(0.0, 0.08)))
+        assert run_killed(save_forever, after_s=float(rng.uniform(0.0, window)))
         seen.add(_which(states, directory))  # one whole save, whichever
     assert len(seen) >= 2  # the kills fell into different saves
 

@@ -63,9 +63,8 @@ def _committed_plan(tmp_path: Path) -> tuple[Plan, list[str], argparse.Namespace
     empty experiment folder; that command's arguments, and them parsed.
 
     The command is read with the experiment CLI's own parser, and the fields the tables need
-    are built from it directly, not by plan_from_args: that checks that every --extra
-    checkpoint exists, and the runs behind a report's extras need not be on this machine
-    (rendering needs only their names)."""
+    are built from it directly, not by plan_from_args, so that no stage's checks apply
+    (rendering needs only the extras' names)."""
     command = carry.report_command(RESULTS.read_text())
     assert command is not None, "RESULTS.md names no '(this report)' command"
     argv = shlex.split(command)[1:]  # without `poaql`
@@ -145,16 +144,19 @@ def test_every_table_of_results_md_is_rebuilt_from_docs_results(
 
 @pytest.mark.slow
 def test_results_md_is_regenerated_from_the_committed_files(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, committed_summary: dict
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    committed_summary: dict,
 ) -> None:
     """Where runs/paper is gone: --stage carry-over seeds an empty experiment folder from the
     committed RESULTS.md and docs/results/, and the report stage, run with the committed
-    report's own flags, writes every table again as committed, and the same episodes."""
+    report's own flags, writes every table again as committed, and the same episodes. An
+    --extra whose checkpoint is not here (the one-mover runs of the committed report live in
+    runs/ only) is named in one warning line per stage and its rows are the carried ones."""
     plan, argv, _ = _committed_plan(tmp_path)
     monkeypatch.chdir(REPO)  # its --extra checkpoints and --notes are relative paths
-    missing = [f"{n}={p}" for n, p in plan.extra if not Path(p).exists()]
-    if missing:
-        pytest.skip(f"the report's --extra checkpoints are not here: {', '.join(missing)}")
+    missing = [(n, p) for n, p in plan.extra if not Path(p).exists()]
     committed_training, committed_undone = _committed_rows()
     evals = len(committed_summary)  # (policy, case) pairs of episodes.parquet
     art = tmp_path / "docs" / "results"  # as far from the report as the committed one
@@ -169,6 +171,9 @@ def test_results_md_is_regenerated_from_the_committed_files(
     where = ["--root", str(tmp_path / "paper"), "--results", str(tmp_path / "RESULTS.md")]
     where += ["--artifacts", str(art), "--no-maps"]
     assert main([*stages, *where, "--stage", "carry-over"]) == 0
+    err = capsys.readouterr().err
+    for name, path in missing:
+        assert f"experiment: --extra {name}: {path} is not here; its rows are the " in err
     log = (tmp_path / "paper" / "commands.txt").read_text()
     assert carry.HISTORY_MARK in log and "--stage carry-over" in log
     assert f"carried over {evals} of {evals} (policy, case) evaluations from" in log
@@ -195,10 +200,12 @@ def test_results_md_is_regenerated_from_the_committed_files(
     assert f": carried over {evals} of {evals} (policy, case) evaluations" in got[1 + len(history)]
     assert got[2 + len(history)].endswith("--stage carry-over")
     assert got[3 + len(history)].endswith("(this report)")
-    # The extras' rows come from their checkpoints' metrics, not carried over; the methods'
-    # (no run of their own in the new folder) are carried over.
+    # An extra's row comes from its checkpoint's metrics where that is here, else it is
+    # carried over; the methods' (no run of their own in the new folder) are carried over.
     fresh = {n for n, p in plan.extra if (run_dir_of(p) / "metrics.parquet").is_file()}
     shown = [t["method"] for t in committed_training if t["method"] in plan.methods]
+    trained = {t["method"] for t in committed_training}
+    shown += [n for n, _ in plan.extra if n in trained]  # the table's order: methods, extras
     carried = [line for line in new[: new.index("## Commands")] if "**Carried over:**" in line]
     names = ", ".join(paper_name(m) for m in shown if m not in fresh)
     assert len(carried) == 1 and f"the training rows of {names} from" in carried[0]
@@ -343,36 +350,6 @@ def test_carry_over_refuses_a_report_without_its_row_files(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{old.artifacts / 'unfinished.parquet'} is missing" in err[0]
     assert not (tmp_path / "cli").exists()
-
-
-@pytest.mark.slow
-def test_the_report_stage_rebuilds_results_md_from_the_committed_files_alone(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The test above without the runs behind the report's --extra checkpoints (it skips where
-    they are absent): carry-over and the report stage, called directly (the CLI checks that
-    every --extra checkpoint exists), from copies of RESULTS.md and docs/results/ alone, give
-    every table and the notes as committed. An extra whose checkpoint is here gives its
-    training row from the checkpoint's metrics, the others theirs from training.parquet."""
-    plan, _, args = _committed_plan(tmp_path)
-    monkeypatch.chdir(REPO)  # the --extra checkpoints and --notes are relative paths
-    art = tmp_path / "docs" / "results"  # as far from the report as the committed one
-    art.mkdir(parents=True)
-    shutil.copy(RESULTS, tmp_path / "RESULTS.md")
-    for name in ("episodes.parquet", *ROW_FILES):
-        shutil.copy(ARTIFACTS / name, art / name)
-    for section in plan.story.sections:  # the crowd and lifelong sections' rows
-        shutil.copytree(ARTIFACTS / section.rows, art / section.rows)
-    plan = dataclasses.replace(plan, results=tmp_path / "RESULTS.md", artifacts=art)
-    carry.carry_over(plan)
-    notes = "\n\n".join(Path(n).read_text().strip() for n in args.notes)
-    write_results(plan, ["poaql experiment paper"], notes)
-    new = (tmp_path / "RESULTS.md").read_text().splitlines()
-    old = RESULTS.read_text().splitlines()
-    rel = os.path.relpath(REPO, tmp_path)  # links to repository files, from tmp_path
-    got = [line.replace(f"]({rel}/", "](") for line in new[new.index(TRAINING) :]]
-    assert got == old[old.index(TRAINING) :]
-    assert pq.read_table(art / "episodes.parquet").equals(read_episodes([EPISODES]))
 
 
 def test_results_md_notes_are_the_notes_files_of_its_command(tmp_path: Path) -> None:

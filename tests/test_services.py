@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +22,7 @@ from poaql_dist.chunks.wire import SCHEMA_VERSION, encode_chunk
 from poaql_dist.config import Config, load_config
 from poaql_dist.errors import UserError
 from poaql_dist.learning.replay import Replay, SnapshotLayoutError
-from poaql_dist.learning.rollout import Chunk, Rollout
+from poaql_dist.learning.rollout import Chunk, Rollout, epsilon_at
 from poaql_dist.learning.samples import flatten
 from poaql_dist.runtime.services import AddReply, Coordinator, ReplayServer, ShardDrain
 from tests.conftest import TINY
@@ -352,27 +352,36 @@ def test_shards_split_capacity_and_learning_starts() -> None:
 
 
 # ---- coordinator ------------------------------------------------------------------------------
+def test_one_exploration_schedule_from_start_to_end(cfg: Config) -> None:
+    train = replace(cfg.train, epsilon_start=1.0, epsilon_decay=0.25, epsilon_end=0.1)
+    assert [epsilon_at(train, n) for n in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.1, 0.1]
+    assert epsilon_at(cfg.train, 0) == cfg.train.epsilon_start == 0.8
+    # The coordinator and a fresh rollout start where the schedule does.
+    assert Coordinator(cfg).latest().epsilon == Rollout(cfg).policy.epsilon == 0.8
+
+
 def test_publish_keeps_only_newer_versions(cfg: Config) -> None:
     coord = Coordinator(cfg)
-    assert coord.latest() == (-1, [], cfg.train.epsilon_start, False)
-    coord.publish(3, ["w3"])
-    assert coord.latest() == (3, ["w3"], cfg.train.epsilon_start, False)
-    coord.publish(2, ["w2"])  # older: ignored
-    coord.publish(3, ["w3-again"])  # same version: ignored
-    assert coord.latest()[:2] == (3, ["w3"])
-    coord.publish(7, ["w7"])
+    assert coord.latest() == (-1, None, cfg.train.epsilon_start, False)
+    coord.publish(3, "w3")
+    assert coord.latest() == (3, "w3", cfg.train.epsilon_start, False)
+    coord.publish(2, "w2")  # older: ignored
+    coord.publish(3, "w3-again")  # same version: ignored
+    assert coord.latest()[:2] == (3, "w3")
+    coord.publish(7, "w7")
     coord.set_epsilon(0.25)
     coord.stop()
-    version, ref, epsilon, stopped = coord.latest()
-    assert (version, ref, epsilon, stopped) == (7, ["w7"], 0.25, True)
-    assert isinstance(ref, list) and len(ref) == 1  # the ref stays wrapped
+    state = coord.latest()
+    assert (state.version, state.weights, state.epsilon, state.stopped) == (7, "w7", 0.25, True)
     status = coord.status()
     assert status["policy_version"] == 7 and status["epsilon"] == 0.25 and status["stopped"]
+    coord.reset_version()  # a rebuilt learner group publishes anew
+    assert coord.latest()[:2] == (-1, None)
 
 
 def test_worker_reports_policy_lag_and_restarts(cfg: Config) -> None:
     coord = Coordinator(cfg)
-    coord.publish(10, ["w"])
+    coord.publish(10, "w")
     coord.report_worker(0, {"env_steps": 100, "policy_version": 7, "pid": 11})
     coord.report_worker(1, {"env_steps": 50, "policy_version": 10})
     coord.report_worker(2, {"env_steps": 5})  # no weights yet: version -1
@@ -381,7 +390,7 @@ def test_worker_reports_policy_lag_and_restarts(cfg: Config) -> None:
     assert rows[0]["env_steps"] == 100 and rows[0]["pid"] == 11
     assert all(w["alive"] and w["restarts"] == 0 for w in rows.values())
     assert [w["worker"] for w in coord.status()["workers"]] == [0, 1, 2]  # sorted
-    coord.publish(12, ["w"])
+    coord.publish(12, "w")
     coord.report_worker(0, {"env_steps": 200, "policy_version": 10})
     assert coord.status()["workers"][0]["policy_lag"] == 2
     coord.report_worker(1, {"env_steps": 55, "policy_version": 10, "pid": 21})

@@ -17,7 +17,7 @@ from poaql_dist.env.distances import component_labels
 from poaql_dist.env.instance import InstanceError
 from poaql_dist.env.instances import check_instance
 from poaql_dist.env.rules import CELL_OBSTACLE
-from poaql_dist.env.sources import resolve_env, source_for
+from poaql_dist.env.sources import map_digests, resolve_env, source_for
 from poaql_dist.storage import load_latest
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -76,7 +76,7 @@ def test_a_map_file_sets_the_grid_to_the_map(rooms: Path, monkeypatch) -> None:
     monkeypatch.chdir(rooms.parent)
     env = env_of("env.map_file=two-rooms.map")
     assert (env.height, env.width) == (4, 6)
-    assert env.map_file == str(rooms)  # made absolute: workers and --resume may run elsewhere
+    assert env.map_file == str(rooms)  # outside the repository: absolute (docs/env.md)
     assert env.horizon == 60  # 10 x the canvas width
     inst = source_for(env)(0, np.random.default_rng(0))
     assert inst.name == "map-two-rooms-n3"
@@ -383,6 +383,101 @@ def test_poaql_train_on_a_map_file(tmp_path: Path, capsys) -> None:
     saved = load_config(run_dir / "config.yaml")
     assert saved.env.map_file == str(six) and (saved.env.height, saved.env.width) == (6, 6)
     assert config_from_dict(load_latest(run_dir)["config"]).env == saved.env
+
+
+@pytest.fixture
+def repository(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A stand-in repository (env.sources.REPOSITORY) with maps/rooms.map and maps/six.map,
+    and a MovingAI folder with bench.map."""
+    repo = tmp_path / "repo"
+    (repo / "maps").mkdir(parents=True)
+    write_map(repo / "maps" / "rooms.map", TWO_ROOMS)
+    write_map(repo / "maps" / "six.map", SIX)
+    (tmp_path / "bench").mkdir()
+    write_map(tmp_path / "bench" / "bench.map", TWO_ROOMS)
+    monkeypatch.setattr("poaql_dist.env.sources.REPOSITORY", repo)
+    monkeypatch.setenv("POAQL_MOVINGAI_DIR", str(tmp_path / "bench"))
+    return repo
+
+
+def test_a_saved_config_names_its_maps_portably_and_loads_from_another_directory(
+    repository: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Saved as the user wrote them from the repository's root: a repository file relative to
+    the root (written here from its maps/ folder), a `movingai:` name as it is; a file outside
+    the repository absolute. From another directory the saved config loads back equal, draws
+    the same maps, and has the same map digests (what --resume compares)."""
+    outside = write_map(tmp_path / "outside.map", TWO_ROOMS)
+    monkeypatch.chdir(repository / "maps")
+    entries = (
+        "{map_file: rooms.map}",
+        "{map_file: ../../outside.map}",
+        "{map_file: movingai:bench.map}",
+    )
+    cfg = load_config(None, ["env.num_agents=3", mix(*entries)])
+    names = ["maps/rooms.map", str(outside), "movingai:bench.map"]
+    assert [s.map_file for s in cfg.env.instances or ()] == names
+    save_config(cfg, tmp_path / "config.yaml")
+    saved = yaml.safe_load((tmp_path / "config.yaml").read_text())
+    assert [s["map_file"] for s in saved["env"]["instances"]] == names
+    digests = map_digests(cfg.env)
+    assert list(digests) == names and all(digests.values())
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    again = load_config(tmp_path / "config.yaml")
+    assert again == cfg and resolve_env(again.env) == again.env
+    assert map_digests(again.env) == digests
+    draw = source_for(again.env)
+    rng = np.random.default_rng(0)
+    seen = {draw(0, rng).name for _ in range(60)}
+    assert seen == {"map-rooms-n3", "map-outside-n3", "map-bench-n3"}
+
+
+def test_a_relative_path_is_read_from_the_current_directory_first(
+    repository: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """maps/six.map names the current directory's file where there is one (the user's own),
+    the repository's where there is none."""
+    (tmp_path / "mine" / "maps").mkdir(parents=True)
+    mine = write_map(tmp_path / "mine" / "maps" / "six.map", TWO_ROOMS)
+    monkeypatch.chdir(tmp_path / "mine")
+    env = env_of("env.map_file=maps/six.map")
+    assert env.map_file == str(mine) and (env.height, env.width) == (4, 6)
+    monkeypatch.chdir(tmp_path)
+    env = env_of("env.map_file=maps/six.map")
+    assert env.map_file == "maps/six.map" and (env.height, env.width) == (6, 6)
+    with pytest.raises(ConfigError, match=r"env.map_file: map file not found: maps/none.map$"):
+        env_of("env.map_file=maps/none.map")
+
+
+def test_poaql_train_resumes_a_map_run_from_another_directory(
+    repository: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """Trained in the repository on maps/six.map, resumed from elsewhere by the run's folder:
+    the saved config still says maps/six.map, and the run goes on to its new step count."""
+    runs = tmp_path / "runs"
+    monkeypatch.chdir(repository)
+    argv = [
+        "train", "--config", str(CONFIGS / "debug.yaml"), "--serial", "--runs", str(runs),
+        "--set", "env.map_file=maps/six.map",
+        "--set", "train.total_env_steps=96", "--set", "train.learning_starts=64",
+        "--set", "train.eval_every=0", "--set", "train.checkpoint_every=96",
+        "--set", "train.log_every=32", "--set", "train.num_envs=2",
+    ]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    run_dir = runs / "debug"
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["env"]["map_file"] == "maps/six.map"
+    assert load_latest(run_dir)["config"]["env"]["map_file"] == "maps/six.map"
+    monkeypatch.chdir(tmp_path)
+    resume = ["train", "--resume", str(run_dir), "--serial", "--set", "train.total_env_steps=160"]
+    assert main(resume) == 0, capsys.readouterr().err
+    state = load_latest(run_dir)
+    assert state["counters"]["env_steps"] >= 160
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["env"]["map_file"] == (
+        "maps/six.map"
+    )
 
 
 def test_poaql_train_exits_2_on_an_impossible_map(tmp_path: Path, capsys) -> None:

@@ -434,3 +434,7 @@ def test_a_group_that_no_longer_fits_stops_the_run_with_one_line(tmp_path: Path)
     line = str(failed.value)
     assert "\n" not in line and "cannot be rebuilt on the nodes left" in line
     assert f"poaql train --resume {tmp_path}` continues from the start" in line
+    # The driver's final checkpoint asks for the learner state: the same line, no rank to ask.
+    with pytest.raises(GroupFailed) as again:
+        parts.learner_state()
+    assert str(again.value) == line

@@ -161,3 +161,16 @@ def test_eval_diagnose_writes_unfinished_rows(tmp_path) -> None:
         offset = (r["goal_row"] - r["row"], r["goal_col"] - r["col"])
         assert r["manhattan"] == abs(offset[0]) + abs(offset[1])
         assert r["kind"] == kind_of(offset, r["distance"], 4)
+
+
+def test_under_one_shot_stay_the_rows_are_the_agents_off_their_goal() -> None:
+    # Nobody is ever idle under `stay`: B is on b after one step and stays, A is one cell
+    # short of a at the horizon (2 steps). Only A is listed.
+    inst = instance("b B . A . . a")
+    config = EnvConfig(height=1, width=7, density=0.0, num_agents=2, max_steps=2, goal_rule="stay")
+    stats, _, env, trail = _run_chunk(make_policy("greedy"), config, [inst], [0], 100)
+    assert trail is not None and stats[0].isr == 0.5 and not stats[0].terminated
+    rows = unfinished_rows(env, trail, policy="greedy", case="row")
+    assert [(r["agent"], r["col"], r["kind"], r["manhattan"], r["distance"]) for r in rows] == [
+        (0, 5, "straight, goal in view", 1, 1)
+    ]

@@ -90,6 +90,7 @@ VARIANTS = [
     ("poaql", ["env.fov=3", "train.gamma=0.9", "env.loading_steps=1"]),
     ("poaql", ["env.height=5", "env.width=9", "env.fov=7", "train.bootstrap=greedy"]),
     ("poaql", ["env.height=8", "env.width=8", "env.density=0.3"]),  # detours: BFS > Manhattan
+    ("iql-team", ["env.fov=1"]),  # a view of the own cell: the moves are trusted
 ]
 
 
@@ -252,6 +253,23 @@ def test_the_valid_mask_agrees_with_view_status_and_goal(poaql) -> None:
     s = _first(blocked)
     up = _edit(chunk, "alt", "obs.valid", _set((s, 0), True))
     assert _reason(cfg, encode_chunk(up)) == "valid_mask"
+
+
+def test_a_one_cell_view_trusts_the_moves_and_checks_the_rest() -> None:
+    cfg = _cfg("iql-team", "env.fov=1")
+    chunk = _chunks(cfg, 1)[0]
+    assert chunk.ego is not None
+    valid = chunk.ego.obs.valid
+    # A sample with a valid move that stood still: its moves flipped pass (the view shows
+    # nothing to check them against), a mask without stop or with load off the goal does not.
+    s = _first((valid[:, 0] | valid[:, 1]) & (chunk.ego.action >= STOP))
+    moves = _edit(chunk, "ego", "obs.valid", _set((s, slice(0, 4)), ~valid[s, :4]))
+    assert decode_chunk(cfg, encode_chunk(moves)).env_steps == chunk.env_steps
+    no_stop = _edit(chunk, "ego", "obs.valid", _set((s, STOP), False))
+    assert _reason(cfg, encode_chunk(no_stop)) == "valid_mask"
+    s = _first(~(chunk.ego.obs.goal_offset == 0).all(-1))
+    load = _edit(chunk, "ego", "obs.valid", _set((s, LOAD), True))  # not on its goal
+    assert _reason(cfg, encode_chunk(load)) == "valid_mask"
 
 
 def test_the_goal_is_on_the_map(poaql) -> None:

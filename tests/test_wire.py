@@ -6,7 +6,7 @@ agent records' `goal_dist`; a stored sample stays under 1 KiB."""
 from __future__ import annotations
 
 import copy
-from dataclasses import replace
+from dataclasses import asdict, replace
 from typing import Any
 
 import msgpack
@@ -82,7 +82,17 @@ def _assert_same_samples(a: Any, b: Any) -> None:
         assert x.dtype == y.dtype, name
         assert x.shape == y.shape, name
         assert x.tobytes() == y.tobytes(), name  # bit for bit, NaN payloads and -0.0 included
-        assert y.flags.writeable and y.flags.c_contiguous, name  # usable by the replay
+        # No copy in the decode: a read-only view of the bytes msgpack decoded (the replay's
+        # ring write is the one copy a shard makes).
+        assert y.flags.c_contiguous and not y.flags.writeable, name
+        assert isinstance(_owner(y), bytes), name
+
+
+def _owner(a: np.ndarray) -> Any:
+    """The object that holds an array's memory (the end of its chain of views)."""
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a.base
 
 
 def _assert_same_chunk(a: Chunk, b: Chunk) -> None:
@@ -152,6 +162,35 @@ def test_round_trip_of_special_floats_and_empty_chunks(chunks) -> None:
             decode_chunk(cfg, encode_chunk(replace(odd, ego=chunk.ego._replace(ret=ret))))
     empty = Chunk(ego=None, alt=None, env_steps=12, policy_version=4)
     _assert_same_chunk(empty, decode_chunk(cfg, encode_chunk(empty)))
+
+
+def _old_encoding(chunk: Chunk) -> bytes:
+    """The message as schema 3 was first written: every array copied out with `tobytes`."""
+
+    def pack(samples: Any) -> dict[str, Any] | None:
+        if samples is None:
+            return None
+        arrays = [[n, a.dtype.str, list(a.shape), a.tobytes()] for n, a in flatten(samples)]
+        return {"count": int(samples.ret.shape[0]), "arrays": arrays}
+
+    meta = {
+        "env_steps": chunk.env_steps,
+        "policy_version": chunk.policy_version,
+        "worker": chunk.worker,
+        "act_seconds": chunk.act_seconds,
+        "episodes": [asdict(e) for e in chunk.episodes],
+    }
+    message = {"schema": 3, "kind": "chunk", "meta": meta, "ego": pack(chunk.ego),
+               "alt": pack(chunk.alt)}  # fmt: skip
+    return _pack(message)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_bytes_are_schema_3s_as_first_written(chunks, with_episodes, method: str) -> None:
+    """Packing the arrays' buffers (no `tobytes` copy) writes the very same bytes."""
+    for cfg, chunk in (chunks[method], with_episodes):
+        assert encode_chunk(chunk) == _old_encoding(chunk)
+        _assert_same_chunk(chunk, decode_chunk(cfg, _old_encoding(chunk)))
 
 
 def test_bytes_per_sample_on_the_wire(chunks) -> None:

@@ -15,12 +15,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from poaql_dist.env.batched import WarehouseEnv
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import BANS_MODE, PIBT_MODE, ConflictMode, EnvConfig
 from poaql_dist.policies.reference import GreedyPolicy
 
 CASES = ((10, 0.2, 10), (40, 0.2, 40), (100, 0.2, 100), (64, 0.2, 256))
 BATCHES = (1, 16)
-MODES = ("bans", "pibt")
+MODES: tuple[ConflictMode, ...] = (BANS_MODE, PIBT_MODE)
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ def measure(
     batch: int,
     seconds: float,
     repeats: int,
-    conflict_mode: str = "bans",
+    conflict_mode: ConflictMode = BANS_MODE,
 ) -> EnvBenchResult:
     cfg = EnvConfig(
         height=size, width=size, density=density, num_agents=agents, conflict_mode=conflict_mode

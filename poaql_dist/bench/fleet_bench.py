@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from poaql_dist.env.config import LIFELONG
+
 AGENTS = (1000, 2000, 5000, 10000)
 
 
@@ -104,7 +106,7 @@ def measure(
         policy if reference else None,
         None if reference else policy,
         seed=seed,
-        env_overrides={"tasks": "lifelong", "max_steps": steps, **(overrides or {})},
+        env_overrides={"tasks": LIFELONG, "max_steps": steps, **(overrides or {})},
     )
     config = chosen.case_env(case.height, case.width, case.density, agents, max_steps=steps)
     instances = case_instances(case, 1, seed)

@@ -31,7 +31,7 @@ from poaql_dist.config import Config, load_config
 from poaql_dist.learning.learner import Learner, Outcome
 from poaql_dist.learning.precision import name_of
 from poaql_dist.learning.replay import Replay
-from poaql_dist.learning.rollout import Chunk, Rollout
+from poaql_dist.learning.rollout import Chunk, Rollout, epsilon_at
 from poaql_dist.learning.samples import size
 from poaql_dist.methods import POAQL, VDN
 
@@ -110,7 +110,7 @@ def _config(
 def _chunks(cfg: Config, count: int) -> list[Chunk]:
     """`count` rollout chunks at the initial exploration rate, from untrained nets."""
     rollout = Rollout(cfg)
-    return [rollout.collect(cfg.train.chunk_steps, cfg.train.epsilon_start) for _ in range(count)]
+    return [rollout.collect(cfg.train.chunk_steps, epsilon_at(cfg.train, 0)) for _ in range(count)]
 
 
 def _fill(cfg: Config, capacity: int, fill_chunks: int) -> Replay:
@@ -123,7 +123,7 @@ def _fill(cfg: Config, capacity: int, fill_chunks: int) -> Replay:
         or replay.ego.size < batch
         or (cfg.train.descriptor.altruistic and replay.alt.size < batch)
     ):
-        chunk = rollout.collect(cfg.train.chunk_steps, cfg.train.epsilon_start)
+        chunk = rollout.collect(cfg.train.chunk_steps, epsilon_at(cfg.train, 0))
         replay.add(chunk.ego, chunk.alt)
         chunks += 1
         if chunks > 100:

@@ -34,6 +34,8 @@ import numpy as np
 
 from poaql_dist.config import Config
 from poaql_dist.env import observation_spec
+from poaql_dist.env.config import LIFELONG, PENALTY_MODE, STAY_RULE
+from poaql_dist.env.masks import valid_masks_around
 from poaql_dist.env.observation_spec import ObsField, ValueRange
 from poaql_dist.env.rules import (
     CELL_OBSTACLE,
@@ -101,6 +103,10 @@ class Limits:
     """env.goal_rule = stay: load is never valid; with one-shot tasks nobody is ever idle, an
     episode terminates when every agent stands on its goal, and episodes carry POGEMA's isr
     and csr."""
+    returns_end_on_goal: bool = False
+    """train.returns_end_on_goal (one-shot stay): discount 0 is also the cut at the agent's
+    first arrival on its goal (docs/learning.md "One-shot stay"), whose next_obs is the
+    window's end, where the agent may have been pushed off again."""
 
     @property
     def one_shot_stay(self) -> bool:
@@ -138,7 +144,7 @@ def _reward_bounds(cfg: Config) -> tuple[float, float]:
     R per step in [-1, 0] (moving or not) plus the penalty in `penalty` mode, times N for
     the team reward."""
     e, t = cfg.env, cfg.train
-    penalty = e.penalty if e.conflict_mode == "penalty" else 0.0
+    penalty = e.penalty if e.conflict_mode == PENALTY_MODE else 0.0
     r_low, r_high = -1.0 + min(penalty, 0.0), max(penalty, 0.0)
     if cfg.train.descriptor.team_reward:
         r_low, r_high = r_low * e.num_agents, r_high * e.num_agents
@@ -195,8 +201,9 @@ def _limits(cfg: Config) -> Limits:
         num_envs=t.num_envs,
         n_step=t.n_step,
         horizon=e.horizon,
-        lifelong=e.tasks == "lifelong",
-        stay=e.goal_rule == "stay",
+        lifelong=e.tasks == LIFELONG,
+        stay=e.goal_rule == STAY_RULE,
+        returns_end_on_goal=t.returns_end_on_goal,
         joint=spec.joint,
         altruistic=spec.altruistic,
         moving_only=not spec.all_statuses and not spec.joint,
@@ -395,26 +402,33 @@ def _goal(name: str, rec: AgentRecord, lim: Limits) -> None:
     _fail("goal", f"{name}.goal_offset", away, rec.goal_offset, "loading away from the goal")
 
 
-# Up, down, left, right: the view cell each move enters.
-def _move_cells(r: int) -> tuple[list[int], list[int]]:
-    return [r - 1, r + 1, r, r], [r, r, r - 1, r + 1]
+@lru_cache(maxsize=8)
+def _around_cells(fov: int) -> np.ndarray:
+    """The flat indices of the 3 x 3 view cells around the centre of a F x F view, row-major."""
+    r = fov // 2
+    return np.array([(r + dr) * fov + r + dc for dr in (-1, 0, 1) for dc in (-1, 0, 1)])
+
+
+def _around(rec: AgentRecord, lim: Limits) -> np.ndarray:
+    """bool [S, 3, 3]: the obstacles around each agent (itself at the centre), as its view
+    shows them (off-map cells as obstacles)."""
+    if lim.fov >= 3:  # a take of 9 columns: twice as fast as a strided 3 x 3 slice
+        cells = np.take(rec.view.reshape(rec.view.shape[0], -1), _around_cells(lim.fov), axis=1)
+        return (cells == CELL_OBSTACLE).reshape(-1, 3, 3)
+    # A 1x1 view does not show the neighbours: trust the recorded moves (blocked where the
+    # move is not valid), so that the rule checks stop, load and loading alone.
+    blocked = np.zeros((rec.valid.shape[0], 3, 3), dtype=np.bool_)
+    moves = ~rec.valid[:, :4]
+    blocked[:, 0, 1], blocked[:, 2, 1], blocked[:, 1, 0], blocked[:, 1, 2] = moves.T
+    return blocked
 
 
 def _valid_mask(name: str, rec: AgentRecord, lim: Limits) -> None:
-    """docs/semantics.md §2: loading -> only load; else a move is valid iff its cell is no obstacle
-    (the view shows off-map cells as obstacles), stop always, load iff moving on the goal
-    (never under the goal rule `stay`)."""
+    """The mask is the env's (`env.masks`: docs/semantics.md §2) on the cells around the
+    agent: loading -> only load; else a move is valid iff its cell is no obstacle, stop
+    always, load iff moving on the goal (never under the goal rule `stay`)."""
     v = rec.valid
-    s = v.shape[0]
-    if lim.fov >= 3:
-        rows, cols = _move_cells(lim.radius)
-        moves = rec.view[:, rows, cols] != CELL_OBSTACLE
-    else:  # a 1x1 view does not show the neighbours: trust the moves
-        moves = v[:, :4]
-    load = (rec.status == MOVING) & _zero_pair(rec.goal_offset) & (not lim.stay)
-    free = np.concatenate([moves, np.ones((s, 1), bool), load[:, None]], axis=1)
-    only_load = np.arange(NUM_ACTIONS) == LOAD
-    expected = np.where((rec.status == LOADING)[:, None], only_load, free)
+    expected = valid_masks_around(_around(rec, lim), rec.status, rec.goal_offset, lim.stay)
     _fail("valid_mask", f"{name}.valid", expected != v, v,
           "mask disagrees with the view and status")  # fmt: skip
 
@@ -525,7 +539,10 @@ def _terminal(kind: str, s: Any, lim: Limits) -> None:
     """Discount 0 means the episode terminated: every agent is idle at t+n (under the goal
     rule `stay`, one-shot: every agent stands on its goal). (Not under lifelong tasks, which
     never terminate: there discount 0 is the cut at a task's end, and the agent moves on to
-    the next task.)"""
+    the next task; nor where returns end on the goal, where it is also the cut at an agent's
+    arrival, which its next_obs at the window's end need not show.)"""
+    if lim.returns_end_on_goal:
+        return
     if lim.discounts[1:] and lim.discounts[1] > 0 and not lim.lifelong:
         if lim.one_shot_stay:
             off = s.next_obs.goal_offset.reshape(s.discount.shape[0], -1, 2) != 0

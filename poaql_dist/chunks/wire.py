@@ -13,7 +13,9 @@ dtypes, trailing shapes, a common sample count, byte lengths), then every value 
 the env can produce (`validation.py`), and raises `WireError` on any defect, so a malformed,
 truncated, forged or wrong-version message can be counted and dropped without touching the
 replay. msgpack decodes under explicit size limits derived from the config, so a forged length
-cannot allocate more than the largest legal array.
+cannot allocate more than the largest legal array. A decoded chunk's arrays are read-only views
+of the bytes msgpack decoded (no copy): the replay's ring write (`RingBuffer.add`) is the one
+copy a sample makes in a shard.
 
 Schema versions (a message of any other version is rejected with reason `schema`):
     1: the first layout (agent records of view, obstacle and action history, goal offset,
@@ -95,7 +97,8 @@ def _pack_samples(samples: Any) -> dict[str, Any] | None:
     arrays = []
     for name, a in flatten(samples):
         a = np.ascontiguousarray(a)
-        arrays.append([name, a.dtype.str, list(a.shape), a.tobytes()])
+        # msgpack packs a buffer as bin, the same bytes as `a.tobytes()` without copying first
+        arrays.append([name, a.dtype.str, list(a.shape), a.data])
     return {"count": int(samples.ret.shape[0]), "arrays": arrays}
 
 
@@ -151,7 +154,8 @@ def _unpack_samples(cfg: Config, kind: str, body: Any, most: int) -> Any:
             raise WireError(
                 "layout", f"{kind}.{name}: {len(data)} bytes for shape {shape} ({dtype})"
             )
-        out.append(np.frombuffer(data, dtype=dt).reshape(shape).copy())
+        # A read-only view of the bytes msgpack decoded: the replay's ring write is the copy.
+        out.append(np.frombuffer(data, dtype=dt).reshape(shape))
     return unflatten(EgoSamples if kind == "ego" else AltSamples, out)
 
 

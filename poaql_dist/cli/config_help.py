@@ -79,7 +79,11 @@ def config_keys(cls: type | None = None, prefix: str = "") -> Iterator[ConfigKey
             yield from config_keys(typing.cast(type, hint), f"{prefix}{f.name}.")
             continue
         default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
-        yield ConfigKey(f"{prefix}{f.name}", _type_name(f.type), default, docs.get(f.name, ""))
+        # A rule name (env/config.py's Literal types) is shown as the type of its values.
+        shown = (
+            type(typing.get_args(hint)[0]) if typing.get_origin(hint) is typing.Literal else f.type
+        )
+        yield ConfigKey(f"{prefix}{f.name}", _type_name(shown), default, docs.get(f.name, ""))
 
 
 def show_default(value: Any) -> str:

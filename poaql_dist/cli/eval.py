@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from poaql_dist.env.config import CONFLICT_MODES, GOAL_RULES, LIFELONG, TASK_MODES
 from poaql_dist.errors import UserError
 
 if TYPE_CHECKING:
@@ -90,9 +91,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.problem:  # a LoRR problem is a stream of tasks (docs/lifelong.md, "LoRR problems")
         if getattr(args, "pogema", None) is not None:
             raise UserError("--problem cannot be combined with --pogema")
-        if overrides.get("tasks", "lifelong") != "lifelong":
+        if overrides.get("tasks", LIFELONG) != LIFELONG:
             raise UserError("--problem plays lifelong tasks: drop --tasks one_shot")
-        overrides["tasks"] = "lifelong"
+        overrides["tasks"] = LIFELONG
     if args.pogema is not None:  # POGEMA's env, maps and metrics judge the play (docs/pogema.md)
         from poaql_dist.cli.eval_pogema import eval_pogema
 
@@ -181,7 +182,7 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--name", help="policy name in the tables (the policy or checkpoint name)")
     p.add_argument(
         "--conflict-mode",
-        choices=["bans", "penalty", "pibt"],
+        choices=CONFLICT_MODES,
         default=None,
         help="conflict resolution of the env: bans (paper), penalty, or pibt (the CS-PIBT "
         "shield over the policy's ranking; docs/env.md). Default: the checkpoint's own, bans "
@@ -197,7 +198,7 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--tasks",
-        choices=["one_shot", "lifelong"],
+        choices=TASK_MODES,
         default=None,
         help="one_shot (the paper: one task per agent) or lifelong (a new goal as soon as a "
         "task is done; the episode runs to the horizon and the report gives throughput, tasks "
@@ -206,7 +207,7 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--goal-rule",
-        choices=["load", "stay"],
+        choices=GOAL_RULES,
         default=None,
         help="load (the paper: loads on the goal complete a task, then the agent is idle) or "
         "stay (POGEMA's rules: no loading; one-shot, an agent keeps its goal and an episode "

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.env.config import LIFELONG, ONE_SHOT, STAY_RULE
 from poaql_dist.errors import UserError
 
 
@@ -32,8 +33,8 @@ def eval_pogema(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
         counts = ", ".join(map(str, which.agents))
         raise UserError(f"--agents {args.agents}: suite {which.name} plays {counts} agents")
     pogema_play.load_pogema()  # a missing package is one line before anything is loaded
-    lifelong = overrides.get("tasks", "one_shot") == "lifelong"
-    overrides = {"goal_rule": "stay", **overrides}  # POGEMA's rules unless told otherwise
+    lifelong = overrides.get("tasks", ONE_SHOT) == LIFELONG
+    overrides = {"goal_rule": STAY_RULE, **overrides}  # POGEMA's rules unless told otherwise
     horizon = overrides.pop("max_steps", None)
     chosen = policy_from(
         args.policy,
@@ -41,7 +42,7 @@ def eval_pogema(args: argparse.Namespace, overrides: dict[str, Any]) -> int:
         name=args.name,
         seed=args.seed,
         conflict_mode=args.conflict_mode,
-        env_overrides={**overrides, "tasks": "lifelong" if lifelong else "one_shot"},
+        env_overrides={**overrides, "tasks": LIFELONG if lifelong else ONE_SHOT},
     )
 
     def config_for(height: int, width: int, num_agents: int, max_steps: int) -> Any:

@@ -13,6 +13,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.env.config import TASK_MODES
 from poaql_dist.errors import UserError
 
 STAGES = ("train", "eval", "report")
@@ -51,15 +52,25 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
         raise UserError("--episodes-table3-100 must be >= 0")
     if args.workers < 0:
         raise UserError("--workers must be >= 0")
+    stages = tuple(s for s in (CARRY_OVER, *STAGES) if s in args.stage) if args.stage else STAGES
     extra = []
     for item in args.extra:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise UserError(f"--extra expects NAME=CHECKPOINT, got {item!r}")
-        if not Path(path).exists():
-            raise UserError(f"--extra {name}: {path}: no such checkpoint")
         if name in METHODS or name in ("greedy", "pibt", "random"):
             raise UserError(f"--extra: name {name!r} is taken by a method or planner")
+        if not Path(path).exists():
+            # Only the eval stage plays an extra. Carry-over and the report need its name
+            # alone (its rows come from the report's artifacts), so a committed report can be
+            # rendered again on a machine without the runs behind its extras.
+            if "eval" in stages:
+                raise UserError(f"--extra {name}: {path}: no such checkpoint")
+            print(
+                f"experiment: --extra {name}: {path} is not here; its rows are the ones "
+                "carried over",
+                file=sys.stderr,
+            )
         extra.append((name, path))
     names = tuple(n for n, _ in extra)
     beyond = _names(args.beyond, names, "--beyond (names of --extra checkpoints)")
@@ -69,7 +80,6 @@ def plan_from_args(args: argparse.Namespace):  # -> Plan (lazy import keeps --he
     if maps is not None and not maps.is_dir():
         print(f"experiment: {maps} not found; the real-map cases are skipped", file=sys.stderr)
         maps = None
-    stages = tuple(s for s in (CARRY_OVER, *STAGES) if s in args.stage) if args.stage else STAGES
     return Plan(
         root=Path(args.root),
         results=Path(args.results),
@@ -383,7 +393,7 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--tasks",
-        choices=["one_shot", "lifelong", "both"],
+        choices=[*TASK_MODES, "both"],
         default="both",
         help="pogema: one-shot (on_target nothing), lifelong (restart) or both (both)",
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING, Any
 
+from poaql_dist.env.config import CONFLICT_MODES, LIFELONG
 from poaql_dist.errors import UserError
 
 if TYPE_CHECKING:
@@ -52,8 +53,8 @@ def _instance_env(args: argparse.Namespace, chosen: ChosenPolicy) -> WarehouseEn
             raise UserError("--problem cannot be combined with --map or --scen")
         inst = read_problem(args.problem).instance()
         cfg = chosen.case_env(inst.height, inst.width, 0.0, inst.num_agents)
-        if cfg.tasks != "lifelong":  # a problem is a stream of tasks
-            cfg = dataclasses.replace(cfg, tasks="lifelong")
+        if cfg.tasks != LIFELONG:  # a problem is a stream of tasks
+            cfg = dataclasses.replace(cfg, tasks=LIFELONG)
         return WarehouseEnv(cfg, batch=1, source=fixed_source([inst]), autoreset=False)
     if args.scen:
         inst = load_scen(args.scen, num_agents=args.agents)
@@ -118,13 +119,14 @@ def add_render_parser(subparsers: Any) -> argparse.ArgumentParser:
         "render",
         help="animate one episode of a policy to a GIF (or a PNG still)",
         description="Run one episode and draw it: obstacles, agents coloured by status "
-        "(moving blue, loading orange, idle green), goals, and the step counter.",
+        "(moving blue, loading orange, idle green; under one-shot --set env.goal_rule=stay an "
+        "agent on its goal is green and the title counts them), goals, and the step counter.",
     )
     p.add_argument("--policy", default="pibt", help="random | greedy | pibt (pibt)")
     p.add_argument("--checkpoint", help="a trained checkpoint instead of --policy")
     p.add_argument(
         "--conflict-mode",
-        choices=["bans", "penalty", "pibt"],
+        choices=CONFLICT_MODES,
         default=None,
         help="conflict resolution (default: the checkpoint's own, bans for --policy)",
     )

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from poaql_dist.env import kernels, observation_spec
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import LIFELONG, ONE_SHOT, PIBT_MODE, STAY_RULE, EnvConfig
 from poaql_dist.env.distance_cache import DistanceCache, goal_distances
 from poaql_dist.env.distances import component_labels
 from poaql_dist.env.instance import Instance, InstanceError
@@ -209,6 +209,16 @@ class WarehouseEnv:
             np.arange(NUM_ACTIONS, dtype=np.int64), (b, n, NUM_ACTIONS)
         )
         self._all_envs = np.arange(b, dtype=np.int64)
+        self._rules = kernels.StepRules(
+            mode=self._mode,
+            loading_steps=config.loading_steps,
+            max_steps=config.horizon,
+            penalty=float(config.penalty),
+            pibt_rules=pibt_rules(config.pibt_lead, config.pibt_swap),
+            lifelong=config.tasks == LIFELONG,
+            stay=config.goal_rule == STAY_RULE,
+        )
+        self._state: kernels.StepState | None = None  # built by _step_state
 
     # ----------------------------------------------------------------------------------------
     @property
@@ -252,7 +262,7 @@ class WarehouseEnv:
         self.since[b] = 0
         self.t[b] = 0
         self.cost[b] = 0
-        if cfg.tasks == "lifelong":
+        if cfg.tasks == LIFELONG:
             labels = component_labels(inst.obstacles).reshape(-1)
             free = np.flatnonzero(labels >= 0)
             self._labels[b] = labels
@@ -261,9 +271,9 @@ class WarehouseEnv:
         self.active[b] = True
         self._attach_maps(b, inst)
         self.rng_state[b] = np.uint64(self.generators[b].integers(0, 2**63))
-        if cfg.conflict_mode == "pibt":  # drawn only here: the other modes' streams unchanged
+        if cfg.conflict_mode == PIBT_MODE:  # drawn only here: the other modes' streams unchanged
             self.tiebreak[b] = self.generators[b].random(cfg.num_agents)
-        if cfg.tasks == "lifelong":  # drawn last and only here: one-shot streams unchanged
+        if cfg.tasks == LIFELONG:  # drawn last and only here: one-shot streams unchanged
             n = cfg.num_agents
             seeds = self.generators[b].integers(0, 2**63, size=n).astype(np.uint64)
             self._task_rng[b * n : (b + 1) * n] = seeds
@@ -273,7 +283,7 @@ class WarehouseEnv:
     def _set_task_list(self, b: int, inst: Instance) -> None:
         """Env b's task list for this episode (none unless lifelong with `task_list`)."""
         tasks = inst.task_list
-        if tasks is None or self.config.tasks != "lifelong":
+        if tasks is None or self.config.tasks != LIFELONG:
             self._task_total[b] = 0
             return
         m = tasks.shape[0]
@@ -297,7 +307,7 @@ class WarehouseEnv:
             self.goals,
             self.status,
             self._valid,
-            cfg.goal_rule == "stay",
+            cfg.goal_rule == STAY_RULE,
         )
 
     def _observe(self, envs: np.ndarray, shift_history: bool) -> None:
@@ -406,15 +416,15 @@ class WarehouseEnv:
         proposed = np.asarray(actions, dtype=np.int64)
         if proposed.shape != self.status.shape:
             raise ValueError(f"actions must have shape {self.status.shape}, got {proposed.shape}")
-        if proposed.min() < 0 or proposed.max() >= NUM_ACTIONS:
+        # A guard against a policy's bad input, read from the masks valid_masks wrote.
+        bad = kernels.first_invalid_action(self._valid, self.active, proposed)
+        if bad == -2:
             raise ValueError("actions must lie in [0, 6)")
-        ok = np.take_along_axis(self._valid, proposed[..., None], axis=2)[..., 0]
-        bad = ~ok & self.active[:, None]
-        if bad.any():
-            b, i = np.argwhere(bad)[0]
+        if bad >= 0:
+            env_index, agent = divmod(int(bad), proposed.shape[1])
             raise ValueError(
-                f"invalid action {int(proposed[b, i])} for agent {i} of env {b} "
-                f"(valid: {np.flatnonzero(self._valid[b, i]).tolist()})"
+                f"invalid action {int(proposed[env_index, agent])} for agent {agent} of env "
+                f"{env_index} (valid: {np.flatnonzero(self._valid[env_index, agent]).tolist()})"
             )
         if rankings is None:
             ranking = self._proposal_first(proposed)
@@ -424,51 +434,11 @@ class WarehouseEnv:
                 raise ValueError(f"rankings must have shape {(*self.status.shape, NUM_ACTIONS)}")
             # The kernels index fixed-size tables by rank (PIBT keeps <= 5 cells an agent):
             # a row that is not a permutation would write past them.
-            if not (np.sort(ranking, axis=-1) == np.arange(NUM_ACTIONS)).all():
+            if not kernels.rankings_are_permutations(ranking):
                 raise ValueError("each rankings row must be a permutation of the six actions")
-        kernels.step_kernel(
-            self._mode,
-            cfg.loading_steps,
-            cfg.horizon,
-            float(cfg.penalty),
-            self.obstacles,
-            self.count,
-            self.pos,
-            self.goals,
-            self.status,
-            self.load_count,
-            self.t,
-            self.cost,
-            self.active,
-            self._valid,
-            proposed,
-            ranking,
-            self.rng_state,
-            self._act,
-            self._rew,
-            self._term,
-            self._trunc,
-            self._passes,
-            self._cell_scratch,
-            self.tiebreak,
-            self.goal_maps,
-            pibt_rules(cfg.pibt_lead, cfg.pibt_swap),
-            cfg.tasks == "lifelong",
-            cfg.goal_rule == "stay",
-            self._labels,
-            self._free_cells,
-            self._num_free,
-            self._task_rng,
-            self.tasks_done,
-            self.since,
-            self._task_done,
-            self._task_list,
-            self._task_total,
-            self._task_wrap,
-            self._task_next,
-        )
+        kernels.step_kernel(self._rules, self._step_state(), proposed, ranking)
         task_done = self._task_done.copy()
-        if cfg.tasks == "lifelong":  # new goals: their distance maps (observations, PIBT rules)
+        if cfg.tasks == LIFELONG:  # new goals: their distance maps (observations, PIBT rules)
             for b in np.flatnonzero(task_done.any(axis=1) & self.active):
                 self._new_goal_maps(int(b), np.flatnonzero(task_done[b]))
         executed = self._act.astype(np.int8)
@@ -505,6 +475,54 @@ class WarehouseEnv:
             task_done=task_done,
         )
 
+    def _step_state(self) -> kernels.StepState:
+        """The arrays the step kernel reads and writes, kept between steps. Each is allocated
+        once and written in place, except the task list and the distance cache's table, which
+        are replaced when they grow: the structure is rebuilt when one of those two was."""
+        state = self._state
+        if (
+            state is not None
+            and state.task_list is self._task_list
+            and state.goal_table is self.distance_cache.table
+        ):
+            return state
+        table, cells, rows = self.goal_maps
+        self._state = kernels.StepState(
+            obstacles=self.obstacles,
+            agent_count=self.count,
+            pos=self.pos,
+            goals=self.goals,
+            status=self.status,
+            load_count=self.load_count,
+            t=self.t,
+            cost=self.cost,
+            active=self.active,
+            valid=self._valid,
+            rng_state=self.rng_state,
+            tiebreak=self.tiebreak,
+            since=self.since,
+            tasks_done=self.tasks_done,
+            goal_table=table,
+            goal_cells=cells,
+            goal_rows=rows,
+            labels=self._labels,
+            free_cells=self._free_cells,
+            num_free=self._num_free,
+            task_rng=self._task_rng,
+            task_list=self._task_list,
+            task_total=self._task_total,
+            task_wrap=self._task_wrap,
+            task_next=self._task_next,
+            scratch=self._cell_scratch,
+            act_out=self._act,
+            reward_out=self._rew,
+            terminated=self._term,
+            truncated=self._trunc,
+            passes_out=self._passes,
+            task_done_out=self._task_done,
+        )
+        return self._state
+
     def _proposal_first(self, proposed: np.ndarray) -> np.ndarray:
         # Rank the proposal first, then the others by index: a stable sort on "is not proposed".
         key = np.arange(NUM_ACTIONS) != proposed[..., None]
@@ -516,7 +534,7 @@ class WarehouseEnv:
         # least one task in the horizon, so no agent stayed frozen).
         done = self.tasks_done[b, :k] >= 1
         cost = self.cost[b, :k]
-        pogema = self.config.goal_rule == "stay" and self.config.tasks == "one_shot"
+        pogema = self.config.goal_rule == STAY_RULE and self.config.tasks == ONE_SHOT
         return EpisodeStats(
             env_index=b,
             length=int(self.t[b]),

@@ -6,13 +6,41 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Final, Literal, get_args
 
-from poaql_dist.env.rules import CONFLICT_MODES, GOAL_RULES
+# The rule names of the env's string keys, typed once. They stay plain strings (Literal
+# types, not enums) so that saved configs, checkpoints, wire metadata and parquet rows hold
+# the same bytes as before; compare with the constants, never with a spelled-out string.
 
-# Readings of the penalty rule for several movers into one free cell (docs/env.md).
-PENALTY_RULES = ("all_stop", "one_mover")
-TASK_MODES = ("one_shot", "lifelong")
+TaskMode = Literal["one_shot", "lifelong"]
+"""env.tasks: `one_shot` (the paper: one task per agent) or `lifelong` (a new task on each
+completion; docs/env.md "Lifelong tasks")."""
+ONE_SHOT: Final = "one_shot"
+LIFELONG: Final = "lifelong"
+TASK_MODES: tuple[TaskMode, ...] = get_args(TaskMode)
+
+GoalRule = Literal["load", "stay"]
+"""env.goal_rule, what reaching the goal does (docs/env.md "Goal rules: load and stay"): `load`
+(the paper: `loading_steps` loads on the goal complete the task, then the agent is idle) or
+`stay` (POGEMA's rules: no loading; one-shot, an agent keeps its goal and the episode succeeds
+when all stand on theirs at once; lifelong, a task is done on arrival)."""
+LOAD_RULE: Final = "load"
+STAY_RULE: Final = "stay"
+GOAL_RULES: tuple[GoalRule, ...] = get_args(GoalRule)
+
+ConflictMode = Literal["bans", "penalty", "pibt"]
+"""env.conflict_mode: the paper's bans, the PRIMAL-style penalty or the CS-PIBT shield."""
+BANS_MODE: Final = "bans"
+PENALTY_MODE: Final = "penalty"
+PIBT_MODE: Final = "pibt"
+CONFLICT_MODES: tuple[ConflictMode, ...] = get_args(ConflictMode)
+
+PenaltyRule = Literal["all_stop", "one_mover"]
+"""env.penalty_rule: readings of the penalty rule for several movers into one free cell
+(docs/env.md)."""
+ALL_STOP: Final = "all_stop"
+ONE_MOVER: Final = "one_mover"
+PENALTY_RULES: tuple[PenaltyRule, ...] = get_args(PenaltyRule)
 
 # The keys of one `env.instances` entry.
 SOURCE_KEYS = ("weight", "map_file", "size", "density", "agents", "problem")
@@ -179,12 +207,12 @@ class EnvConfig:
     """Consecutive load actions that complete a task (unused under goal_rule `stay`)."""
     max_steps: int = 0
     """Truncation horizon; 0 means 10 x width (the paper's episode length)."""
-    conflict_mode: str = "bans"
+    conflict_mode: ConflictMode = BANS_MODE
     """`bans` (the paper's coordination loop), `penalty` (PRIMAL-style forced stop) or `pibt`
     (the CS-PIBT shield: PIBT over each agent's ranking, docs/env.md)."""
     penalty: float = -5.0
     """Reward added once per step to an agent forced to stop in `penalty` mode."""
-    penalty_rule: str = "all_stop"
+    penalty_rule: PenaltyRule = ALL_STOP
     """How `penalty` mode treats several movers that want the same free cell: `all_stop` (the
     paper's text: all of them stop) or `one_mover` (one, drawn by the env's seeded generator,
     goes; the others stop, as in PRIMAL and DHC). Swaps and moves into the cell of an agent
@@ -199,12 +227,12 @@ class EnvConfig:
     would trap it in a dead end, the pusher steps back and pulls it out instead, and an idle
     agent pushed by a moving one steps out of that agent's way (docs/env.md). Ignored by the
     other modes."""
-    tasks: str = "one_shot"
+    tasks: TaskMode = ONE_SHOT
     """`one_shot` (the paper: one task per agent, then idle; the episode ends when all are
     done) or `lifelong` (an agent that completes its task gets the next at once, a goal drawn
     uniformly over the free cells of its component; the episode ends at the horizon only, and
     throughput, tasks completed per step, is the figure; docs/env.md)."""
-    goal_rule: str = "load"
+    goal_rule: GoalRule = LOAD_RULE
     """What reaching the goal does: `load` (the paper: `loading_steps` loads on the goal
     complete the task, then the agent is idle) or `stay` (POGEMA's rules: no loading; one-shot,
     an agent keeps its goal, may be pushed off and must come back, and the episode succeeds

@@ -12,6 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from poaql_dist.env import kernels
+from poaql_dist.env.config import ALL_STOP, PENALTY_MODE
 from poaql_dist.env.pibt_kernels import pibt_rules
 
 
@@ -102,7 +103,7 @@ def resolve_penalty(
     proposed: np.ndarray,
     ranking: np.ndarray,
     grid_shape: tuple[int, int],
-    rule: str = "all_stop",
+    rule: str = ALL_STOP,
     rng_state: int = 0,
 ) -> Resolution:
     """PRIMAL/DHC-style resolution: every mover (a move action) in a conflict is forced to stop
@@ -113,7 +114,7 @@ def resolve_penalty(
     mover, drawn from the splitmix64 `rng_state`, take a cell that only movers want. Swaps and
     moves into a staying agent's cell are stopped under both rules.
     """
-    mode = kernels.conflict_mode_code("penalty", rule)
+    mode = kernels.conflict_mode_code(PENALTY_MODE, rule)
     return _resolve(mode, positions, statuses, valid, proposed, ranking, grid_shape, rng_state)
 
 

@@ -13,9 +13,12 @@ Array conventions: B envs, N agents, H x W grid, F = field of view, P = history 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
+from poaql_dist.env.config import ALL_STOP, BANS_MODE, ONE_MOVER, PENALTY_MODE, PIBT_MODE
 from poaql_dist.env.pibt_kernels import resolve_pibt
 from poaql_dist.env.rules import (
     ACTION_DELTAS,
@@ -62,16 +65,88 @@ def _rand_below(state: np.ndarray, b: int, n: int) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-def conflict_mode_code(conflict_mode: str, penalty_rule: str = "all_stop") -> int:
+def conflict_mode_code(conflict_mode: str, penalty_rule: str = ALL_STOP) -> int:
     """The `mode` argument of the kernels: 0 bans, 1 penalty all_stop, 2 penalty one_mover,
     3 pibt (the penalty rule is ignored under bans and pibt)."""
-    if conflict_mode == "bans":
+    if conflict_mode == BANS_MODE:
         return 0
-    if conflict_mode == "penalty" and penalty_rule in ("all_stop", "one_mover"):
-        return 1 if penalty_rule == "all_stop" else 2
-    if conflict_mode == "pibt":
+    if conflict_mode == PENALTY_MODE and penalty_rule in (ALL_STOP, ONE_MOVER):
+        return 1 if penalty_rule == ALL_STOP else 2
+    if conflict_mode == PIBT_MODE:
         return 3
     raise ValueError(f"unknown conflict mode {conflict_mode!r} / penalty rule {penalty_rule!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# The step kernel's inputs travel as two NamedTuples rather than a long row of positional
+# arguments, so that every array is named where it is built (WarehouseEnv) and where it is read.
+# Numba passes a NamedTuple of arrays into an @njit function as a heterogeneous tuple, its
+# fields read by name, and caches functions that take one (a jitclass could not be cached; a
+# structured array cannot hold arrays of different shapes). Both classes must stay in this
+# file: the cached code reads a field by its position, and the cache is dropped only when the
+# file of the kernel changes, so a field reordered in another file would be read at its old
+# position.
+class StepRules(NamedTuple):
+    """The step's fixed rules, from the env's config."""
+
+    mode: int
+    """`conflict_mode_code`: 0 bans, 1 penalty all_stop, 2 penalty one_mover, 3 pibt."""
+    loading_steps: int
+    max_steps: int
+    """The horizon."""
+    penalty: float
+    """Added to the reward of an agent that penalty mode stopped."""
+    pibt_rules: int
+    """PIBT's optional rules (`pibt_kernels.pibt_rules`)."""
+    lifelong: bool
+    """env.tasks is `lifelong`."""
+    stay: bool
+    """env.goal_rule is `stay`."""
+
+
+class StepState(NamedTuple):
+    """Every array the step kernel reads or writes, B envs x N agents (`step_kernel`)."""
+
+    obstacles: np.ndarray  # bool [B, H, W]
+    agent_count: np.ndarray  # int64 [B]: agents of each env's episode (slots 0..count-1)
+    pos: np.ndarray  # int64 [B, N, 2]
+    goals: np.ndarray  # int64 [B, N, 2]
+    status: np.ndarray  # int8 [B, N]
+    load_count: np.ndarray  # int8 [B, N]
+    t: np.ndarray  # int64 [B]: steps of the episode so far
+    cost: np.ndarray  # int64 [B, N]
+    active: np.ndarray  # bool [B]
+    valid: np.ndarray  # bool [B, N, 6]: the masks of the current state (`valid_masks`)
+    rng_state: np.ndarray  # uint64 [B]: each env's conflict-rule generator
+    tiebreak: np.ndarray  # float64 [B, N]: PIBT's priority tie-breaks
+    since: np.ndarray  # int64 [B, N]: steps since each agent's task began
+    tasks_done: np.ndarray  # int64 [B, N]
+    # The agents' BFS distance maps (env/distance_cache.py): table int16 [S, F], cells
+    # int32 [B, H*W], rows int32 [B, N].
+    goal_table: np.ndarray
+    goal_cells: np.ndarray
+    goal_rows: np.ndarray
+    # Lifelong goals drawn at random: component labels int32 [B, H*W] (-1 on obstacles),
+    # free cells int64 [B, H*W], how many int64 [B], each agent's stream uint64 [B*N].
+    labels: np.ndarray
+    free_cells: np.ndarray
+    num_free: np.ndarray
+    task_rng: np.ndarray
+    # Lifelong goals from a task list: flat cells int64 [B, M], its length int64 [B] (0: no
+    # list), whether it wraps bool [B], the tasks each agent was given int64 [B, N].
+    task_list: np.ndarray
+    task_total: np.ndarray
+    task_wrap: np.ndarray
+    task_next: np.ndarray
+    scratch: np.ndarray  # int64 [2, H*W] of -1, returned to -1
+    # Written: resolved actions int64 [B, N], rewards float32 [B, N], terminated and
+    # truncated bool [B], conflict-loop passes int64 [B], tasks completed bool [B, N].
+    act_out: np.ndarray
+    reward_out: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    passes_out: np.ndarray
+    task_done_out: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -108,6 +183,41 @@ def valid_masks(
             out[b, i, LOAD] = (
                 not stay and s == MOVING and r == goals[b, i, 0] and c == goals[b, i, 1]
             )
+
+
+@njit(cache=True)
+def first_invalid_action(valid: np.ndarray, active: np.ndarray, proposed: np.ndarray) -> int:
+    """A step's guard against a policy's bad proposals, read from the masks `valid_masks`
+    wrote (valid [B,N,6], active [B], proposed [B,N]): -2 if some proposal lies outside
+    [0, 6), else the flat index b * N + i of the first agent of an active env (in row-major
+    order) whose proposal its mask forbids, else -1."""
+    nb, n = proposed.shape[0], proposed.shape[1]
+    for b in range(nb):
+        for i in range(n):
+            if proposed[b, i] < 0 or proposed[b, i] >= NUM_ACTIONS:
+                return -2
+    for b in range(nb):
+        if active[b]:
+            for i in range(n):
+                if not valid[b, i, proposed[b, i]]:
+                    return b * n + i
+    return -1
+
+
+@njit(cache=True)
+def rankings_are_permutations(ranking: np.ndarray) -> bool:
+    """Whether every row of ranking [B,N,6] is a permutation of the six actions (the kernels
+    index fixed-size tables by rank: PIBT keeps <= 5 cells an agent)."""
+    seen = np.zeros(NUM_ACTIONS, dtype=np.bool_)
+    for b in range(ranking.shape[0]):
+        for i in range(ranking.shape[1]):
+            seen[:] = False
+            for k in range(NUM_ACTIONS):
+                a = ranking[b, i, k]
+                if a < 0 or a >= NUM_ACTIONS or seen[a]:
+                    return False
+                seen[a] = True
+    return True
 
 
 @njit(cache=True)
@@ -330,143 +440,87 @@ def resolve_env(
 
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
-def _next_goal(
-    b: int,
-    i: int,
-    width: int,
-    pos: np.ndarray,
-    goals: np.ndarray,
-    labels: np.ndarray,
-    free_cells: np.ndarray,
-    num_free: np.ndarray,
-    task_rng: np.ndarray,
-) -> None:
+def _next_goal(b: int, i: int, width: int, s: StepState) -> None:
     """Lifelong: agent i of env b gets a new goal, uniform over the free cells of its own
     component other than its cell (rejection from all free cells of the env: its component is
     the env's largest, or at least two cells, since its first goal was reachable). The draw
     comes from the agent's own stream (task_rng [B*N], flat), so its k-th goal is the same
     whatever the policy did before it: every policy plays the same task streams."""
-    here = pos[b, i, 0] * width + pos[b, i, 1]
-    comp = labels[b, here]
-    slot = b * pos.shape[1] + i
+    here = s.pos[b, i, 0] * width + s.pos[b, i, 1]
+    comp = s.labels[b, here]
+    slot = b * s.pos.shape[1] + i
     while True:
-        c = free_cells[b, _rand_below(task_rng, slot, num_free[b])]
-        if c != here and labels[b, c] == comp:
-            goals[b, i, 0] = c // width
-            goals[b, i, 1] = c % width
+        c = s.free_cells[b, _rand_below(s.task_rng, slot, s.num_free[b])]
+        if c != here and s.labels[b, c] == comp:
+            s.goals[b, i, 0] = c // width
+            s.goals[b, i, 1] = c % width
             return
 
 
 @njit(cache=True)
-def _next_listed_goal(
-    b: int,
-    i: int,
-    width: int,
-    team: int,
-    goals: np.ndarray,
-    task_list: np.ndarray,
-    task_total: np.ndarray,
-    task_wrap: np.ndarray,
-    task_next: np.ndarray,
-) -> bool:
+def _next_listed_goal(b: int, i: int, width: int, team: int, s: StepState) -> bool:
     """Lifelong with a task list (a LoRR problem, docs/env.md "LoRR problems"): agent i of a
     team of `team` takes its next task round robin, entry task_next[b, i] * team + i of env
     b's list (task_list [B, M] flat cells, task_total [B] its length), taken modulo the length
     where task_wrap[b] (LoRR's `roundrobin`). False when the agent's stream has ended (past
     the list's end without wrap): it keeps its goal and gets no task."""
-    j = task_next[b, i] * team + i
-    if j >= task_total[b]:
-        if not task_wrap[b]:
+    j = s.task_next[b, i] * team + i
+    if j >= s.task_total[b]:
+        if not s.task_wrap[b]:
             return False
-        j %= task_total[b]
-    c = task_list[b, j]
-    goals[b, i, 0] = c // width
-    goals[b, i, 1] = c % width
-    task_next[b, i] += 1
+        j %= s.task_total[b]
+    c = s.task_list[b, j]
+    s.goals[b, i, 0] = c // width
+    s.goals[b, i, 1] = c % width
+    s.task_next[b, i] += 1
     return True
 
 
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
-def step_kernel(
-    mode: int,
-    loading_steps: int,
-    max_steps: int,
-    penalty: float,
-    obstacles: np.ndarray,
-    count: np.ndarray,
-    pos: np.ndarray,
-    goals: np.ndarray,
-    status: np.ndarray,
-    load_count: np.ndarray,
-    t: np.ndarray,
-    cost: np.ndarray,
-    active: np.ndarray,
-    valid: np.ndarray,
-    proposed: np.ndarray,
-    ranking: np.ndarray,
-    rng_state: np.ndarray,
-    act_out: np.ndarray,
-    reward_out: np.ndarray,
-    terminated: np.ndarray,
-    truncated: np.ndarray,
-    passes_out: np.ndarray,
-    scratch: np.ndarray,
-    tiebreak: np.ndarray,
-    goal_maps: tuple[np.ndarray, np.ndarray, np.ndarray],
-    rules: int,
-    lifelong: bool,
-    stay: bool,
-    labels: np.ndarray,
-    free_cells: np.ndarray,
-    num_free: np.ndarray,
-    task_rng: np.ndarray,
-    tasks_done: np.ndarray,
-    since: np.ndarray,
-    task_done_out: np.ndarray,
-    task_list: np.ndarray,
-    task_total: np.ndarray,
-    task_wrap: np.ndarray,
-    task_next: np.ndarray,
-) -> None:
+def step_kernel(rules: StepRules, s: StepState, proposed: np.ndarray, ranking: np.ndarray) -> None:
     """Resolve, execute, update statuses and rewards for every active env (docs/semantics.md §3).
 
-    A task is complete after the last of its `loading_steps` loads: tasks_done [B,N] counts
-    it and task_done_out [B,N] marks it. In one-shot episodes the agent is then idle. With
-    `lifelong` (env.tasks, docs/env.md "Lifelong tasks") it is moving again at once, bound for
-    a goal drawn uniformly over the free cells of its component other than its own, from the
-    agent's own generator state (task_rng [B*N], seeded per episode by the env's generator;
-    labels [B,H*W] component ids, -1 on obstacles; free_cells [B,H*W] the free cells of env
-    b, num_free [B] how many), and the episode ends at the horizon only. goal_maps = (table,
-    cells [B,H*W], rows [B,N]): the agents' BFS distance maps (env/distance_cache.py). since
-    [B,N] counts the steps since each agent's task began (PIBT's priority, for `pibt`).
-    An env with a task list (task_total[b] > 0; `_next_listed_goal`) takes the next goal
-    from it instead, and an agent whose stream has ended is idle.
+    proposed [B, N] the proposed actions, each valid; ranking [B, N, 6] each row a permutation
+    of the actions, best first. The state `s` (`StepState`) is updated in place and its
+    `*_out`, `terminated` and `truncated` arrays written.
 
-    `stay` (env.goal_rule, docs/env.md "Goal rules: load and stay"): nobody loads and every
-    agent stays moving. Lifelong, a task is done the step its agent arrives on its goal. One
-    shot, an agent keeps its goal, tasks_done [B,N] reads 1 while it stands on it, the reward
+    A task is complete after the last of its `rules.loading_steps` loads: tasks_done counts
+    it and task_done_out marks it. In one-shot episodes the agent is then idle. With
+    `rules.lifelong` (env.tasks, docs/env.md "Lifelong tasks") it is moving again at once,
+    bound for a goal drawn uniformly over the free cells of its component other than its own,
+    from the agent's own generator state (task_rng, seeded per episode by the env's
+    generator), and the episode ends at the horizon only. An env with a task list
+    (task_total[b] > 0; `_next_listed_goal`) takes the next goal from it instead, and an agent
+    whose stream has ended is idle. since counts the steps since each agent's task began
+    (PIBT's priority, for `pibt`).
+
+    `rules.stay` (env.goal_rule, docs/env.md "Goal rules: load and stay"): nobody loads and
+    every agent stays moving. Lifelong, a task is done the step its agent arrives on its goal.
+    One shot, an agent keeps its goal, tasks_done reads 1 while it stands on it, the reward
     is -1 for a step that ends off it (0 on it), cost is POGEMA's per-agent cost (the step of
     its last arrival, or the steps so far while off), and the episode terminates at the first
     step where all stand on their goals. For the conflict rules an agent on its goal is idle.
 
-    `valid` must hold the masks of the current state. Inactive envs are left untouched (their
-    actions read as stop, rewards 0, flags False). Only the first count[b] agents of env b
-    exist: the conflict rules see those alone, and an empty slot stops with reward 0.
+    `s.valid` must hold the masks of the current state. Inactive envs are left untouched
+    (their actions read as stop, rewards 0, flags False). Only the first agent_count[b] agents
+    of env b exist: the conflict rules see those alone, and an empty slot stops with reward 0.
     """
-    nb, n = pos.shape[0], pos.shape[1]
-    width = obstacles.shape[2]
+    lifelong, stay = rules.lifelong, rules.stay
+    nb, n = s.pos.shape[0], s.pos.shape[1]
+    width = s.obstacles.shape[2]
+    pos, goals, status = s.pos, s.goals, s.status
     penalized = np.zeros(n, dtype=np.bool_)
     shield_status = np.empty(n, dtype=np.int8)  # the statuses the conflict rules see
     for b in range(nb):
-        terminated[b] = False
-        truncated[b] = False
-        k = count[b] if active[b] else 0
+        s.terminated[b] = False
+        s.truncated[b] = False
+        k = s.agent_count[b] if s.active[b] else 0
         for i in range(k, n):
-            act_out[b, i] = STOP
-            reward_out[b, i] = 0.0
-        if not active[b]:
-            passes_out[b] = 0
+            s.act_out[b, i] = STOP
+            s.reward_out[b, i] = 0.0
+        if not s.active[b]:
+            s.passes_out[b] = 0
             continue
         # Under `stay` an agent on its goal is shown to the conflict rules as idle: under pibt
         # it holds its cell unless pushed and plans after the agents off their goals, as
@@ -475,29 +529,29 @@ def step_kernel(
             shield_status[i] = status[b, i]
             if stay and pos[b, i, 0] == goals[b, i, 0] and pos[b, i, 1] == goals[b, i, 1]:
                 shield_status[i] = IDLE
-        passes_out[b] = resolve_env(
-            mode,
+        s.passes_out[b] = resolve_env(
+            rules.mode,
             pos[b, :k],
             shield_status[:k],
-            valid[b, :k],
+            s.valid[b, :k],
             proposed[b, :k],
             ranking[b, :k],
-            rng_state,
+            s.rng_state,
             b,
             width,
-            act_out[b, :k],
+            s.act_out[b, :k],
             penalized[:k],
-            scratch,
-            tiebreak[b, :k],
-            (goal_maps[0], goal_maps[1][b], goal_maps[2][b, :k]),
-            rules,
-            since[b, :k],
+            s.scratch,
+            s.tiebreak[b, :k],
+            (s.goal_table, s.goal_cells[b], s.goal_rows[b, :k]),
+            rules.pibt_rules,
+            s.since[b, :k],
         )
         all_done = True  # every agent idle (load), or on its goal (one-shot stay)
         for i in range(k):
-            a = act_out[b, i]
-            task_done_out[b, i] = False
-            since[b, i] += 1
+            a = s.act_out[b, i]
+            s.task_done_out[b, i] = False
+            s.since[b, i] += 1
             pos[b, i, 0] += _DELTAS[a, 0]
             pos[b, i, 1] += _DELTAS[a, 1]
             on_goal = pos[b, i, 0] == goals[b, i, 0] and pos[b, i, 1] == goals[b, i, 1]
@@ -506,23 +560,21 @@ def step_kernel(
             if a == LOAD or arrived:
                 if a == LOAD and status[b, i] == MOVING:
                     status[b, i] = LOADING
-                    load_count[b, i] = 1
+                    s.load_count[b, i] = 1
                 elif a == LOAD:
-                    load_count[b, i] += 1
-                if arrived or load_count[b, i] >= loading_steps:
-                    tasks_done[b, i] += 1
-                    task_done_out[b, i] = True
-                    if lifelong and task_total[b] == 0:
+                    s.load_count[b, i] += 1
+                if arrived or s.load_count[b, i] >= rules.loading_steps:
+                    s.tasks_done[b, i] += 1
+                    s.task_done_out[b, i] = True
+                    if lifelong and s.task_total[b] == 0:
                         status[b, i] = MOVING
-                        load_count[b, i] = 0
-                        since[b, i] = 0
-                        _next_goal(b, i, width, pos, goals, labels, free_cells, num_free, task_rng)
-                    elif lifelong and _next_listed_goal(
-                        b, i, width, k, goals, task_list, task_total, task_wrap, task_next
-                    ):
+                        s.load_count[b, i] = 0
+                        s.since[b, i] = 0
+                        _next_goal(b, i, width, s)
+                    elif lifelong and _next_listed_goal(b, i, width, k, s):
                         status[b, i] = MOVING
-                        load_count[b, i] = 0
-                        since[b, i] = 0
+                        s.load_count[b, i] = 0
+                        s.since[b, i] = 0
                     else:
                         status[b, i] = IDLE
             r = 0.0
@@ -532,31 +584,31 @@ def step_kernel(
                 # cost the step of the agent's last arrival while it stays there, else the
                 # steps so far (POGEMA's SoC term). At the horizon an agent that leaves its
                 # goal keeps its arrival: POGEMA resets one only on steps before the last.
-                was_on = tasks_done[b, i] > 0
-                tasks_done[b, i] = 1 if on_goal else 0
+                was_on = s.tasks_done[b, i] > 0
+                s.tasks_done[b, i] = 1 if on_goal else 0
                 if on_goal:
-                    since[b, i] = 0  # PIBT's priority restarts at the goal
+                    s.since[b, i] = 0  # PIBT's priority restarts at the goal
                     if not was_on:
-                        cost[b, i] = t[b] + 1
+                        s.cost[b, i] = s.t[b] + 1
                 else:
                     r = -1.0
                     all_done = False
-                    if not (was_on and t[b] + 1 >= max_steps):
-                        cost[b, i] = t[b] + 1
+                    if not (was_on and s.t[b] + 1 >= rules.max_steps):
+                        s.cost[b, i] = s.t[b] + 1
             elif status[b, i] == MOVING:
                 r = -1.0
-                cost[b, i] += 1
+                s.cost[b, i] += 1
                 all_done = False
             elif status[b, i] == LOADING:
                 all_done = False
             if penalized[i]:
-                r += penalty
-            reward_out[b, i] = r
+                r += rules.penalty
+            s.reward_out[b, i] = r
         for i in range(k, n):
-            task_done_out[b, i] = False
-        t[b] += 1
-        terminated[b] = all_done
-        truncated[b] = (not all_done) and t[b] >= max_steps
+            s.task_done_out[b, i] = False
+        s.t[b] += 1
+        s.terminated[b] = all_done
+        s.truncated[b] = (not all_done) and s.t[b] >= rules.max_steps
 
 
 # --------------------------------------------------------------------------------------------

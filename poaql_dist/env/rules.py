@@ -26,10 +26,5 @@ CELL_VALUES = np.array([0.0, 1.0, 0.3, 0.7, 2.0], dtype=np.float32)
 # Cell code an agent of each status shows in a view, indexed by status.
 STATUS_CELL_CODE = np.array([CELL_MOVING, CELL_LOADING, CELL_IDLE], dtype=np.uint8)
 
-CONFLICT_MODES = ("bans", "penalty", "pibt")
-
-# What reaching the goal does (env.goal_rule, docs/env.md "Goal rules: load and stay"): `load`
-# (the paper: `loading_steps` loads on the goal complete the task, then the agent is idle) or
-# `stay` (POGEMA's rules: no loading; one-shot, an agent keeps its goal and the episode
-# succeeds when all stand on theirs at once; lifelong, a task is done on arrival).
-GOAL_RULES = ("load", "stay")
+# The names of the env's rules (conflict modes, penalty rules, task modes, goal rules) are
+# typed once in env/config.py, beside the keys that take them.

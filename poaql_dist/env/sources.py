@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from poaql_dist.env.config import EnvConfig, SourceSpec
+from poaql_dist.env.config import LIFELONG, EnvConfig, SourceSpec
 from poaql_dist.env.distances import largest_component
 from poaql_dist.env.instance import Instance, InstanceError
 from poaql_dist.env.instances import cells_needed, random_instance
@@ -41,11 +41,17 @@ InstanceSource = Callable[[int, np.random.Generator], Instance]
 
 MOVINGAI_PREFIX = "movingai:"
 """`movingai:NAME` is NAME in `benchmark_maps_dir()`."""
+REPOSITORY = Path(__file__).resolve().parents[2]
+"""The folder that holds the `poaql_dist` package: the repository in a checkout. Saved
+configs name a map file inside it relative to it (`portable`), and a relative path that names
+no file from the current directory is looked up from here (`map_path`)."""
 
 
 def map_path(text: str) -> Path:
-    """The file a `map_file` value names: `movingai:NAME` in the benchmark maps folder (which
-    must exist), any other relative path from the current directory."""
+    """The file a `map_file` (or `problem`) value names: `movingai:NAME` in the benchmark maps
+    folder (which must exist); an absolute path as it is; a relative path from the current
+    directory, else, when it names nothing there, from `REPOSITORY` (saved configs name the
+    repository's files so, and so does a committed checkpoint's config)."""
     if text.startswith(MOVINGAI_PREFIX):
         root = benchmark_maps_dir()
         if not root.is_dir():
@@ -54,13 +60,24 @@ def map_path(text: str) -> Path:
                 f"(set $POAQL_MOVINGAI_DIR to the folder of the .map files)"
             )
         return root / text[len(MOVINGAI_PREFIX) :]
-    return Path(text)
+    path = Path(text)
+    if path.is_absolute() or path.exists() or not (REPOSITORY / path).exists():
+        return path
+    return REPOSITORY / path
 
 
-def _absolute(text: str) -> str:
-    """`text` with a relative path made absolute (Ray workers and --resume may run elsewhere);
-    `movingai:` names stay symbolic, so they resolve on each machine."""
-    return text if text.startswith(MOVINGAI_PREFIX) else os.path.abspath(text)
+def portable(text: str) -> str:
+    """How a resolved (and so a saved) config names the file `text` names, so that it reads
+    the same from any directory, and a run's or checkpoint's config.yaml names no path of the
+    machine it ran on where it need not: `movingai:NAME` as written (each machine resolves
+    it); a file inside `REPOSITORY` relative to it, in `/` form; any other file by its
+    absolute path (Ray workers and `--resume` may run in another directory). Idempotent."""
+    if text.startswith(MOVINGAI_PREFIX):
+        return text
+    path = map_path(text)
+    if path.resolve().is_relative_to(REPOSITORY):
+        return path.resolve().relative_to(REPOSITORY).as_posix()
+    return os.path.abspath(path)
 
 
 @functools.lru_cache(maxsize=32)
@@ -150,7 +167,7 @@ def _problem_source(spec: SourceSpec, where: str, cfg: EnvConfig) -> Source:
     from poaql_dist.env.lorr import read_problem  # here: only problem sources need it
 
     assert spec.problem is not None
-    if cfg.tasks != "lifelong":
+    if cfg.tasks != LIFELONG:
         raise InstanceError(f"{where}: a LoRR problem plays lifelong tasks: set env.tasks=lifelong")
     try:
         inst = read_problem(map_path(spec.problem)).instance()
@@ -219,8 +236,9 @@ def resolve_env(cfg: EnvConfig) -> EnvConfig:
 
     Reads and checks every map. A height or width left at its default gives way to the
     canvas; any other value that differs from it is an error (a value that equals the default
-    cannot be told from an unset one, so it gives way too). Relative map paths become absolute.
-    Idempotent: a resolved config resolves to itself.
+    cannot be told from an unset one, so it gives way too). Map paths become `portable`
+    (`movingai:` names and files of the repository as written from its root, other files
+    absolute). Idempotent: a resolved config resolves to itself.
     """
     sources = load_sources(cfg)
     if sources is None:
@@ -237,14 +255,14 @@ def resolve_env(cfg: EnvConfig) -> EnvConfig:
     instances = cfg.instances
     if instances is not None:
         instances = tuple(
-            dataclasses.replace(s, map_file=_absolute(s.map_file))
+            dataclasses.replace(s, map_file=portable(s.map_file))
             if s.map_file
-            else dataclasses.replace(s, problem=_absolute(s.problem))
+            else dataclasses.replace(s, problem=portable(s.problem))
             if s.problem
             else s
             for s in instances
         )
-    map_file = _absolute(cfg.map_file) if cfg.map_file else ""
+    map_file = portable(cfg.map_file) if cfg.map_file else ""
     return dataclasses.replace(cfg, height=h, width=w, map_file=map_file, instances=instances)
 
 

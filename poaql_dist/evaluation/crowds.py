@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.env.config import ONE_SHOT, TaskMode
 from poaql_dist.evaluation.cases import EvalCase, load_cases
 from poaql_dist.evaluation.jobs import run_in_processes
 
@@ -65,7 +66,7 @@ class CrowdJob:
     case: EvalCase
     episodes: int
     out: Path
-    tasks: str = "one_shot"
+    tasks: TaskMode = ONE_SHOT
     """env.tasks of every play (the lifelong experiment's plans say `lifelong`)."""
 
     @property
@@ -86,7 +87,7 @@ class CrowdPlan:
     cases: tuple[EvalCase, ...] = field(default_factory=tuple)
     only: tuple[str, ...] = ()
     """Run only the jobs of these plays (keys or policy names); all when empty."""
-    tasks: str = "one_shot"
+    tasks: TaskMode = ONE_SHOT
     """env.tasks put into every play (lifelong.py: `lifelong`)."""
 
     def jobs(self, only: bool = True) -> list[CrowdJob]:
@@ -127,7 +128,7 @@ def run_job(job: CrowdJob) -> tuple[str, float]:
         conflict_mode=p.mode,
         env_overrides={
             **dict(p.overrides),
-            **({"tasks": job.tasks} if job.tasks != "one_shot" else {}),
+            **({"tasks": job.tasks} if job.tasks != ONE_SHOT else {}),
         },
     )
     left: list[dict[str, Any]] = []

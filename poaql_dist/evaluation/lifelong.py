@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.env.config import LIFELONG
 from poaql_dist.evaluation import crowds
 from poaql_dist.evaluation.crowds import Play
 
@@ -43,4 +44,4 @@ def plan(**kw: Any) -> crowds.CrowdPlan:
     kw.setdefault("report", REPORT)
     kw.setdefault("artifacts", ARTIFACTS)
     kw.setdefault("episodes", 10)
-    return crowds.CrowdPlan(tasks="lifelong", **kw)
+    return crowds.CrowdPlan(tasks=LIFELONG, **kw)

@@ -12,6 +12,7 @@ from typing import Any
 
 import matplotlib
 
+from poaql_dist import metric_names as mn
 from poaql_dist.methods import POAQL
 
 matplotlib.use("Agg")
@@ -22,14 +23,14 @@ CRITERIA = (
     ("success_rate", "success rate"),
 )
 LEARNING_METRICS = (
-    "loss",
-    "loss_ego",
-    "loss_alt",
-    "epsilon",
-    "eval_complete_rate",
-    "eval_success_rate",
-    "eval_soc",
-    "wall_s",
+    mn.LOSS,
+    mn.LOSS_EGO,
+    mn.LOSS_ALT,
+    mn.EPSILON,
+    mn.EVAL_COMPLETE_RATE,
+    mn.EVAL_SUCCESS_RATE,
+    mn.EVAL_SOC,
+    mn.WALL_S,
 )
 _PAPER_METHOD = POAQL.paper_label  # the paper's method drawn as markers beside our bars
 
@@ -187,14 +188,14 @@ def plot_learning_curves(metrics_parquet: str | Path, out_png: str | Path) -> Pa
     import pyarrow.parquet as pq
 
     table = pq.read_table(metrics_parquet)
-    if "env_steps" not in table.column_names:
-        raise ValueError(f"{metrics_parquet}: no 'env_steps' column")
+    if mn.ENV_STEPS not in table.column_names:
+        raise ValueError(f"{metrics_parquet}: no {mn.ENV_STEPS!r} column")
 
     def column(name: str) -> np.ndarray:
         # Casting first turns nulls into NaN, whatever the column's stored type.
         return np.asarray(table.column(name).cast(pa.float64()).to_numpy(zero_copy_only=False))
 
-    steps = column("env_steps")
+    steps = column(mn.ENV_STEPS)
     series = []
     for name in LEARNING_METRICS:
         if name not in table.column_names:

@@ -16,9 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.env.config import LIFELONG, STAY_RULE, TASK_MODES
 from poaql_dist.evaluation import pogema_play
 
-TASKS = ("one_shot", "lifelong")
+TASKS = TASK_MODES
 REFERENCE_PLAYS = ("pibt", "greedy")
 """The reference planners every run plays, before the checkpoints."""
 CROWD = ("poaql-crowd", "checkpoints/poaql-crowd", (("pibt_lead", True), ("pibt_swap", True)))
@@ -130,12 +131,12 @@ def run_cell(cell: PogemaCell) -> tuple[str, float]:
     start = time.perf_counter()
     held = written_rows(cell.out)
     which = pogema_play.suite(cell.suite)
-    lifelong = cell.tasks == "lifelong"
+    lifelong = cell.tasks == LIFELONG
     chosen = policy_from(
         cell.play.policy,
         cell.play.checkpoint,
         name=cell.play.name,
-        env_overrides={"goal_rule": "stay", **dict(cell.play.overrides), "tasks": cell.tasks},
+        env_overrides={"goal_rule": STAY_RULE, **dict(cell.play.overrides), "tasks": cell.tasks},
     )
 
     def config_for(height: int, width: int, num_agents: int, max_steps: int) -> Any:

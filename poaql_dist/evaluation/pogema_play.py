@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from poaql_dist.env.batched import AgentObs, EpisodeStats, WarehouseEnv, fixed_source
-from poaql_dist.env.config import EnvConfig
+from poaql_dist.env.config import LIFELONG, ONE_SHOT, EnvConfig
 from poaql_dist.env.instance import Instance
 from poaql_dist.env.rules import ACTION_DELTAS, STOP
 from poaql_dist.errors import UserError
@@ -401,7 +401,7 @@ def evaluate_suite(
                     "map_name": map_name,
                     "agents": n,
                     "seed": seed,
-                    "tasks": "lifelong" if lifelong else "one_shot",
+                    "tasks": LIFELONG if lifelong else ONE_SHOT,
                     "goal_rule": config.goal_rule,
                     "conflict_mode": config.conflict_mode,
                     "horizon": steps,
@@ -461,7 +461,7 @@ def summary_markdown(summary: list[dict[str, Any]]) -> str:
     lines += [head, "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in summary:
         lines.append(
-            f"| {r['policy']} | {r['suite']}{' (lifelong)' if r['tasks'] == 'lifelong' else ''} "
+            f"| {r['policy']} | {r['suite']}{' (lifelong)' if r['tasks'] == LIFELONG else ''} "
             f"| {r['agents']} | {r['episodes']} | {_fmt(r['csr'], '.3f')} "
             f"| {_fmt(r['isr'], '.3f')} | {_fmt(r['soc'], '.1f')} | {_fmt(r['makespan'], '.1f')} "
             f"| {_fmt(r['avg_throughput'], '.3f')} | {r['blocked']} | {_fmt(r['wall_s'], '.2f')} |"

@@ -22,7 +22,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from poaql_dist.env.batched import EpisodeStats, WarehouseEnv, fixed_source
-from poaql_dist.env.config import EnvConfig, play_config
+from poaql_dist.env.config import (
+    ALL_STOP,
+    BANS_MODE,
+    LIFELONG,
+    ONE_SHOT,
+    STAY_RULE,
+    ConflictMode,
+    EnvConfig,
+    PenaltyRule,
+    play_config,
+)
 from poaql_dist.evaluation.cases import (
     EvalCase,
     case_instances,
@@ -110,8 +120,8 @@ def evaluate_case(
     *,
     policy_name: str | None = None,
     base_seed: int = 0,
-    conflict_mode: str = "bans",
-    penalty_rule: str = "all_stop",
+    conflict_mode: ConflictMode = BANS_MODE,
+    penalty_rule: PenaltyRule = ALL_STOP,
     unfinished: list[dict[str, Any]] | None = None,
     trail_window: int = 100,
     env: EnvConfig | None = None,
@@ -236,12 +246,12 @@ def _pogema_figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
     one-shot ones give POGEMA's ISR and CSR, the means over episodes (its SoC and makespan
     are the group's `soc` and `makespan`). Nothing for `load` groups, so their summaries
     keep their keys."""
-    if not rows or any(r.get("goal_rule") != "stay" for r in rows):
+    if not rows or any(r.get("goal_rule") != STAY_RULE for r in rows):
         return {}
     if any(r.get("isr") is None or r.get("csr") is None for r in rows):
-        return {"goal_rule": "stay"}
+        return {"goal_rule": STAY_RULE}
     return {
-        "goal_rule": "stay",
+        "goal_rule": STAY_RULE,
         "isr": _mean([r["isr"] for r in rows]),
         "csr": _mean([r["csr"] for r in rows]),
     }
@@ -250,7 +260,7 @@ def _pogema_figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def _task_figures(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Lifelong figures of a group: throughput (tasks per step, mean over episodes) and tasks
     per agent; the mode is `one_shot` for rows from before the column existed."""
-    mode = rows[0].get("tasks_mode") or "one_shot"
+    mode = rows[0].get("tasks_mode") or ONE_SHOT
     if any(r.get("tasks") is None for r in rows):
         return {"tasks_mode": mode, "throughput": math.nan, "tasks_per_agent": math.nan}
     return {
@@ -278,7 +288,7 @@ def summary_markdown(summary: list[dict[str, Any]]) -> str:
             f"{r0['agents']} agents, {r0['episodes']} episodes",
             "",
         ]
-        if all(r.get("tasks_mode") == "lifelong" for r in rows):
+        if all(r.get("tasks_mode") == LIFELONG for r in rows):
             lines += _lifelong_lines(rows)
             continue
         if all("csr" in r for r in rows):
@@ -353,7 +363,7 @@ def write_report(
     summary = summarize(table)
     (out / "summary.md").write_text(summary_markdown(summary))
     rows = [  # the paper's figures are under its own goal rule, `load`
-        {**_json_safe(r), "paper": {} if r.get("goal_rule") == "stay" else paper_figures_for(r)}
+        {**_json_safe(r), "paper": {} if r.get("goal_rule") == STAY_RULE else paper_figures_for(r)}
         for r in summary
     ]
     if env_record is not None:
@@ -372,8 +382,8 @@ def evaluate(
     *,
     batch: int | None = None,
     base_seed: int = 0,
-    conflict_mode: str = "bans",
-    penalty_rule: str = "all_stop",
+    conflict_mode: ConflictMode = BANS_MODE,
+    penalty_rule: PenaltyRule = ALL_STOP,
     diagnose: bool = False,
     env: EnvConfig | None = None,
     overrides: dict[str, Any] | None = None,

@@ -14,6 +14,8 @@ stood inside its field of view at the end. `kind` crosses two questions:
 - `goal in view` or `goal beyond view`: is the goal inside the agent's fov x fov square?
 
 An agent caught loading by the horizon is of kind `loading`: on its goal, a few steps short.
+Under one-shot `stay` nobody is ever idle: the rows are the agents not standing on their goal
+at the end (ISR's misses).
 
 `poaql eval --diagnose` writes these rows to `unfinished.parquet` beside `episodes.parquet`.
 """
@@ -28,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 
 from poaql_dist.env.batched import WarehouseEnv
+from poaql_dist.env.config import ONE_SHOT, STAY_RULE
 from poaql_dist.env.distances import bfs_distances
 from poaql_dist.env.rules import IDLE, LOADING
 
@@ -98,11 +101,17 @@ def unfinished_rows(
     case: str,
     first_episode: int = 0,
 ) -> list[dict[str, Any]]:
-    """Rows for the agents still moving in the finished envs of `env` (see module doc)."""
+    """Rows for the agents still moving in the finished envs of `env` (one-shot `stay`: off
+    their goal; see module doc)."""
     radius = env.config.radius
+    stay = env.config.goal_rule == STAY_RULE and env.config.tasks == ONE_SHOT
     rows: list[dict[str, Any]] = []
     for b in range(env.batch):
-        undone = np.flatnonzero(env.status[b] != IDLE)
+        if stay:
+            k = int(env.count[b])
+            undone = np.flatnonzero((env.pos[b, :k] != env.goals[b, :k]).any(-1))
+        else:
+            undone = np.flatnonzero(env.status[b] != IDLE)
         for i in undone:
             pos, goal = env.pos[b, i], env.goals[b, i]
             manhattan = int(np.abs(pos - goal).sum())

@@ -46,6 +46,13 @@ class EmitterSpec:
     tasks"): a window is cut at the step that completes the agent's task, whose reward (the
     next task's first -1) and everything after it are left out, and its bootstrap is 0, as
     in a one-shot episode where the agent would now be idle."""
+    returns_end_on_goal: bool = False
+    """One-shot `stay` (`train.returns_end_on_goal`, docs/learning.md "One-shot stay"): a
+    window is cut at the first step that ends with the agent on its goal; that step's reward
+    counts, nothing after it does, and its bootstrap is 0. An agent's values are then its cost
+    to reach its goal, as under `load`, instead of the off-goal steps until the whole team
+    stands on its goals, which have no bound when it never does. POAQL then emits no egoistic
+    sample of an agent standing on its goal at t (pairs with it as j stay)."""
     learn_proposed: bool = False
     """Learn the proposed action instead of the executed one (conflict mode `penalty`, see
     docs/learning.md): the -5 belongs to the move that caused the conflict. Recording the
@@ -65,6 +72,8 @@ class SampleEmitter:
         self.greedy = np.zeros((self.slots, b, n), np.int8)
         self.reward = np.zeros((self.slots, b, n), np.float32)
         self.task_done = np.zeros((self.slots, b, n), np.bool_)
+        self.on_goal = np.zeros((self.slots, b, n), np.bool_)
+        """Whether the step of each slot ended with the agent on its goal (returns_end_on_goal)."""
         self.step = np.zeros(b, np.int64)  # steps executed in the current episode
         self._store_obs(np.arange(b), first_obs)
 
@@ -89,6 +98,8 @@ class SampleEmitter:
         self.greedy[slot, b_all] = greedy
         self.reward[slot, b_all] = res.rewards
         self.task_done[slot, b_all] = False if res.task_done is None else res.task_done
+        if spec.returns_end_on_goal:
+            self.on_goal[slot, b_all] = _on_goal_after(res)
         parts: list[tuple[EgoSamples | None, AltSamples | None]] = []
 
         # Full windows: t = u - T, bootstrapping from (O^u, A^u) in the ring.
@@ -161,6 +172,13 @@ class SampleEmitter:
             cut = done.any(1)
             agent_steps = np.where(cut, done.argmax(1), agent_steps)
             agent_discount = np.where(cut, 0.0, agent_discount).astype(np.float32)
+        if spec.returns_end_on_goal:  # cut after the first step that ends on the goal
+            arrived = (
+                self.on_goal[r_slots, envs[:, None]] & (k[None, :] < steps[:, None])[..., None]
+            )
+            cut = arrived.any(1)
+            agent_steps = np.where(cut, arrived.argmax(1) + 1, agent_steps)
+            agent_discount = np.where(cut, 0.0, agent_discount).astype(np.float32)
         rewards = np.where(k[None, :, None] < agent_steps[:, None, :], rewards, 0.0)
         if spec.team_reward:
             rewards = np.repeat(rewards.sum(-1, keepdims=True), self.agents, -1)
@@ -183,6 +201,10 @@ class SampleEmitter:
         # IQL learns every agent, but not the empty slots of an episode with fewer agents than
         # the env has slots (their position is (-1, -1); docs/env.md, "Agent slots").
         ego_mask = rec.position[..., 0] >= 0 if spec.all_statuses else moving
+        if spec.returns_end_on_goal and not spec.all_statuses:
+            # An agent on its goal at t: no target ever bootstraps from its values (every
+            # window reaching it was cut), and the shield holds it: nothing to learn there.
+            ego_mask = ego_mask & (rec.goal_offset != 0).any(-1)
         w_idx, i_idx = np.nonzero(ego_mask)
         ego = EgoSamples(
             obs=rec.select(w_idx, i_idx),
@@ -216,3 +238,13 @@ class SampleEmitter:
             next_action=next_action.astype(np.int8),
         )
         return ego, alt
+
+
+def _on_goal_after(res: StepResult) -> np.ndarray:
+    """bool [B, N]: the agents standing on their goal after the step (goal offset (0, 0)), read
+    from the final observation where an env ended (its `obs` is then the next episode's)."""
+    offset = res.obs.goal_offset
+    if res.final_obs is not None:
+        ended = res.terminated | res.truncated
+        offset = np.where(ended[:, None, None], res.final_obs.goal_offset, offset)
+    return (offset == 0).all(-1)

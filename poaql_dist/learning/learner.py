@@ -16,6 +16,7 @@ from poaql_dist.learning.learner_group import GradientBuckets, GradientSync
 from poaql_dist.learning.losses import LOSSES, Metrics
 from poaql_dist.learning.precision import compute_dtype, mixed_precision, name_of
 from poaql_dist.learning.samples import AltSamples, EgoSamples
+from poaql_dist.metric_names import LOSS
 from poaql_dist.policies.qmodel import QModel
 
 
@@ -157,7 +158,7 @@ class Learner:
         self.updates += 1
         if self.updates % self.cfg.train.target_update == 0:
             self.target.load_state_dict(self.online.state_dict())
-        metrics["loss"] = loss.item()
+        metrics[LOSS] = loss.item()
         return UpdateResult(Outcome.STEPPED, metrics)
 
     def _average(self, loss: torch.Tensor, stop: bool) -> tuple[torch.Tensor, bool]:

@@ -19,6 +19,7 @@ from poaql_dist.learning.targets import (
     independent_target,
     vdn_target,
 )
+from poaql_dist.metric_names import LOSS_ALT, LOSS_EGO
 from poaql_dist.policies.features import AgentRecord, Inputs, to_tensor
 from poaql_dist.policies.qmodel import QModel, padded_rows, take_rows
 
@@ -64,7 +65,7 @@ def poaql_loss(
         qn = _at(q_ego_n, ego.next_action)
         y = egoistic_target(_t(ego.ret, dev), disc, qn, xn.moving)
     loss_ego = F.mse_loss(q, y)
-    metrics = {"loss_ego": loss_ego.item(), "q_ego": q.mean().item()}
+    metrics = {LOSS_EGO: loss_ego.item(), "q_ego": q.mean().item()}
     loss = loss_ego
     if pairs is not None:
         radius = online.radius
@@ -85,7 +86,7 @@ def poaql_loss(
             )
         loss_alt = F.mse_loss(qa, ya)
         loss = loss + loss_alt
-        metrics.update(loss_alt=loss_alt.item(), q_alt=qa.mean().item())
+        metrics.update({LOSS_ALT: loss_alt.item(), "q_alt": qa.mean().item()})
     return loss, metrics
 
 
@@ -123,7 +124,7 @@ def iql_loss(
         qn = _at(target.ego(target.inputs(ego.next_obs)), ego.next_action)
         y = independent_target(_t(ego.ret, dev), _t(ego.discount, dev), qn)
     loss = F.mse_loss(q, y)
-    return loss, {"loss_ego": loss.item(), "q_ego": q.mean().item()}
+    return loss, {LOSS_EGO: loss.item(), "q_ego": q.mean().item()}
 
 
 def _flat(rec: AgentRecord) -> AgentRecord:
@@ -142,7 +143,7 @@ def vdn_loss(
         qn = _at(target.ego(target.inputs(_flat(ego.next_obs))), ego.next_action.reshape(-1))
         y = vdn_target(_t(ego.ret, dev), _t(ego.discount, dev), qn.reshape(s, n))
     loss = F.mse_loss(q_tot, y)
-    return loss, {"loss_ego": loss.item(), "q_tot": q_tot.mean().item()}
+    return loss, {LOSS_EGO: loss.item(), "q_tot": q_tot.mean().item()}
 
 
 # Keyed by `Method.loss` (poaql_dist/methods.py): the penalty variants share POAQL's and IQL's.

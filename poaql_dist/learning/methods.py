@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from poaql_dist.config import Config
+from poaql_dist.env.config import LIFELONG, PENALTY_MODE
 from poaql_dist.learning.emitter import EmitterSpec
 
 
@@ -17,6 +18,7 @@ def emitter_spec(cfg: Config) -> EmitterSpec:
         altruistic=m.altruistic,
         joint=m.joint,
         bootstrap_greedy=t.bootstrap == "greedy",
-        learn_proposed=cfg.env.conflict_mode == "penalty",
-        lifelong=cfg.env.tasks == "lifelong",
+        learn_proposed=cfg.env.conflict_mode == PENALTY_MODE,
+        lifelong=cfg.env.tasks == LIFELONG,
+        returns_end_on_goal=t.returns_end_on_goal,
     )

@@ -68,9 +68,13 @@ class RingBuffer:
             arrays = [a[-self.capacity :] for a in arrays]
             self.inserted += n - self.capacity
             n = self.capacity
-        idx = (self.cursor + np.arange(n)) % self.capacity
+        # Slots cursor .. cursor + n - 1 modulo capacity: at most two slice writes, the one
+        # copy a sample makes in a shard (a decoded chunk's arrays are views of the message).
+        first = min(n, self.capacity - self.cursor)
         for store, a in zip(self.storage, arrays, strict=True):
-            store[idx] = a
+            store[self.cursor : self.cursor + first] = a[:first]
+            if first < n:  # wrapped past the end
+                store[: n - first] = a[first:]
         self.cursor = int((self.cursor + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
         self.inserted += n

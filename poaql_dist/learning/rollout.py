@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from poaql_dist.config import Config
+from poaql_dist.config import Config, TrainConfig
 from poaql_dist.env.batched import AgentObs, EpisodeStats, WarehouseEnv
 from poaql_dist.learning.emitter import SampleEmitter
 from poaql_dist.learning.learner import load_weights
@@ -16,6 +16,27 @@ from poaql_dist.learning.methods import emitter_spec
 from poaql_dist.learning.samples import AltSamples, EgoSamples, concat
 from poaql_dist.policies.pibt import PIBTPolicy
 from poaql_dist.policies.qmodel import LearnedPolicy, QModel
+
+
+def epsilon_at(train: TrainConfig, env_steps: int) -> float:
+    """The exploration rate after `env_steps` env steps: train.epsilon_start, less
+    train.epsilon_decay per env step, never below train.epsilon_end (the one schedule: the
+    driver sets it, the coordinator and a fresh rollout start at it)."""
+    return max(train.epsilon_end, train.epsilon_start - train.epsilon_decay * env_steps)
+
+
+# Worker ids. The runtime (the driver, the supervisor, the coordinator's worker table, the status
+# page, workers.json) counts Ray's rollout workers from 0: its worker index. A chunk carries a
+# worker id (`Chunk.worker`, the wire's `meta.worker`, the replay's per-sender counters) that
+# also seeds its rollout, counted from 1 so that 0 stays the serial mode's one rollout; chunks
+# in replay snapshots and tests hold those ids. `chunk_worker_id` is the one place the two meet.
+SERIAL_WORKER_ID = 0
+"""The worker id of the serial mode's rollout (its chunks and its seed)."""
+
+
+def chunk_worker_id(worker_index: int) -> int:
+    """The worker id of Ray rollout worker `worker_index` (0-based): `worker_index + 1`."""
+    return worker_index + 1
 
 
 @dataclass
@@ -28,11 +49,14 @@ class Chunk:
     episodes: list[EpisodeStats] = field(default_factory=list)
     policy_version: int = -1
     act_seconds: float = 0.0
-    worker: int = 0
+    worker: int = SERIAL_WORKER_ID
+    """The worker id of its rollout (`chunk_worker_id`)."""
 
 
 class Rollout:
-    def __init__(self, cfg: Config, worker: int = 0) -> None:
+    def __init__(self, cfg: Config, worker: int = SERIAL_WORKER_ID) -> None:
+        """`worker`: the worker id its chunks carry and its seed is drawn from (the serial
+        rollout's, or `chunk_worker_id` of a Ray worker's index)."""
         self.cfg = cfg
         self.worker = worker
         seed = cfg.train.seed * 1_000_003 + worker * 10_007
@@ -40,7 +64,7 @@ class Rollout:
         self.env = WarehouseEnv(cfg.env, batch=cfg.train.num_envs)
         self.model = QModel(cfg)
         self.model.requires_grad_(False)
-        self.policy = LearnedPolicy(self.model, epsilon=cfg.train.epsilon_start, seed=seed)
+        self.policy = LearnedPolicy(self.model, epsilon=epsilon_at(cfg.train, 0), seed=seed)
         self.obs = self.env.reset(seed=seed)
         self.emitter = SampleEmitter(emitter_spec(cfg), self.obs)
         self.version = -1

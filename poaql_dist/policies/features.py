@@ -14,6 +14,7 @@ import torch
 from poaql_dist.config import COST_TO_GO, MANHATTAN
 from poaql_dist.env.batched import AgentObs
 from poaql_dist.env.rules import ACTION_DELTAS, CELL_VALUES, MOVING, NUM_ACTIONS, NUM_STATUSES
+from poaql_dist.policies.selection import heuristic_egoistic
 
 
 class AgentRecord(NamedTuple):
@@ -122,7 +123,7 @@ def decode(
     unit = torch.where(norm > 0, off / norm.clamp(min=1e-6), torch.zeros_like(off))
     goal = torch.cat([unit, norm.clamp(max=float(fov)) / fov], dim=-1)
     if heuristic == MANHATTAN:
-        h_ego = heuristic_egoistic(off)
+        h_ego = to_tensor(heuristic_egoistic(rec.goal_offset), device)  # exact on the integers
         h_self = -off.abs().sum(-1, keepdim=True)
     elif heuristic == COST_TO_GO:
         dist = to_tensor(rec.goal_dist, device).float()
@@ -147,16 +148,8 @@ def decode(
     )
 
 
-# Action displacements as float for the heuristic.
-_DELTAS = torch.as_tensor(ACTION_DELTAS, dtype=torch.float32)  # the env's, as floats
-
-
-def heuristic_egoistic(goal_offset: torch.Tensor) -> torch.Tensor:
-    """H_e(a) = -(1 + manhattan(pos + delta_a, goal)) for moves and stop, 0 for load: [S, 6]."""
-    off = goal_offset.unsqueeze(-2) - _DELTAS.to(goal_offset.device)
-    h = -(1.0 + off.abs().sum(-1))
-    h[..., -1] = 0.0
-    return h
+# The env's moves as floats, for the cost-to-go heuristic's step direction.
+_DELTAS = torch.as_tensor(ACTION_DELTAS, dtype=torch.float32)
 
 
 def cost_to_go(goal_dist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -35,6 +35,7 @@ import numpy as np
 from numba import njit
 
 from poaql_dist.env.batched import AgentObs, WarehouseEnv
+from poaql_dist.env.config import STAY_RULE
 from poaql_dist.env.pibt_kernels import pibt_plan
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, LOAD, LOADING, MOVING, STOP
 from poaql_dist.policies.selection import rank_actions
@@ -199,14 +200,14 @@ class PIBTPolicy:
                 self._base[e] = (d0 + self.rng.random(n)) / (h * w + 1)
             else:
                 self._elapsed[e] += (env.status[e] == MOVING) & ~at_goal[e]
-            if env.config.goal_rule == "stay":  # PIBT: the elapsed term restarts at the goal
+            if env.config.goal_rule == STAY_RULE:  # PIBT: the elapsed term restarts at the goal
                 self._elapsed[e, at_goal[e]] = 0.0
 
     def act(self, env: WarehouseEnv, obs: AgentObs) -> tuple[np.ndarray, np.ndarray]:
         self._prepare(env)
         b, n = env.status.shape
         status = env.status
-        if env.config.goal_rule == "stay":
+        if env.config.goal_rule == STAY_RULE:
             # No loading: an agent on its goal is PIBT's agent at its goal, planned as an idle
             # one here (holds its cell unless pushed, after the agents off their goals).
             at_goal = (env.pos == env.goals).all(-1)

@@ -53,14 +53,23 @@ def _rank_rows(v: np.ndarray, tie: np.ndarray, out: np.ndarray) -> None:
             out[r, m] = a
 
 
+_DELTAS_F32 = ACTION_DELTAS.astype(np.float32)
+
+
 def heuristic_egoistic(goal_offset: np.ndarray) -> np.ndarray:
     """H_e(a) = -(1 + manhattan(pos + delta_a, goal)) for moves and stop, 0 for load.
 
     goal_offset int [..., 2] = goal - pos -> float32 [..., 6]. It is the exact optimal value
     on an empty map with no other agents (each step costs 1, the step onto the goal included).
+    The one definition: the networks' input (`features.decode`) and the greedy policies
+    read it. Computed in float32 (exact for distances below 2^24), rows and columns apart: a
+    numpy sum over a 2-long axis costs several times the arithmetic.
     """
-    off = goal_offset[..., None, :].astype(np.int64) - ACTION_DELTAS  # [..., 6, 2]
-    h = -(1.0 + np.abs(off).sum(-1)).astype(np.float32)
+    rows = goal_offset[..., 0:1].astype(np.float32) - _DELTAS_F32[:, 0]  # [..., 6]
+    h = np.abs(rows, out=rows)
+    h += np.abs(goal_offset[..., 1:2].astype(np.float32) - _DELTAS_F32[:, 1])
+    h += 1.0
+    np.negative(h, out=h)
     h[..., LOAD] = 0.0
     return h
 

@@ -2,29 +2,27 @@
 tables with the goal checks of the learned plays, and RESULTS.md's crowd section.
 
 The report reads only the jobs' files (`crowds.collect`) and writes the tables between the
-markers of the report file; `docs/results/crowds/` keeps the rows, so
-`tests/test_crowds_report.py` rebuilds the tables from committed files. `put_tables`,
-`marked_text` and `put_section` are shared with the lifelong report (lifelong.py).
+markers of the report file (sections.py, shared with the lifelong and POGEMA reports);
+`docs/results/crowds/` keeps the rows, so `tests/test_crowds_report.py` rebuilds the tables
+from committed files.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 from poaql_dist.evaluation.crowds import REFERENCE, CrowdPlan, collect
+from poaql_dist.report import sections
+from poaql_dist.report.markdown import Block, fmt
 from poaql_dist.thresholds import at_least, at_most
 
 COMPLETE_GOAL = 0.995
 SOC_FACTOR = 1.15
-BEGIN, END = "<!-- crowds tables: begin -->", "<!-- crowds tables: end -->"
-RESULTS_HEADING = "## Crowds (beyond the paper)"
-RESULTS_BEGIN, RESULTS_END = "<!-- crowds section: begin -->", "<!-- crowds section: end -->"
-
-
-def _fmt(value: float | None, spec: str) -> str:
-    return "-" if value is None or value != value else format(value, spec)
+PLACE = sections.Place("crowds", "Crowds", "## Crowds (beyond the paper)")
+BEGIN, END = PLACE.tables
+RESULTS_HEADING = PLACE.heading
+RESULTS_BEGIN, RESULTS_END = PLACE.section
 
 
 def tables_markdown(episodes: Any, unfinished: Any) -> str:
@@ -58,10 +56,10 @@ def tables_markdown(episodes: Any, unfinished: Any) -> str:
             same = ref is not None and ref["episodes"] == r["episodes"]
             ratio = r["soc"] / ref["soc"] if ref is not None and same else None
             lines.append(
-                f"| {r['policy']} | {r['episodes']} | {_fmt(r['soc'], ',.1f')} | "
-                f"{_fmt(ratio, '.2f')} | "
-                f"{_fmt(r['complete_rate'], '.3f')} | {_fmt(r['success_rate'], '.2f')} | "
-                f"{_fmt(r['makespan'], '.1f')} | {_fmt(1000 * r['wall_s_per_step'], '.1f')} |"
+                f"| {r['policy']} | {r['episodes']} | {fmt(r['soc'], ',.1f')} | "
+                f"{fmt(ratio, '.2f')} | "
+                f"{fmt(r['complete_rate'], '.3f')} | {fmt(r['success_rate'], '.2f')} | "
+                f"{fmt(r['makespan'], '.1f')} | {fmt(1000 * r['wall_s_per_step'], '.1f')} |"
             )
             if ref is None or not same or r["policy"].split(" / ")[0] in (REFERENCE, "greedy"):
                 continue
@@ -121,29 +119,8 @@ def write_report(plan: CrowdPlan) -> Path:
     plan.artifacts.mkdir(parents=True, exist_ok=True)
     write_parquet(episodes, plan.artifacts / "episodes.parquet", compression="zstd")
     write_parquet(unfinished, plan.artifacts / "unfinished.parquet", compression="zstd")
-    put_tables(plan.report, "Crowds", BEGIN, END, tables_markdown(episodes, unfinished))
+    sections.put_tables(plan.report, PLACE, tables_markdown(episodes, unfinished))
     return plan.report
-
-
-def put_tables(report: Path, title: str, begin: str, end: str, tables: str) -> None:
-    """Write `tables` between the markers of `report`, keeping the text around them (a new
-    report is `# title` and the markers; markers missing are added at its end)."""
-    text = report.read_text() if report.is_file() else f"# {title}\n\n{begin}\n{end}\n"
-    if begin not in text or end not in text:
-        text = text.rstrip() + f"\n\n{begin}\n{end}\n"
-    report.write_text(_replace_marked(text, begin, end, f"\n{tables}"))
-
-
-def marked_text(path: Path, begin: str, end: str) -> str:
-    """What stands between the markers of `path` (the tables `put_tables` wrote)."""
-    return path.read_text().split(begin, 1)[1].split(end, 1)[0].lstrip("\n")
-
-
-def _replace_marked(text: str, begin: str, end: str, inner: str) -> str:
-    """`text` with what stands between the markers `begin` and `end` replaced by `inner`."""
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    return f"{head}{begin}{inner}{end}{tail}"
 
 
 def read_rows(artifacts: Path) -> tuple[Any, Any] | None:
@@ -151,67 +128,37 @@ def read_rows(artifacts: Path) -> tuple[Any, Any] | None:
     the folder holds none."""
     import pyarrow.parquet as pq
 
-    from poaql_dist.evaluation.runner import in_episode_schema
     from poaql_dist.evaluation.unfinished import UNFINISHED_SCHEMA
 
-    if not (artifacts / "episodes.parquet").is_file():
+    episodes = sections.read_episodes(artifacts)
+    if episodes is None:
         return None
-    episodes = in_episode_schema(pq.read_table(artifacts / "episodes.parquet"))
     unfinished = pq.read_table(artifacts / "unfinished.parquet").cast(UNFINISHED_SCHEMA)
     return episodes, unfinished
 
 
-def results_block(artifacts: Path, report: Path, results: Path) -> list[str]:
+def results_block(artifacts: Path, report: Path, results: Path) -> Block:
     """RESULTS.md's crowd section: the tables of `report` (docs/crowds.md), rebuilt from the
-    rows in `artifacts`, between markers, so both `poaql experiment paper` (which writes
-    RESULTS.md whole) and `poaql experiment crowds` (which replaces only this section) write
-    the same lines. [] when there are no rows."""
+    rows in `artifacts`. [] when there are no rows."""
     rows = read_rows(artifacts)
     if rows is None:
         return []
-    link = os.path.relpath(report, results.parent)
-    rel = os.path.relpath(artifacts, results.parent)
-    return [
-        RESULTS_BEGIN,
-        RESULTS_HEADING,
-        "",
+    link, rel = sections.links(report, artifacts, results)
+    made_by = (
         f"Made by `poaql experiment crowds` (issue 19); what the plays are and what the figures "
         f"say: [{report.as_posix()}]({link}); the rows: `{rel}/`. Every learned play is a shipped "
         "checkpoint in its own training env unless a `key=value` says otherwise; PIBT is the "
-        "yardstick.",
-        "",
-        *tables_markdown(*rows).rstrip("\n").splitlines(),
-        RESULTS_END,
-    ]
+        "yardstick."
+    )
+    return sections.results_block(PLACE, made_by, tables_markdown(*rows))
 
 
 def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
     """Replace the crowd section of `results` (RESULTS.md) in place, or add it before the
     notes; False when `results` does not exist or there are no rows."""
-    return put_section(results, results_block(artifacts, report, results))
-
-
-def put_section(results: Path, block: list[str]) -> bool:
-    """Put `block` (its first and last lines are its markers) into `results`: in place of the
-    section between the same markers, else before the notes, else at the end. False when
-    `results` does not exist or the block is empty."""
-    if not block or not results.is_file():
-        return False
-    begin, end = block[0], block[-1]
-    text = results.read_text()
-    section = "\n".join(block) + "\n"
-    if begin in text and end in text:
-        inner = "\n" + "\n".join(block[1:-1]) + "\n"  # the block without its markers
-        text = _replace_marked(text, begin, end, inner)
-    elif "\n## Notes\n" in text:
-        head, tail = text.split("\n## Notes\n", 1)
-        text = head + "\n" + section + "\n## Notes\n" + tail
-    else:
-        text = text.rstrip("\n") + "\n\n" + section
-    results.write_text(text)
-    return True
+    return sections.put_section(results, results_block(artifacts, report, results))
 
 
 def report_tables(report: Path) -> str:
     """The tables part of a written report (what `tables_markdown` wrote there)."""
-    return marked_text(report, BEGIN, END)
+    return sections.report_tables(report, PLACE)

@@ -39,6 +39,7 @@ from poaql_dist.evaluation.cases import (
 )
 from poaql_dist.evaluation.jobs import run_in_processes
 from poaql_dist.methods import METHODS as ALL_METHODS
+from poaql_dist.metric_names import WALL_S
 from poaql_dist.report.plan import FULL_MINUTES, METHODS, REFERENCES, Plan
 
 __all__ = [
@@ -66,7 +67,7 @@ def trained_minutes(run_dir: Path) -> float:
         return 0.0
     import pyarrow.parquet as pq
 
-    walls = pq.read_table(path, columns=["wall_s"]).column("wall_s").to_pylist()
+    walls = pq.read_table(path, columns=[WALL_S]).column(WALL_S).to_pylist()
     walls = [w for w in walls if w is not None]
     return max(walls) / 60.0 if walls else 0.0
 

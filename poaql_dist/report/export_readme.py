@@ -17,12 +17,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from poaql_dist import metric_names as mn
 from poaql_dist.config import Config, config_from_dict, parse_quality_target
+from poaql_dist.env.config import LIFELONG
 
 CURVES = "learning_curves.png"
 WIDTH = 100
 """The README's source lines are wrapped to this width (Markdown joins them again)."""
-QUALITY_COLUMNS = ("quality_minute", "quality_env_steps", "quality_updates")
 
 
 def _fill(text: str, bullet: bool = True) -> str:
@@ -48,7 +49,7 @@ def _number(value: Any) -> float | None:
 
 def row_of_checkpoint(rows: Sequence[dict[str, Any]], env_steps: int) -> dict[str, Any] | None:
     """The last metric row at or before `env_steps` (None when there is none)."""
-    before = [r for r in rows if r.get("env_steps") is not None and r["env_steps"] <= env_steps]
+    before = [r for r in rows if r.get(mn.ENV_STEPS) is not None and r[mn.ENV_STEPS] <= env_steps]
     return before[-1] if before else None
 
 
@@ -79,15 +80,15 @@ def _settings(cfg: Config) -> str:
 
 def _quality_line(cfg: Config, rows: Sequence[dict[str, Any]], row: dict[str, Any]) -> str | None:
     """Time to quality from the row's quality_* columns (None for runs without them)."""
-    if not any(c in r for r in rows for c in QUALITY_COLUMNS):
+    if not any(c in r for r in rows for c in mn.QUALITY_KEYS):
         return None
     target = parse_quality_target(cfg.train.quality_target, cfg.train.method)
     what = target.describe() if target else "no target (train.quality_target=none)"
-    minute = _number(row.get("quality_minute"))
+    minute = _number(row.get(mn.QUALITY_MINUTE))
     if minute is None:
         return f"Time to quality ({what}): not met by this checkpoint."
-    steps = _number(row.get("quality_env_steps"))
-    updates = _number(row.get("quality_updates"))
+    steps = _number(row.get(mn.QUALITY_ENV_STEPS))
+    updates = _number(row.get(mn.QUALITY_UPDATES))
     counts = ""
     if steps is not None and updates is not None:
         counts = f", {steps:,.0f} env steps, {updates:,.0f} updates"
@@ -115,22 +116,22 @@ def _trained_on(cfg: Config) -> str:
 
 
 def _eval_line(cfg: Config, rows: Sequence[dict[str, Any]]) -> str | None:
-    evaluated = [r for r in rows if _number(r.get("eval_soc")) is not None]
+    evaluated = [r for r in rows if _number(r.get(mn.EVAL_SOC)) is not None]
     if not evaluated:
         return None
     last = evaluated[-1]
     return (
         f"Last periodic evaluation ({cfg.train.eval_episodes} fixed-seed episodes of the "
-        f"training {'sources' if cfg.env.map_file or cfg.env.instances else 'case'}, greedy; the metric row at {last['env_steps']:,} env steps): SoC "
-        f"{last['eval_soc']:.1f}, complete {last['eval_complete_rate']:.3f}, success "
-        f"{last['eval_success_rate']:.2f}{_throughput(cfg, last)}."
+        f"training {'sources' if cfg.env.map_file or cfg.env.instances else 'case'}, greedy; the metric row at {last[mn.ENV_STEPS]:,} env steps): SoC "
+        f"{last[mn.EVAL_SOC]:.1f}, complete {last[mn.EVAL_COMPLETE_RATE]:.3f}, success "
+        f"{last[mn.EVAL_SUCCESS_RATE]:.2f}{_throughput(cfg, last)}."
     )
 
 
 def _throughput(cfg: Config, row: dict[str, Any]) -> str:
     """Lifelong tasks: the evaluation's throughput too (tasks completed per step)."""
-    value = _number(row.get("eval_throughput"))
-    if cfg.env.tasks != "lifelong" or value is None:
+    value = _number(row.get(mn.EVAL_THROUGHPUT))
+    if cfg.env.tasks != LIFELONG or value is None:
         return ""
     return f", throughput {value:.3f} tasks per step (lifelong tasks)"
 
@@ -174,12 +175,12 @@ def checkpoint_readme(
     if row is None:
         items.append(training + " (no metrics.parquet came with the run).")
     else:
-        upto = [r for r in rows or [] if r.get("env_steps", math.inf) <= env_steps]
-        wall = _number(row.get("wall_s"))
-        if row["env_steps"] != env_steps:  # a run that did not log its last partial window
+        upto = [r for r in rows or [] if r.get(mn.ENV_STEPS, math.inf) <= env_steps]
+        wall = _number(row.get(mn.WALL_S))
+        if row[mn.ENV_STEPS] != env_steps:  # a run that did not log its last partial window
             training += (
-                f"; the last metric row before the checkpoint is at {row['env_steps']:,} env "
-                f"steps and {row.get('updates') or 0:,} updates"
+                f"; the last metric row before the checkpoint is at {row[mn.ENV_STEPS]:,} env "
+                f"steps and {row.get(mn.UPDATES) or 0:,} updates"
             )
             if wall is not None:
                 training += f", after {wall / 60:.1f} minutes of training wall time"
@@ -187,12 +188,12 @@ def checkpoint_readme(
             training += f" in {wall / 60:.1f} minutes of training wall time"
         rates = [
             f"{v:,.1f} {what}"
-            for key, what in (("env_steps_per_s", "env steps/s"), ("updates_per_s", "updates/s"))
+            for key, what in ((mn.ENV_STEPS_PER_S, "env steps/s"), (mn.UPDATES_PER_S, "updates/s"))
             if (v := _median(upto, key)) is not None
         ]
         if rates:
             training += f"; median {' and '.join(rates)} over {len(upto)} metric rows"
-        ratio = _number(row.get("replay_ratio"))
+        ratio = _number(row.get(mn.REPLAY_RATIO))
         if ratio is not None:
             training += f"; replay ratio {ratio:.2f}"
         items.append(training + ".")

@@ -8,19 +8,20 @@ rows, so `tests/test_lifelong_report.py` rebuilds the tables from committed file
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 from poaql_dist.evaluation.crowds import CrowdPlan, collect
-from poaql_dist.report.crowds import _fmt, marked_text, put_section, put_tables
+from poaql_dist.report import sections
+from poaql_dist.report.markdown import Block, fmt
 from poaql_dist.thresholds import at_least
 
 REFERENCE = "pibt / bans"
 """The row every learned play is measured against: PIBT as published, its own moves."""
-BEGIN, END = "<!-- lifelong tables: begin -->", "<!-- lifelong tables: end -->"
-RESULTS_HEADING = "## Lifelong (beyond the paper)"
-RESULTS_BEGIN, RESULTS_END = "<!-- lifelong section: begin -->", "<!-- lifelong section: end -->"
+PLACE = sections.Place("lifelong", "Lifelong", "## Lifelong (beyond the paper)")
+BEGIN, END = PLACE.tables
+RESULTS_HEADING = PLACE.heading
+RESULTS_BEGIN, RESULTS_END = PLACE.section
 
 
 def _map_of(row: dict[str, Any]) -> str:
@@ -62,10 +63,10 @@ def tables_markdown(episodes: Any) -> str:
             for r in at_n:
                 ratio = r["throughput"] / ref["throughput"] if ref and ref["throughput"] else None
                 lines.append(
-                    f"| {r['policy']} | {n} | {_fmt(r['throughput'], '.3f')} | "
-                    f"{_fmt(ratio, '.2f')} | {_fmt(r['tasks_per_agent'], '.2f')} | "
-                    f"{_fmt(r['complete_rate'], '.3f')} | {_fmt(r['success_rate'], '.2f')} | "
-                    f"{_fmt(1000 * r['wall_s_per_step'], '.1f')} |"
+                    f"| {r['policy']} | {n} | {fmt(r['throughput'], '.3f')} | "
+                    f"{fmt(ratio, '.2f')} | {fmt(r['tasks_per_agent'], '.2f')} | "
+                    f"{fmt(r['complete_rate'], '.3f')} | {fmt(r['success_rate'], '.2f')} | "
+                    f"{fmt(1000 * r['wall_s_per_step'], '.1f')} |"
                 )
                 learned = r["policy"].split(" / ")[0] not in ("pibt", "greedy", "random")
                 if ref is None or not learned:
@@ -137,43 +138,33 @@ def write_report(p: CrowdPlan) -> Path:
     p.artifacts.mkdir(parents=True, exist_ok=True)
     write_parquet(episodes, p.artifacts / "episodes.parquet", compression="zstd")
     plot_throughput(episodes, p.artifacts / "throughput.png")
-    put_tables(p.report, "Lifelong", BEGIN, END, tables_markdown(episodes))
+    sections.put_tables(p.report, PLACE, tables_markdown(episodes))
     return p.report
 
 
 def read_rows(artifacts: Path) -> Any | None:
-    import pyarrow.parquet as pq
-
-    from poaql_dist.evaluation.runner import in_episode_schema
-
-    path = artifacts / "episodes.parquet"
-    return in_episode_schema(pq.read_table(path)) if path.is_file() else None
+    """The episode rows as `write_report` left them in `artifacts`; None without them."""
+    return sections.read_episodes(artifacts)
 
 
-def results_block(artifacts: Path, report: Path, results: Path) -> list[str]:
+def results_block(artifacts: Path, report: Path, results: Path) -> Block:
     """RESULTS.md's lifelong section, rebuilt from the rows in `artifacts`; [] without rows."""
     rows = read_rows(artifacts)
     if rows is None:
         return []
-    link = os.path.relpath(report, results.parent)
-    rel = os.path.relpath(artifacts, results.parent)
-    return [
-        RESULTS_BEGIN,
-        RESULTS_HEADING,
-        "",
+    link, rel = sections.links(report, artifacts, results)
+    made_by = (
         f"Made by `poaql experiment lifelong` (issue 22); what the plays are and what the "
         f"figures say: [{report.as_posix()}]({link}); the rows and the curves "
-        f"([throughput.png]({rel}/throughput.png)): `{rel}/`.",
-        "",
-        *tables_markdown(rows).rstrip("\n").splitlines(),
-        RESULTS_END,
-    ]
+        f"([throughput.png]({rel}/throughput.png)): `{rel}/`."
+    )
+    return sections.results_block(PLACE, made_by, tables_markdown(rows))
 
 
 def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
     """Replace the lifelong section of `results` in place, or add it before the notes."""
-    return put_section(results, results_block(artifacts, report, results))
+    return sections.put_section(results, results_block(artifacts, report, results))
 
 
 def report_tables(report: Path) -> str:
-    return marked_text(report, BEGIN, END)
+    return sections.report_tables(report, PLACE)

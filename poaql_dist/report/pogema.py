@@ -16,20 +16,22 @@ which RESULTS.md's section is rebuilt) and `artifacts/anchors.json`.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from poaql_dist.env.config import LIFELONG, ONE_SHOT
 from poaql_dist.evaluation import pogema_jobs, pogema_play
-from poaql_dist.report.crowds import _fmt, marked_text, put_section, put_tables
+from poaql_dist.report import sections
+from poaql_dist.report.markdown import Block, fmt
 from poaql_dist.thresholds import at_least
 
-BEGIN, END = "<!-- pogema tables: begin -->", "<!-- pogema tables: end -->"
-RESULTS_HEADING = "## Under POGEMA's rules"
-RESULTS_BEGIN, RESULTS_END = "<!-- pogema section: begin -->", "<!-- pogema section: end -->"
+PLACE = sections.Place("pogema", "Under POGEMA's rules", "## Under POGEMA's rules")
+BEGIN, END = PLACE.tables
+RESULTS_HEADING = PLACE.heading
+RESULTS_BEGIN, RESULTS_END = PLACE.section
 ANCHORS_FILE = "anchors.json"
 
 
@@ -52,8 +54,8 @@ SOURCES = (
         "c5dd4fd55499de9fefec4d2033f4c027aece86fd",
         "Apache-2.0",
         (
-            ("one_shot", "raw_data_MAPF/{dir}/{method}.json", ("LaCAM", "SCRIMP", "DCC")),
-            ("lifelong", "raw_data_LMAPF/{dir}/{method}.json", ("RHCR", "Follower", "MATS-LP")),
+            (ONE_SHOT, "raw_data_MAPF/{dir}/{method}.json", ("LaCAM", "SCRIMP", "DCC")),
+            (LIFELONG, "raw_data_LMAPF/{dir}/{method}.json", ("RHCR", "Follower", "MATS-LP")),
         ),
     ),
     AnchorSource(
@@ -61,7 +63,7 @@ SOURCES = (
         "Cognitive-AI-Systems/MAPF-GPT-DDG",
         "dc8ddf26f89901da77024fca7036a0eb48b27faa",
         "MIT",
-        (("one_shot", "{dir}/{method}.json", ("MAPF-GPT-2M", "MAPF-GPT-85M", "MAPF-GPT-DDG-2M")),),
+        ((ONE_SHOT, "{dir}/{method}.json", ("MAPF-GPT-2M", "MAPF-GPT-85M", "MAPF-GPT-DDG-2M")),),
     ),
 )
 """pogema-benchmark's raw data (LaCAM, SCRIMP, DCC one-shot; RHCR, Follower, MATS-LP
@@ -77,15 +79,15 @@ SUITE_DIRS = {
 SEARCH = ("LaCAM", "RHCR")
 """The search-based anchors; the others are learned."""
 ORDER = {
-    "one_shot": ("LaCAM", "MAPF-GPT-2M", "MAPF-GPT-85M", "MAPF-GPT-DDG-2M", "SCRIMP", "DCC"),
-    "lifelong": ("RHCR", "Follower", "MATS-LP"),
+    ONE_SHOT: ("LaCAM", "MAPF-GPT-2M", "MAPF-GPT-85M", "MAPF-GPT-DDG-2M", "SCRIMP", "DCC"),
+    LIFELONG: ("RHCR", "Follower", "MATS-LP"),
 }
 PREFIXES = (8, 16, 32, 64)
 """The instance prefixes anchors.json keeps means over, beside the whole set."""
-METRICS = {"one_shot": ("csr", "isr", "soc", "makespan"), "lifelong": ("avg_throughput",)}
+METRICS = {ONE_SHOT: ("csr", "isr", "soc", "makespan"), LIFELONG: ("avg_throughput",)}
 RAW_NAMES = {"csr": "CSR", "isr": "ISR", "soc": "SoC", "makespan": "makespan"}
-COLUMNS = ("method", "suite", "tasks", "agents", "first", "episodes", *METRICS["one_shot"])
-COLUMNS += METRICS["lifelong"]
+COLUMNS = ("method", "suite", "tasks", "agents", "first", "episodes", *METRICS[ONE_SHOT])
+COLUMNS += METRICS[LIFELONG]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -233,21 +235,21 @@ class Goal:
     against: tuple[str, ...] = ()
 
 
-LEARNED_ONE_SHOT = tuple(m for m in ORDER["one_shot"] if m not in SEARCH)
+LEARNED_ONE_SHOT = tuple(m for m in ORDER[ONE_SHOT] if m not in SEARCH)
 GOALS = (
     Goal(
         "warehouse, 32-192: CSR >= every learned anchor",
         "warehouse",
-        "one_shot",
+        ONE_SHOT,
         "csr",
         against=LEARNED_ONE_SHOT,
     ),
-    Goal("warehouse, 192: CSR >= 0.95", "warehouse", "one_shot", "csr", (192,), threshold=0.95),
-    Goal("warehouse, 32-192: ISR >= 0.99", "warehouse", "one_shot", "isr", threshold=0.99),
+    Goal("warehouse, 192: CSR >= 0.95", "warehouse", ONE_SHOT, "csr", (192,), threshold=0.95),
+    Goal("warehouse, 32-192: ISR >= 0.99", "warehouse", ONE_SHOT, "isr", threshold=0.99),
     Goal(
         "mazes, 64: CSR >= MAPF-GPT-DDG's",
         "mazes",
-        "one_shot",
+        ONE_SHOT,
         "csr",
         (64,),
         against=("MAPF-GPT-DDG-2M",),
@@ -255,7 +257,7 @@ GOALS = (
     Goal(
         "random, 64: CSR >= the best learned anchor",
         "random",
-        "one_shot",
+        ONE_SHOT,
         "csr",
         largest=True,
         against=LEARNED_ONE_SHOT,
@@ -263,7 +265,7 @@ GOALS = (
     Goal(
         "puzzles, 4: CSR >= the best learned anchor",
         "puzzles",
-        "one_shot",
+        ONE_SHOT,
         "csr",
         largest=True,
         against=LEARNED_ONE_SHOT,
@@ -271,7 +273,7 @@ GOALS = (
     Goal(
         "lifelong warehouse, 192: throughput >= Follower's",
         "warehouse",
-        "lifelong",
+        LIFELONG,
         "avg_throughput",
         (192,),
         against=("Follower",),
@@ -279,7 +281,7 @@ GOALS = (
     Goal(
         "lifelong random, 64: throughput >= RHCR's",
         "random",
-        "lifelong",
+        LIFELONG,
         "avg_throughput",
         (64,),
         against=("RHCR",),
@@ -314,7 +316,7 @@ def goal_line(goal: Goal, summary: Sequence[dict[str, Any]], anchors: Sequence[d
             met.append(policy)
         else:
             n = short[0]
-            got = _fmt(at[n][goal.metric], ".3f") if n in at else "not played"
+            got = fmt(at[n][goal.metric], ".3f") if n in at else "not played"
             missed.append(f"{policy} ({got} at {n})")
     target = ", ".join(f"{targets[n]:.3f} at {n}" for n in played)
     verdict = ", ".join(f"**{p}**" for p in met) if met else "**none**"
@@ -343,7 +345,7 @@ def tables_markdown(
             mine = [r for r in summary if (r["suite"], r["tasks"]) == (name, tasks)]
             if not mine:
                 continue
-            lifelong = tasks == "lifelong"
+            lifelong = tasks == LIFELONG
             steps = which.lifelong_steps if lifelong else which.one_shot_steps
             lines += [
                 f"### {name}, {'lifelong' if lifelong else 'one-shot'} ({steps} steps)",
@@ -380,14 +382,14 @@ def tables_markdown(
 
 def _row(n: int, who: str, kind: str, count: str, r: dict[str, Any], lifelong: bool) -> str:
     if lifelong:
-        figures = _fmt(r["avg_throughput"], ".3f")
+        figures = fmt(r["avg_throughput"], ".3f")
     else:
         figures = " | ".join(
             [
-                _fmt(r["csr"], ".3f"),
-                _fmt(r["isr"], ".3f"),
-                _fmt(r["soc"], ",.1f"),
-                _fmt(r["makespan"], ".1f"),
+                fmt(r["csr"], ".3f"),
+                fmt(r["isr"], ".3f"),
+                fmt(r["soc"], ",.1f"),
+                fmt(r["makespan"], ".1f"),
             ]
         )
     return f"| {n} | {who} | {kind} | {count} | {figures} |"
@@ -423,38 +425,32 @@ def write_report(root: Path, report: Path, artifacts: Path) -> Path | None:
     labels = pogema_jobs.labels(root)
     (artifacts / "plays.json").write_text(json.dumps(labels, indent=1) + "\n")
     anchors = load_anchors(artifacts / ANCHORS_FILE)
-    title = "Under POGEMA's rules"
-    put_tables(report, title, BEGIN, END, tables_markdown(rows, anchors, labels))
+    sections.put_tables(report, PLACE, tables_markdown(rows, anchors, labels))
     return report
 
 
-def results_block(artifacts: Path, report: Path, results: Path) -> list[str]:
+def results_block(artifacts: Path, report: Path, results: Path) -> Block:
     """RESULTS.md's POGEMA section, rebuilt from the rows in `artifacts`; [] without rows."""
     read = read_rows(artifacts)
     if read is None:
         return []
     rows, labels = read
-    link = os.path.relpath(report, results.parent)
-    rel = os.path.relpath(artifacts, results.parent)
-    return [
-        RESULTS_BEGIN,
-        RESULTS_HEADING,
-        "",
+    link, rel = sections.links(report, artifacts, results)
+    made_by = (
         f"Made by `poaql experiment pogema` (issue 33): our policies played inside POGEMA "
         f"1.4.0 on pogema-benchmark's instances and scored by its metrics (one-shot: "
         f"`on_target: nothing`; lifelong: `restart`), beside the published figures; what the "
         f"plays and anchors are: [{report.as_posix()}]({link}); the rows and the anchors' "
-        f"means with their sources: `{rel}/`.",
-        "",
-        *tables_markdown(rows, load_anchors(artifacts / ANCHORS_FILE), labels).splitlines(),
-        RESULTS_END,
-    ]
+        f"means with their sources: `{rel}/`."
+    )
+    anchors = load_anchors(artifacts / ANCHORS_FILE)
+    return sections.results_block(PLACE, made_by, tables_markdown(rows, anchors, labels))
 
 
 def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
     """Replace the POGEMA section of `results` in place, or add it before the notes."""
-    return put_section(results, results_block(artifacts, report, results))
+    return sections.put_section(results, results_block(artifacts, report, results))
 
 
 def report_tables(report: Path) -> str:
-    return marked_text(report, BEGIN, END)
+    return sections.report_tables(report, PLACE)

@@ -25,6 +25,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from poaql_dist import metric_names as mn
 from poaql_dist.evaluation.cases import table3_cases
 from poaql_dist.evaluation.runner import read_episodes, summarize
 from poaql_dist.report import carry, crowds, lifelong, pogema, provenance, tables
@@ -65,18 +66,18 @@ def run_training_rows(plan: Plan) -> dict[str, dict[str, Any]]:
         metrics = pq.read_table(path).to_pylist()
         last = metrics[-1]
         wall = trained_minutes(run_dir) * 60
-        evals = [m for m in metrics if m.get("eval_complete_rate") is not None]
+        evals = [m for m in metrics if m.get(mn.EVAL_COMPLETE_RATE) is not None]
         ev = evals[-1] if evals else {}
-        rows[method] = {
+        rows[method] = {  # tables.TRAINING_SCHEMA: its rates are the run's means
             "method": method,
             "minutes": wall / 60,
-            "env_steps": last["env_steps"],
-            "updates": last["updates"],
-            "env_steps_per_s": last["env_steps"] / wall if wall else math.nan,
-            "updates_per_s": last["updates"] / wall if wall else math.nan,
-            "eval_soc": ev.get("eval_soc"),
-            "eval_complete_rate": ev.get("eval_complete_rate"),
-            "eval_success_rate": ev.get("eval_success_rate"),
+            mn.ENV_STEPS: last[mn.ENV_STEPS],
+            mn.UPDATES: last[mn.UPDATES],
+            "env_steps_per_s": last[mn.ENV_STEPS] / wall if wall else math.nan,
+            "updates_per_s": last[mn.UPDATES] / wall if wall else math.nan,
+            mn.EVAL_SOC: ev.get(mn.EVAL_SOC),
+            mn.EVAL_COMPLETE_RATE: ev.get(mn.EVAL_COMPLETE_RATE),
+            mn.EVAL_SUCCESS_RATE: ev.get(mn.EVAL_SUCCESS_RATE),
             "carried_over": None,
         }
     return rows

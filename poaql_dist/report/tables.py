@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 
+from poaql_dist import metric_names as mn
 from poaql_dist.evaluation.cases import (
     EvalCase,
     paper_cases,
@@ -46,13 +47,13 @@ TRAINING_SCHEMA = pa.schema(
     [
         ("method", pa.string()),
         ("minutes", pa.float64()),
-        ("env_steps", pa.int64()),
-        ("updates", pa.int64()),
-        ("env_steps_per_s", pa.float64()),
+        (mn.ENV_STEPS, pa.int64()),
+        (mn.UPDATES, pa.int64()),
+        ("env_steps_per_s", pa.float64()),  # the run's means (metrics' are a window's)
         ("updates_per_s", pa.float64()),
-        ("eval_soc", pa.float64()),
-        ("eval_complete_rate", pa.float64()),
-        ("eval_success_rate", pa.float64()),
+        (mn.EVAL_SOC, pa.float64()),
+        (mn.EVAL_COMPLETE_RATE, pa.float64()),
+        (mn.EVAL_SUCCESS_RATE, pa.float64()),
         ("carried_over", pa.string()),
     ]
 )
@@ -142,13 +143,13 @@ def training_block(rows: Sequence[Mapping[str, Any]]) -> Block:
     for t in rows:
         last = (
             "-"
-            if t.get("eval_complete_rate") is None
-            else f"{t['eval_soc']:.1f} / {t['eval_complete_rate']:.3f} / "
-            f"{t['eval_success_rate']:.2f}"
+            if t.get(mn.EVAL_COMPLETE_RATE) is None
+            else f"{t[mn.EVAL_SOC]:.1f} / {t[mn.EVAL_COMPLETE_RATE]:.3f} / "
+            f"{t[mn.EVAL_SUCCESS_RATE]:.2f}"
         )
         lines.append(
-            f"| {paper_name(t['method'])} | {t['minutes']:.1f} | {t['env_steps']:,} | "
-            f"{t['updates']:,} | {t['env_steps_per_s']:.0f} | {t['updates_per_s']:.1f} | {last} |"
+            f"| {paper_name(t['method'])} | {t['minutes']:.1f} | {t[mn.ENV_STEPS]:,} | "
+            f"{t[mn.UPDATES]:,} | {t['env_steps_per_s']:.0f} | {t['updates_per_s']:.1f} | {last} |"
         )
     return lines
 

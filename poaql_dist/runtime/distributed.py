@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from poaql_dist import metric_names as mn
 from poaql_dist.config import Config, ConfigError, resources_needed
 from poaql_dist.runtime.driver import Counters, Trainer
 from poaql_dist.runtime.loops import PartLost, Pending
@@ -222,6 +223,9 @@ class RayParts:
         self._launched = False
         self._failing: set[int] = set()  # workers whose loop failed since it last ran
         self._stepped_build = 1  # the group's build count when rank 0 last took an update
+        # Set once the group cannot be rebuilt: the driver's final checkpoint asks rank 0 for
+        # its state and gets this same one line (no rank is left to ask), not an IndexError.
+        self._group_failed: GroupFailed | None = None
         self.ledgers = [ShardLedger(k) for k in range(len(self.shards))]
         self.after_stop = ShardDrain()  # what the shards took in after the last step
         self.nodes: dict[str, dict[str, Any]] = {}  # node id -> the driver's view of it
@@ -270,8 +274,11 @@ class RayParts:
 
     def _rank0(self, ask: Callable[[LearnerRankHandle], _T]) -> _T:
         """`ask(rank 0)`; if rank 0 died, rebuild the group from the latest checkpoint first
-        (the driver asks for weights and state between polls: it cannot wait for the next)."""
+        (the driver asks for weights and state between polls: it cannot wait for the next).
+        Once the group could not be rebuilt, `GroupFailed` again: the latest checkpoint stands."""
         while True:
+            if self._group_failed is not None:
+                raise self._group_failed
             try:
                 return ask(self.learner)
             except PartLost:
@@ -335,11 +342,15 @@ class RayParts:
             self.group.kill()
             ckpts = sorted(ckpt_dir.glob("ckpt-*.pt"))
             since = f"from {ckpts[-1].name}" if ckpts else "from the start"
-            raise GroupFailed(
+            self._group_failed = GroupFailed(
                 f"the learner group cannot be rebuilt on the nodes left ({exc}); stopping at "
                 f"{self.counters.env_steps} env steps: add the node back (or lower "
                 f"runtime.learners) and `poaql train --resume {self.run_dir}` continues {since}"
-            ) from None
+            )
+            raise self._group_failed from None
+        except GroupFailed as exc:  # it kept failing to form: no rank left either
+            self._group_failed = exc
+            raise
         self.learner_runs = [rank.run() for rank in self.learners]
 
     def _restart_rejected_workers(self, stats: list[ShardStats]) -> None:
@@ -445,6 +456,7 @@ class RayParts:
                 "lost": sum(1 for e in self.node_events if "lost" in e),
                 "joined": sum(1 for e in self.node_events if "joined" in e),
                 "events": self.node_events[-20:],
+                "shard_restarts": sum(len(e.restarts) for e in self.ledgers),
             }
         )
 
@@ -512,17 +524,17 @@ class RayParts:
         status = self.coordinator.status()
         lags = [w.get("policy_lag", 0) for w in status["workers"]]
         return {
-            "policy_lag": float(np.mean(lags)) if lags else float("nan"),
-            "learner_idle": self.last_idle,
-            "worker_restarts": float(sum(int(w.get("restarts", 0)) for w in status["workers"])),
-            "learner_restarts": float(self.learner_restarts),
-            "rejected_chunks": float(self.supervisor.rejected),
-            "rejection_restarts": float(self.supervisor.rejection_restarts),
+            mn.POLICY_LAG: float(np.mean(lags)) if lags else float("nan"),
+            mn.LEARNER_IDLE: self.last_idle,
+            mn.WORKER_RESTARTS: float(sum(int(w.get("restarts", 0)) for w in status["workers"])),
+            mn.LEARNER_RESTARTS: float(self.learner_restarts),
+            mn.REJECTED_CHUNKS: float(self.supervisor.rejected),
+            mn.REJECTION_RESTARTS: float(self.supervisor.rejection_restarts),
             **{
-                f"rejected_{k}": float(v)
+                mn.REJECTED_PREFIX + k: float(v)
                 for k, v in sorted(self.supervisor.rejected_by_reason.items())
             },
-            "skipped_updates": float(sum(r.get("skipped", 0) for r in self.rank_stats)),
+            mn.SKIPPED_UPDATES: float(sum(r.get("skipped", 0) for r in self.rank_stats)),
         }
 
     def publish_row(self, row: dict[str, Any]) -> None:

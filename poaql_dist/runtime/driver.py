@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from poaql_dist import metric_names as mn
 from poaql_dist.config import (
     Config,
     ConfigError,
@@ -27,18 +28,14 @@ from poaql_dist.config import (
     parse_quality_target,
     save_config,
 )
+from poaql_dist.env.config import LIFELONG
 from poaql_dist.errors import UserError
 from poaql_dist.learning.learner import Learner, learner_precision
-from poaql_dist.learning.rollout import Rollout
+from poaql_dist.learning.rollout import Rollout, epsilon_at
 from poaql_dist.policies.qmodel import QModel
 from poaql_dist.runtime.metrics import MetricsWriter
 from poaql_dist.runtime.parts import Parts, Progress
 from poaql_dist.storage import load_checkpoint, load_latest, save_checkpoint
-
-
-def epsilon_at(cfg: Config, env_steps: int) -> float:
-    t = cfg.train
-    return max(t.epsilon_end, t.epsilon_start - t.epsilon_decay * env_steps)
 
 
 @dataclass
@@ -169,9 +166,9 @@ class SerialParts:
 
     def extra_metrics(self) -> dict[str, float]:
         return {
-            "act_s": self.act_s,
-            "learn_s": self.learn_s,
-            "skipped_updates": float(self.learner.skipped),
+            mn.ACT_S: self.act_s,
+            mn.LEARN_S: self.learn_s,
+            mn.SKIPPED_UPDATES: float(self.learner.skipped),
         }
 
     def publish_row(self, row: dict[str, Any]) -> None:
@@ -225,11 +222,11 @@ def greedy_evaluation(cfg: Config, weights: dict[str, np.ndarray], instances) ->
     episodes = play(env, LearnedPolicy(model, epsilon=0.0), seed=0).episodes
     soc = float(np.mean([e.soc for e in episodes]))
     return {
-        "eval_soc": soc,
-        "eval_complete_rate": float(np.mean([e.complete_rate for e in episodes])),
-        "eval_success_rate": float(np.mean([e.success for e in episodes])),
+        mn.EVAL_SOC: soc,
+        mn.EVAL_COMPLETE_RATE: float(np.mean([e.complete_rate for e in episodes])),
+        mn.EVAL_SUCCESS_RATE: float(np.mean([e.success for e in episodes])),
         # Tasks completed per step (the lifelong figure; one-shot: tasks over episode steps).
-        "eval_throughput": float(np.mean([e.throughput for e in episodes])),
+        mn.EVAL_THROUGHPUT: float(np.mean([e.throughput for e in episodes])),
     }
 
 
@@ -426,14 +423,14 @@ class Trainer:
         if (
             not self.quality
             and target is not None
-            and target.met(ev["eval_soc"], ev["eval_complete_rate"], ev["eval_success_rate"])
+            and target.met(ev[mn.EVAL_SOC], ev[mn.EVAL_COMPLETE_RATE], ev[mn.EVAL_SUCCESS_RATE])
         ):
             # Time to quality: the first periodic evaluation that meets the target.
             wall = time.perf_counter() - self._wall0
             self.quality = {
-                "quality_minute": wall / 60,
-                "quality_env_steps": float(self.counters.env_steps),
-                "quality_updates": float(self.counters.updates),
+                mn.QUALITY_MINUTE: wall / 60,
+                mn.QUALITY_ENV_STEPS: float(self.counters.env_steps),
+                mn.QUALITY_UPDATES: float(self.counters.updates),
             }
             print(
                 f"time to quality: {target.describe()} met at {wall / 60:.1f} min, "
@@ -448,9 +445,9 @@ class Trainer:
                     "case": f"{e.height}x{e.width} d{e.density} n{e.num_agents}",
                     "episodes": len(self.eval_instances),
                     "env_steps": self.counters.env_steps,
-                    "soc": self.last_eval["eval_soc"],
-                    "complete_rate": self.last_eval["eval_complete_rate"],
-                    "success_rate": self.last_eval["eval_success_rate"],
+                    "soc": self.last_eval[mn.EVAL_SOC],
+                    "complete_rate": self.last_eval[mn.EVAL_COMPLETE_RATE],
+                    "success_rate": self.last_eval[mn.EVAL_SUCCESS_RATE],
                 }
             ]
         )
@@ -477,7 +474,7 @@ class Trainer:
                 # wall0 counts the wall time of earlier pieces: the budget is the run's.
                 if t.max_minutes and time.perf_counter() - wall0 > 60 * t.max_minutes:
                     break
-                prog = self.parts.step(epsilon_at(cfg, c.env_steps))
+                prog = self.parts.step(epsilon_at(cfg.train, c.env_steps))
                 self._absorb(prog)
                 window.env_steps += prog.env_steps
                 window.updates += prog.updates
@@ -562,14 +559,14 @@ class Trainer:
 
     def _resumed_wall(self) -> float:
         rows = self.metrics.rows
-        return float(rows[-1].get("wall_s") or 0.0) if rows else 0.0
+        return float(rows[-1].get(mn.WALL_S) or 0.0) if rows else 0.0
 
     def _resumed_quality(self) -> dict[str, float]:
         rows = self.metrics.rows
         last = rows[-1] if rows else {}
-        if last.get("quality_minute") is None:
+        if last.get(mn.QUALITY_MINUTE) is None:
             return {}
-        return {k: float(last[k]) for k in QUALITY_KEYS if last.get(k) is not None}
+        return {k: float(last[k]) for k in mn.QUALITY_KEYS if last.get(k) is not None}
 
     def _on_sigint(self, signum, frame) -> None:
         if self._stop:  # a second Ctrl-C stops at once
@@ -581,29 +578,28 @@ class Trainer:
         c = self.counters
         dt = max(dt, 1e-9)
         losses = window.metrics
-        keys = ("loss", "loss_ego", "loss_alt")
         mean = {
             k: float(np.mean([m[k] for m in losses if k in m]))
-            for k in keys
+            for k in mn.LOSS_KEYS
             if any(k in m for m in losses)
         }
         ego_size, alt_size = self.parts.replay_sizes()
         row = {
-            "env_steps": c.env_steps,
-            "updates": c.updates,
-            "episodes": c.episodes,
-            "wall_s": wall,
-            "env_steps_per_s": window.env_steps / dt,
-            "agent_steps_per_s": window.env_steps * self.cfg.env.num_agents / dt,
-            "updates_per_s": window.updates / dt,
-            "epsilon": epsilon_at(self.cfg, c.env_steps),
-            "replay_ego": ego_size,
-            "replay_alt": alt_size,
-            "replay_ratio": c.samples_drawn / max(c.samples_inserted, 1),
-            **{k: mean.get(k, float("nan")) for k in keys},
-            **{k: self.last_eval.get(k, float("nan")) for k in EVAL_KEYS},
+            mn.ENV_STEPS: c.env_steps,
+            mn.UPDATES: c.updates,
+            mn.EPISODES: c.episodes,
+            mn.WALL_S: wall,
+            mn.ENV_STEPS_PER_S: window.env_steps / dt,
+            mn.AGENT_STEPS_PER_S: window.env_steps * self.cfg.env.num_agents / dt,
+            mn.UPDATES_PER_S: window.updates / dt,
+            mn.EPSILON: epsilon_at(self.cfg.train, c.env_steps),
+            mn.REPLAY_EGO: ego_size,
+            mn.REPLAY_ALT: alt_size,
+            mn.REPLAY_RATIO: c.samples_drawn / max(c.samples_inserted, 1),
+            **{k: mean.get(k, float("nan")) for k in mn.LOSS_KEYS},
+            **{k: self.last_eval.get(k, float("nan")) for k in mn.EVAL_KEYS},
             **self.parts.extra_metrics(),
-            **{k: self.quality.get(k, float("nan")) for k in QUALITY_KEYS},
+            **{k: self.quality.get(k, float("nan")) for k in mn.QUALITY_KEYS},
         }
         self.metrics.add(row)
         self._flush_metrics()
@@ -618,16 +614,17 @@ class Trainer:
             }
         )
         ev = (
-            f" | eval soc {row['eval_soc']:.1f} complete {row['eval_complete_rate']:.3f} "
-            f"success {row['eval_success_rate']:.2f}"
+            f" | eval soc {row[mn.EVAL_SOC]:.1f} complete {row[mn.EVAL_COMPLETE_RATE]:.3f} "
+            f"success {row[mn.EVAL_SUCCESS_RATE]:.2f}"
             if self.last_eval
             else ""
         )
-        if self.last_eval and self.cfg.env.tasks == "lifelong":
-            ev += f" throughput {row['eval_throughput']:.3f}"
+        if self.last_eval and self.cfg.env.tasks == LIFELONG:
+            ev += f" throughput {row[mn.EVAL_THROUGHPUT]:.3f}"
         print(
-            f"[{wall:7.0f}s] steps {c.env_steps:>9,} | {row['env_steps_per_s']:6.0f} env-steps/s "
-            f"{row['updates_per_s']:5.1f} upd/s | eps {row['epsilon']:.3f} | loss {row['loss']:.4f} "
+            f"[{wall:7.0f}s] steps {c.env_steps:>9,} | {row[mn.ENV_STEPS_PER_S]:6.0f} env-steps/s "
+            f"{row[mn.UPDATES_PER_S]:5.1f} upd/s | eps {row[mn.EPSILON]:.3f} "
+            f"| loss {row[mn.LOSS]:.4f} "
             f"| replay {ego_size:,}/{alt_size:,}{ev}",
             file=sys.stderr,
             flush=True,
@@ -649,10 +646,6 @@ def _remove_temporary_files(replay_dir: Path) -> None:
     if replay_dir.is_dir():
         for tmp in [*replay_dir.glob(".*.tmp"), *replay_dir.glob("shard-*/.*.tmp")]:
             tmp.unlink(missing_ok=True)
-
-
-EVAL_KEYS = ("eval_soc", "eval_complete_rate", "eval_success_rate", "eval_throughput")
-QUALITY_KEYS = ("quality_minute", "quality_env_steps", "quality_updates")
 
 
 def train(

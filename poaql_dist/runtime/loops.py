@@ -56,7 +56,7 @@ class ReplayPort(Protocol):
 
 class ControlPort(Protocol):
     def latest(self) -> ControlState:
-        """The control state with the weights handle unwrapped (None before the first
+        """The control state (its weights: a handle for `fetch`, None before the first
         publication)."""
         ...
 
@@ -102,14 +102,13 @@ class LocalControl:
         self.coordinator = coordinator
 
     def latest(self) -> ControlState:
-        state = self.coordinator.latest()
-        return state._replace(weights=state.weights[0] if state.weights else None)
+        return self.coordinator.latest()
 
     def fetch(self, handle: Any) -> dict[str, Any]:
         return cast("dict[str, Any]", handle)
 
     def publish(self, version: int, weights: dict[str, Any]) -> None:
-        self.coordinator.publish(version, [weights])
+        self.coordinator.publish(version, weights)
 
     def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
         self.coordinator.report_worker(worker, stats)

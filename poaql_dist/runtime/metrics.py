@@ -13,6 +13,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from poaql_dist.metric_names import ENV_STEPS
 from poaql_dist.storage import write_parquet
 
 
@@ -21,7 +22,7 @@ def scalars(row: dict[str, Any]) -> dict[str, float]:
     return {
         k: float(v)
         for k, v in row.items()
-        if k != "env_steps"
+        if k != ENV_STEPS
         and isinstance(v, int | float)
         and not isinstance(v, bool)
         and math.isfinite(v)
@@ -47,7 +48,7 @@ class MetricsWriter:
             {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
         )
         if self.tb is not None:
-            step = int(row.get("env_steps") or 0)
+            step = int(row.get(ENV_STEPS) or 0)
             for tag, value in scalars(row).items():
                 self.tb.add_scalar(tag, value, global_step=step)
 

@@ -38,6 +38,7 @@ import ray
 from ray.actor import ActorClass
 from ray.util import metrics as ray_metrics
 
+from poaql_dist import metric_names as mn
 from poaql_dist.chunks.wire import encode_chunk
 from poaql_dist.config import Config, config_from_dict, resources_needed
 from poaql_dist.learning.learner import Learner, LearnerDiverged, UpdateResult
@@ -46,7 +47,7 @@ from poaql_dist.learning.learner_group import (
     backend_for,
     free_port,
 )
-from poaql_dist.learning.rollout import Chunk, Rollout
+from poaql_dist.learning.rollout import Chunk, Rollout, chunk_worker_id
 from poaql_dist.runtime.loops import LearnerLoop, PartLost, RolloutLoop
 from poaql_dist.runtime.services import (
     AddReply,
@@ -58,7 +59,7 @@ from poaql_dist.runtime.services import (
     ShardStats,
 )
 from poaql_dist.runtime.supervisor import GroupUnplaced, RunEnded
-from poaql_dist.status.server import StatusServer
+from poaql_dist.status.server import StatusServer, ensure_port_free
 
 log = logging.getLogger("poaql.ray")
 
@@ -141,13 +142,14 @@ class RayControl:
         self.coordinator = coordinator
 
     def latest(self) -> ControlState:
-        state = ray.get(self.coordinator.latest.remote())
-        return state._replace(weights=state.weights[0] if state.weights else None)
+        return cast("ControlState", ray.get(self.coordinator.latest.remote()))
 
     def fetch(self, handle: Any) -> dict[str, Any]:
         return cast("dict[str, Any]", ray.get(handle))
 
     def publish(self, version: int, weights: dict[str, Any]) -> None:
+        # Wrapped in a list: Ray resolves an object ref passed as an argument itself, and the
+        # coordinator is to keep the ref (`_CoordinatorActor.publish` unwraps it).
         self.coordinator.publish.remote(version, [ray.put(weights)])
 
     def report_worker(self, worker: int, stats: dict[str, Any]) -> None:
@@ -162,7 +164,7 @@ class _RolloutWorker:
             os.nice(self.cfg.runtime.worker_nice)  # see RuntimeConfig.worker_nice
         self.worker = worker
         self.node = ray.get_runtime_context().get_node_id()
-        self.rollout = Rollout(self.cfg, worker=worker + 1)
+        self.rollout = Rollout(self.cfg, worker=chunk_worker_id(worker))
         self.env_steps = 0
 
     def pid(self) -> int:
@@ -177,7 +179,7 @@ class _RolloutWorker:
             [RayReplayPort(s) for s in shards],
             worker=self.worker,
             chunk_steps=t.chunk_steps,
-            max_lag=self.cfg.runtime.max_replay_lag * t.batch_size,
+            max_lag=ReplayServer.max_lag(self.cfg),
             max_inflight=max_inflight,
             node=self.node,
         )
@@ -339,19 +341,19 @@ class _CoordinatorActor(Coordinator):
     """The coordinator, its status page, and Ray custom metrics (Prometheus endpoint)."""
 
     GAUGES = (
-        "env_steps_per_s",
-        "agent_steps_per_s",
-        "updates_per_s",
-        "replay_ego",
-        "replay_alt",
-        "replay_ratio",
-        "policy_lag",
-        "loss",
-        "epsilon",
-        "eval_complete_rate",
-        "eval_success_rate",
-        "eval_throughput",
-        "learner_idle",
+        mn.ENV_STEPS_PER_S,
+        mn.AGENT_STEPS_PER_S,
+        mn.UPDATES_PER_S,
+        mn.REPLAY_EGO,
+        mn.REPLAY_ALT,
+        mn.REPLAY_RATIO,
+        mn.POLICY_LAG,
+        mn.LOSS,
+        mn.EPSILON,
+        mn.EVAL_COMPLETE_RATE,
+        mn.EVAL_SUCCESS_RATE,
+        mn.EVAL_THROUGHPUT,
+        mn.LEARNER_IDLE,
     )
 
     def __init__(self, cfg_dict: dict[str, Any]) -> None:
@@ -371,6 +373,11 @@ class _CoordinatorActor(Coordinator):
 
     def url(self) -> str:
         return self.server.url
+
+    def publish(self, version: int, weights: Any) -> None:
+        """`weights`: [object ref], as `RayControl.publish` sends it; the coordinator keeps
+        the ref itself (a ref inside `latest`'s reply reaches the caller unresolved)."""
+        super().publish(version, weights[0])
 
     def report_cluster(self, cluster: dict[str, Any]) -> None:
         """The driver's view of the Ray nodes: each node, alive or lost, and the losses."""
@@ -711,6 +718,7 @@ def start_actors(
     """
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+    ensure_port_free(cfg.runtime.dashboard_host, cfg.runtime.dashboard_port)
     cfg_dict = cfg.to_dict()
     here = ray.get_runtime_context().get_node_id()
     near = NodeAffinitySchedulingStrategy(node_id=here, soft=True)

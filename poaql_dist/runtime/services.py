@@ -15,11 +15,12 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from poaql_dist import metric_names as mn
 from poaql_dist.chunks.wire import WireError, decode_chunk
 from poaql_dist.config import Config
 from poaql_dist.env.batched import EpisodeStats
 from poaql_dist.learning.replay import Replay
-from poaql_dist.learning.rollout import Chunk
+from poaql_dist.learning.rollout import Chunk, epsilon_at
 
 log = logging.getLogger("poaql.replay")
 
@@ -189,6 +190,11 @@ class ReplayServer:
         """Chunks of `worker` rejected in a row since its last accepted one."""
         return self._consecutive.get(worker, 0)
 
+    @staticmethod
+    def max_lag(cfg: Config) -> int:
+        """The `lag` past which rollout workers pause: runtime.max_replay_lag batches."""
+        return cfg.runtime.max_replay_lag * cfg.train.batch_size
+
     def lag(self) -> float:
         """Samples the learner is behind the target ratio (positive: workers are ahead)."""
         return self.cfg.train.replay_ratio * self.inserted - self.drawn
@@ -232,8 +238,8 @@ class ControlState(NamedTuple):
     version: int
     """The newest published policy version (-1 before the first publication)."""
     weights: Any
-    """The weights' handle: the coordinator keeps it wrapped in a list (so Ray hands it over
-    unresolved); a `ControlPort` unwraps it (None before the first publication)."""
+    """The weights' handle, as the control port published it (in-process the arrays, on Ray
+    an object ref; `ControlPort.fetch` reads it); None before the first publication."""
     epsilon: float
     stopped: bool
 
@@ -245,8 +251,8 @@ class Coordinator:
         self.cfg = cfg
         self.lock = threading.Lock()
         self.version = -1
-        self.weights_ref: list[Any] = []
-        self.epsilon = cfg.train.epsilon_start
+        self.weights: Any = None
+        self.epsilon = epsilon_at(cfg.train, 0)
         self.stopped = False
         self.workers: dict[int, dict[str, Any]] = {}
         self.learner: dict[str, Any] = {}
@@ -256,15 +262,15 @@ class Coordinator:
         self.started = time.time()
 
     # weights and control --------------------------------------------------------------------
-    def publish(self, version: int, ref: list[Any]) -> None:
+    def publish(self, version: int, weights: Any) -> None:
+        """Keep `weights` (a handle, see `ControlState.weights`) if `version` is newer."""
         with self.lock:
             if version > self.version:
-                self.version, self.weights_ref = version, ref
+                self.version, self.weights = version, weights
 
     def latest(self) -> ControlState:
-        """The control state, the weights ref wrapped in a list (see `ControlState.weights`)."""
         with self.lock:
-            return ControlState(self.version, self.weights_ref, self.epsilon, self.stopped)
+            return ControlState(self.version, self.weights, self.epsilon, self.stopped)
 
     def set_epsilon(self, epsilon: float) -> None:
         self.epsilon = epsilon
@@ -296,7 +302,7 @@ class Coordinator:
     def reset_version(self) -> None:
         """A rebuilt learner group restarts from a checkpoint's (older) policy version."""
         with self.lock:
-            self.version, self.weights_ref = -1, []
+            self.version, self.weights = -1, None
 
     def report_learner(self, stats: dict[str, Any]) -> None:
         """The learner side: `ranks` (one entry per rank), group rebuilds, quality reached."""
@@ -350,6 +356,6 @@ class Coordinator:
             return {}
         if target is None:
             return {}
-        keys = {"eval_soc": target.soc, "eval_complete_rate": target.complete,
-                "eval_success_rate": target.success}  # fmt: skip
+        keys = {mn.EVAL_SOC: target.soc, mn.EVAL_COMPLETE_RATE: target.complete,
+                mn.EVAL_SUCCESS_RATE: target.success}  # fmt: skip
         return {k: v for k, v in keys.items() if v is not None}

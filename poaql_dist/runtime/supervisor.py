@@ -12,6 +12,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from poaql_dist.learning.rollout import chunk_worker_id
+
 if TYPE_CHECKING:
     from poaql_dist.runtime.services import ShardStats
 
@@ -87,7 +89,7 @@ class Supervisor:
         self.rejected = sum(st.rejected for st in shard_stats)
         out = []
         for w in range(self.workers):
-            wid = w + 1  # chunk ids: worker index + 1 (0 is the serial rollout)
+            wid = chunk_worker_id(w)  # the shards count rejections by chunk worker id
             streaks = [st.rejection_streaks.get(wid, 0) for st in shard_stats]
             total = sum(st.rejected_by_worker.get(wid, 0) for st in shard_stats)
             fresh = total - self._rejected_at_restart.get(w, 0)

@@ -20,20 +20,28 @@ from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
-# (metrics key, chart title, unit of the y axis). x is the run's wall-clock time in minutes.
-CHARTS = (
-    ("env_steps_per_s", "env steps / s", "env steps / s"),
-    ("agent_steps_per_s", "agent steps / s", "agent steps / s"),
-    ("updates_per_s", "updates / s", "updates / s"),
-    ("replay_ratio", "replay ratio (drawn / inserted)", "ratio"),
-    ("policy_lag", "policy lag (versions)", "versions"),
-    ("loss", "loss", "MSE"),
-    ("epsilon", "epsilon", "probability"),
-    ("eval_soc", "eval sum of costs", "steps"),
-    ("eval_complete_rate", "eval complete rate", "share of tasks"),
-    ("eval_success_rate", "eval success rate", "share of episodes"),
-    ("eval_throughput", "eval throughput", "tasks / step"),
-    ("replay_ego", "replay size (egoistic)", "samples"),
+from poaql_dist import metric_names as mn
+from poaql_dist.errors import UserError
+from poaql_dist.metric_names import METRICS
+
+# (metrics key, chart title, unit of the y axis: the metric's, metric_names.py). x is the
+# run's wall-clock time in minutes.
+CHARTS: tuple[tuple[str, str, str], ...] = tuple(
+    (key, title, METRICS[key].unit)
+    for key, title in (
+        (mn.ENV_STEPS_PER_S, "env steps / s"),
+        (mn.AGENT_STEPS_PER_S, "agent steps / s"),
+        (mn.UPDATES_PER_S, "updates / s"),
+        (mn.REPLAY_RATIO, "replay ratio (drawn / inserted)"),
+        (mn.POLICY_LAG, "policy lag (versions)"),
+        (mn.LOSS, "loss"),
+        (mn.EPSILON, "epsilon"),
+        (mn.EVAL_SOC, "eval sum of costs"),
+        (mn.EVAL_COMPLETE_RATE, "eval complete rate"),
+        (mn.EVAL_SUCCESS_RATE, "eval success rate"),
+        (mn.EVAL_THROUGHPUT, "eval throughput"),
+        (mn.REPLAY_EGO, "replay size (egoistic)"),
+    )
 )
 
 # The page, an asset of this package: its script fetches api/status and draws CHARTS.
@@ -83,6 +91,26 @@ class _Budget:
 
     def close(self) -> None:
         self.raw.close()
+
+
+def ensure_port_free(host: str, port: int) -> None:
+    """Raise a one-line UserError when `host:port` cannot be bound (another run's status page
+    holds it, most often). The page binds inside the coordinator actor, where a failed bind
+    would reach the user as a Ray actor traceback; the coordinator is pinned to the driver's
+    node, so the driver can try the same bind first. Port 0 (any free port) always binds."""
+    if port == 0:
+        return
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind, proto) as probe:
+            # As the server will: an old socket in TIME_WAIT does not block it.
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(address)
+    except OSError as exc:
+        raise UserError(
+            f"runtime.dashboard_port: cannot bind the status page to {host}:{port} "
+            f"({exc.strerror or exc}); set runtime.dashboard_port=0 to take a free port"
+        ) from None
 
 
 class _Server(ThreadingHTTPServer):

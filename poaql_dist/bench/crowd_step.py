@@ -1,6 +1,6 @@
 """The learned policy's env step in a crowd, at batch 1 (issue 19's "<= 20 ms at 400 agents").
 
-    PYTHONPATH=. .venv/bin/python benchmarks/crowd_step.py --episodes 3 --threads 1 \
+    .venv/bin/python -m poaql_dist.bench.crowd_step --episodes 3 --threads 1 \
         --set pibt_lead=true --set pibt_swap=true
 
 Plays `--episodes` episodes of a checkpoint (poaql-crowd) on a MovingAI map (den312d, 400

@@ -6,7 +6,7 @@ plays other episodes) or the same weights (`--weights same`), printing the proce
 after each evaluation as one JSON line. Set ONEDNN_PRIMITIVE_CACHE_CAPACITY in the environment
 to see oneDNN's kernel cache at work.
 
-    .venv/bin/python benchmarks/eval_memory.py --weights new --evaluations 12
+    .venv/bin/python -m poaql_dist.bench.eval_memory --weights new --evaluations 12
 """
 
 from __future__ import annotations

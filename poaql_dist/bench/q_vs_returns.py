@@ -1,6 +1,6 @@
 """Learned values against Monte-Carlo returns on held episodes (is the loss growth overestimation?).
 
-    .venv/bin/python benchmarks/q_vs_returns.py RUN_OR_CHECKPOINT ... [--episodes 100] [--seed S]
+    .venv/bin/python -m poaql_dist.bench.q_vs_returns RUN_OR_CHECKPOINT ... [--episodes 100] [--seed S]
 
 For each checkpoint: plays `--episodes` greedy episodes of its own training case (its env
 config, conflict mode and penalty rule) on instances it never trained on (seeds from `--seed`),

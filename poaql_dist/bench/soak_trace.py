@@ -2,7 +2,7 @@
 allocations at minute 3 (the replay is full) and minute 11 against its private memory (RssAnon),
 and the allocation sites that grew most (docs/soak.md).
 
-Run: `PYTHONPATH=. .venv/bin/python benchmarks/soak_trace.py` (writes runs/soak-trace).
+Run: `.venv/bin/python -m poaql_dist.bench.soak_trace` (writes runs/soak-trace).
 """
 
 from __future__ import annotations
@@ -12,11 +12,14 @@ import threading
 import time
 import tracemalloc
 
-from poaql_dist.cli import apply_thread_defaults
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+"""What `poaql` sets first (cli.apply_thread_defaults): bench sits below the CLI, so this module
+sets the same one-thread defaults itself, before soak_bench imports numpy and torch."""
 
 
 def main() -> None:
-    apply_thread_defaults()
+    for var in THREAD_VARS:
+        os.environ.setdefault(var, "1")
     from poaql_dist.bench.soak_bench import rss_parts, run_soak
 
     tracemalloc.start(12)

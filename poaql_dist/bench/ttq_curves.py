@@ -1,7 +1,7 @@
 """Time to quality: the periodic evaluation of several runs against wall-clock minutes and env
 steps, with the paper's Table II row and each run's first crossing marked.
 
-    .venv/bin/python benchmarks/ttq_curves.py LABEL=METRICS.parquet ... --out docs/scaling-ttq.png
+    .venv/bin/python -m poaql_dist.bench.ttq_curves LABEL=METRICS.parquet ... --out docs/scaling-ttq.png
 
 Prints one JSON line per run: the minute, env steps and updates at which its evaluation first
 met the target (from the run's own quality_* columns when it has them, else recomputed from its
@@ -24,8 +24,14 @@ def first_crossing(rows: list[dict], target: QualityTarget) -> dict | None:
         if r.get("quality_minute") is not None:
             return {"minute": r["quality_minute"], "env_steps": r["quality_env_steps"],
                     "updates": r["quality_updates"], "source": "recorded"}  # fmt: skip
-        ev = (r.get("eval_soc"), r.get("eval_complete_rate"), r.get("eval_success_rate"))
-        if None not in ev and target.met(*ev):
+        soc, complete = r.get("eval_soc"), r.get("eval_complete_rate")
+        success = r.get("eval_success_rate")
+        if (
+            soc is not None
+            and complete is not None
+            and success is not None
+            and target.met(soc, complete, success)
+        ):
             return {"minute": r["wall_s"] / 60, "env_steps": r["env_steps"],
                     "updates": r["updates"], "source": "recomputed from eval_*"}  # fmt: skip
     return None
