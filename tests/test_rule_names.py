@@ -15,10 +15,6 @@ from poaql_dist.env.config import EnvConfig
 
 PACKAGE = Path(__file__).resolve().parents[1] / "poaql_dist"
 
-# Comparisons that other work in progress (the step kernel's state) rewrites; remove a file
-# from here once it compares with the constants.
-NOT_YET = {"env/batched.py", "env/kernels.py"}
-
 
 def test_the_names_are_the_strings_configs_and_checkpoints_hold() -> None:
     assert env_config.TASK_MODES == (env_config.ONE_SHOT, env_config.LIFELONG)
@@ -86,7 +82,7 @@ def test_no_module_compares_a_rule_name_spelled_out() -> None:
     found = {}
     for path in sorted(PACKAGE.rglob("*.py")):
         rel = path.relative_to(PACKAGE).as_posix()
-        if rel == "env/config.py" or rel in NOT_YET:
+        if rel == "env/config.py":
             continue
         if lines := _spelled_comparisons(path, names):
             found[rel] = lines
