@@ -27,13 +27,13 @@ import torch
 from poaql_dist.cli import main
 from poaql_dist.config import Config, load_config
 from poaql_dist.learning.replay import Replay
+from poaql_dist.learning.rollout import epsilon_at
 from poaql_dist.runtime.driver import (
     MAX_FAILED_CHECKPOINTS,
     CheckpointWriteError,
     Counters,
     SerialParts,
     Trainer,
-    epsilon_at,
 )
 from poaql_dist.storage import load_checkpoint, load_latest
 
@@ -177,7 +177,7 @@ def test_a_killed_driver_resumes_where_its_last_checkpoint_stands(
     assert isinstance(again, SerialParts)  # the same checkpoint: the same continuation
     assert [i.starts.tolist() for i in again.rollout.env.instances] == resumed_starts
     again.close()
-    eps = epsilon_at(cfg, c0["env_steps"])
+    eps = epsilon_at(cfg.train, c0["env_steps"])
     assert eps < cfg.train.epsilon_start
 
     trainer.run()
@@ -186,7 +186,7 @@ def test_a_killed_driver_resumes_where_its_last_checkpoint_stands(
     rows = pq.read_table(run_dir / "metrics.parquet").to_pylist()
     after = [r for r in rows if r["env_steps"] > c0["env_steps"]]
     assert after and all(
-        r["epsilon"] == pytest.approx(epsilon_at(cfg, r["env_steps"])) for r in after
+        r["epsilon"] == pytest.approx(epsilon_at(cfg.train, r["env_steps"])) for r in after
     )
     assert load_latest(run_dir)["counters"] == c1
 
