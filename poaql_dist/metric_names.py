@@ -91,10 +91,12 @@ EVALUATION: tuple[Metric, ...] = (
     Metric(EVAL_SUCCESS_RATE, "episodes that succeeded (every task done)", "share of episodes"),
     Metric(EVAL_THROUGHPUT, "tasks completed per step, the mean over episodes", "tasks / step"),
 )
+# Both modes write it, in their own place among their extras.
+_SKIPPED = Metric(SKIPPED_UPDATES, "updates skipped for a non-finite loss or gradient", "updates")
 SERIAL: tuple[Metric, ...] = (
     Metric(ACT_S, "seconds spent collecting chunks (the rollout), since the start", "s"),
     Metric(LEARN_S, "seconds spent sampling and updating, since the start", "s"),
-    Metric(SKIPPED_UPDATES, "updates skipped for a non-finite loss or gradient", "updates"),
+    _SKIPPED,
 )
 DISTRIBUTED: tuple[Metric, ...] = (
     Metric(POLICY_LAG, "published policy version minus the workers', their mean", "versions"),
@@ -103,7 +105,7 @@ DISTRIBUTED: tuple[Metric, ...] = (
     Metric(LEARNER_RESTARTS, "learner groups rebuilt after a rank died", "restarts"),
     Metric(REJECTED_CHUNKS, "chunks the replay shards rejected (chunks/validation.py)", "chunks"),
     Metric(REJECTION_RESTARTS, "workers restarted for rejected chunks in a row", "restarts"),
-    Metric(SKIPPED_UPDATES, "updates skipped for a non-finite loss or gradient", "updates"),
+    _SKIPPED,
 )
 QUALITY: tuple[Metric, ...] = (
     Metric(QUALITY_MINUTE, "wall-clock minute the quality target was first met", "min"),
