@@ -190,7 +190,7 @@ def test_bench_fleet_plays_a_checkpoint_and_refuses_bad_input(
     # The checkpoint's own env: the PIBT shield it was trained under.
     assert case["policy"] == "poaql-lifelong" and case["conflict_mode"] == "pibt"
     assert case["steps"] == 3 and case["ms_per_step_median"] > 0
-    assert main(["bench", "fleet", "--agents", "6"]) == 2  # no --map
+    assert main(["bench", "fleet", "--map", str(tmp_path / "none.map")]) == 2
     assert main([*argv, "--policy", "nothing-like-this"]) == 2
     assert main([*argv, "--set", "env.num_agents=3"]) == 2  # the case gives the agents
     assert "--map" in capsys.readouterr().err

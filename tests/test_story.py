@@ -27,10 +27,12 @@ def test_the_paper_story_names_files_that_exist() -> None:
     assert (REPO / beyond.recipe).is_file() and (REPO / beyond.doc.partition("#")[0]).is_file()
     assert beyond.heading == f"## {beyond.title}"
     assert "{doc}" in beyond.about and "{recipe}" in beyond.about
-    assert [s.experiment for s in story.sections] == ["crowds", "lifelong", "pogema"]
+    assert [s.experiment for s in story.sections] == ["crowds", "lifelong", "pogema", "fleet"]
     for section in story.sections:
         assert (REPO / section.report).is_file()
-        assert (REPO / "docs" / "results" / section.rows / "episodes.parquet").is_file()
+        # The fleet's rows are one record per run (report/fleet.py), the others' episodes.
+        rows = "cells.json" if section.experiment == "fleet" else "episodes.parquet"
+        assert (REPO / "docs" / "results" / section.rows / rows).is_file()
 
 
 def _story_file(tmp_path: Path, edit: str, to: str) -> Path:

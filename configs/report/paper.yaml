@@ -39,9 +39,10 @@ beyond:
     soc_over_pibt: 1.15
 
 # The sections other experiments write into RESULTS.md, in order, after the beyond section:
-# `experiment` (crowds, lifelong or pogema), its report, and its rows' folder under
+# `experiment` (crowds, lifelong, pogema or fleet), its report, and its rows' folder under
 # --artifacts. A section whose folder holds no rows is left out.
 sections:
   - {experiment: crowds, report: docs/crowds.md, rows: crowds}
   - {experiment: lifelong, report: docs/lifelong.md, rows: lifelong}
   - {experiment: pogema, report: docs/pogema-results.md, rows: pogema}
+  - {experiment: fleet, report: docs/fleet.md, rows: fleet}

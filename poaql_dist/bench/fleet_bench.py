@@ -22,8 +22,6 @@ changes it). Figures depend on the machine and its other load: say what else ran
 
 from __future__ import annotations
 
-import resource
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from poaql_dist.env.config import LIFELONG
+from poaql_dist.evaluation.fleet_play import peak_rss_mib, reset_peak_rss, timed_play
 
 AGENTS = (1000, 2000, 5000, 10000)
 
@@ -64,27 +63,6 @@ class FleetBenchResult:
     """Distance maps the env's cache held at the end (one per distinct goal at least)."""
 
 
-def _reset_peak_rss() -> bool:
-    """Reset the kernel's record of this process's peak RSS (Linux); False where it cannot."""
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        return False
-    return True
-
-
-def _peak_rss_mib() -> float:
-    """Peak resident memory of this process since the last reset (or since it started)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / (1024 * 1024) if sys.platform == "darwin" else peak / 1024
-
-
 def measure(
     map_file: str | Path,
     agents: int,
@@ -111,41 +89,30 @@ def measure(
     config = chosen.case_env(case.height, case.width, case.density, agents, max_steps=steps)
     instances = case_instances(case, 1, seed)
     env_seed = episode_seeds(case, 1, seed)
-    _reset_peak_rss()
+    reset_peak_rss()
     views = getattr(chosen.policy, "reads_views", True)  # as `poaql eval` plays it
     env = WarehouseEnv(config, 1, fixed_source(instances), False, views)
     start, cpu = time.perf_counter(), time.process_time()
     obs = env.reset(seed=env_seed)
     reset_s, reset_cpu_s = time.perf_counter() - start, time.process_time() - cpu
-    act_s, env_s, cpu_s = [], [], []
-    tasks = 0
-    while not env.done.all():
-        t0, c0 = time.perf_counter(), time.process_time()
-        actions = chosen.policy.act(env, obs)
-        t1 = time.perf_counter()
-        res = env.step(*actions)
-        env_s.append(time.perf_counter() - t1)
-        act_s.append(t1 - t0)
-        cpu_s.append(time.process_time() - c0)
-        obs = res.obs
-        tasks += sum(e.tasks for e in res.episodes)
-    total = np.add(act_s, env_s) * 1000
+    played = timed_play(chosen.policy, env, obs)
+    total = played.step_ms
     return FleetBenchResult(
         map=Path(map_file).stem,
         free_cells=int((~instances[0].obstacles).sum()),
         agents=agents,
         policy=chosen.name,
         conflict_mode=config.conflict_mode,
-        steps=len(act_s),
+        steps=played.steps,
         reset_s=reset_s,
         reset_cpu_s=reset_cpu_s,
         ms_per_step_median=float(np.median(total)),
         ms_per_step_p95=float(np.percentile(total, 95)),
-        act_ms_median=float(np.median(act_s) * 1000),
-        env_ms_median=float(np.median(env_s) * 1000),
-        cpu_ms_per_step_median=float(np.median(cpu_s) * 1000),
-        rss_mib=_peak_rss_mib(),
-        throughput=tasks / max(len(act_s), 1),
+        act_ms_median=float(np.median(played.act_s) * 1000),
+        env_ms_median=float(np.median(played.env_s) * 1000),
+        cpu_ms_per_step_median=float(np.median(played.cpu_s) * 1000),
+        rss_mib=peak_rss_mib(),
+        throughput=sum(played.tasks) / max(played.steps, 1),
         distance_maps=env.distance_cache.num_maps,
     )
 

@@ -251,13 +251,10 @@ def _bench_fleet(args: argparse.Namespace) -> int:
 
     from poaql_dist.bench.fleet_bench import AGENTS, run
     from poaql_dist.config import ConfigError, parse_env_overrides
+    from poaql_dist.evaluation.fleet_jobs import MAPS
 
-    if not args.map:
-        raise UserError(
-            "fleet: give --map FILE.map (once per map), e.g. LoRR's warehouse_large.map and "
-            "sortation_large.map (MAPF-Competition/Start-Kit, example_problems/warehouse.domain)"
-        )
-    for m in args.map:
+    maps = args.map or list(MAPS)  # LoRR 2023's warehouse_large and sortation_large
+    for m in maps:
         if not Path(m).is_file():
             raise UserError(f"--map {m}: no such file")
     agents = _int_list(args.agents, "--agents") if args.agents else AGENTS
@@ -271,7 +268,7 @@ def _bench_fleet(args: argparse.Namespace) -> int:
         overrides = parse_env_overrides(args.set)
     except ConfigError as exc:
         raise UserError(str(exc)) from None
-    results = run(args.map, agents, args.policy, args.steps, overrides, args.threads)
+    results = run(maps, agents, args.policy, args.steps, overrides, args.threads)
     if not args.json:
         for r in results:
             print(
@@ -351,7 +348,11 @@ def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--map (1000,2000,5000,10000)",
     )
     p.add_argument(
-        "--map", action="append", default=[], metavar="FILE.map", help="fleet: a map (repeat)"
+        "--map",
+        action="append",
+        default=[],
+        metavar="FILE.map",
+        help="fleet: a map (repeat; configs/maps/lorr/warehouse_large.map and sortation_large.map)",
     )
     p.add_argument(
         "--policy", default="pibt", help="fleet: pibt, greedy, random or a checkpoint (pibt)"

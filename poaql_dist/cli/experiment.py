@@ -307,17 +307,73 @@ def _pogema(args: argparse.Namespace) -> int:
     return status
 
 
+def _fleet(args: argparse.Namespace) -> int:
+    """`poaql experiment fleet`: play the cells (evaluation/fleet_jobs.py), then write the
+    report, its pictures and RESULTS.md's section (report/fleet.py)."""
+    from poaql_dist.evaluation import fleet_jobs
+    from poaql_dist.report import fleet as report
+
+    if args.parallel < 1 or args.horizon < 1 or args.threads < 1:
+        raise UserError("--parallel, --horizon and --threads must be >= 1")
+    root = Path("runs/fleet" if args.root == "runs/paper" else args.root)
+    maps = _names(args.fleet_maps, None, "--fleet-maps")
+    for m in maps:
+        if not Path(m).is_file():
+            raise UserError(f"--fleet-maps: {m}: no such map file")
+    try:
+        agents = tuple(int(n) for n in _names(args.agents, None, "--agents")) or fleet_jobs.AGENTS
+    except ValueError:
+        raise UserError(f"--agents expects counts, e.g. 1000,10000: {args.agents!r}") from None
+    if min(agents) < 1:
+        raise UserError(f"--agents must be >= 1, got {min(agents)}")
+    extra = [_pogema_checkpoint(c) for c in args.checkpoint]
+    if any(name == fleet_jobs.LIFELONG_PLAY[0] for name, _, _ in extra):
+        raise UserError(f"--checkpoint: name {fleet_jobs.LIFELONG_PLAY[0]!r} is taken")
+    plays = fleet_jobs.default_plays(extra)
+    if args.only:
+        wanted = _names(args.only, None, "--only")
+        unknown = [w for w in wanted if w not in [p.name for p in plays]]
+        if unknown:
+            valid = ", ".join(p.name for p in plays)
+            raise UserError(f"--only: no play {unknown[0]!r} (plays: {valid})")
+        plays = [p for p in plays if p.name in wanted]
+    cells = fleet_jobs.plan_cells(plays, root, maps, agents, args.horizon, args.threads)
+    stages = args.stage or ["eval", "report"]
+    unknown = [s for s in stages if s not in ("eval", "report")]
+    if unknown:
+        raise UserError(f"poaql experiment fleet has the stages eval and report, not {unknown[0]}")
+    status = 0
+    if "eval" in stages:
+        root.mkdir(parents=True, exist_ok=True)
+        with open(root / "commands.txt", "a") as log:
+            log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
+        status = 1 if fleet_jobs.run_all(cells, args.parallel) else 0
+    if "report" in stages:
+        out = report.write_report(root, Path(args.fleet_report), Path(args.fleet_artifacts))
+        if out is None:
+            print(f"report: no cells under {root}", file=sys.stderr)
+            return status
+        print(report.report_tables(out))
+        print(f"wrote {out} and {args.fleet_artifacts}/")
+        results = Path(args.results)
+        if report.write_results_section(Path(args.fleet_artifacts), out, results):
+            print(f"wrote the section {report.PLACE.heading[3:]!r} of {results}")
+    return status
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     from poaql_dist.report.experiment import eval_all, train_all
     from poaql_dist.report.results import write_results
 
     if args.which == "pogema":
         return _pogema(args)
+    if args.which == "fleet":
+        return _fleet(args)
     if args.which in ("crowds", "lifelong"):
         return _crowds(args)
     if args.which != "paper":
         raise UserError(
-            f"unknown experiment {args.which!r} (valid: paper, crowds, lifelong, pogema)"
+            f"unknown experiment {args.which!r} (valid: paper, crowds, lifelong, pogema, fleet)"
         )
     plan = plan_from_args(args)
     for method in plan.methods:
@@ -370,7 +426,7 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "which",
-        choices=["paper", "crowds", "lifelong", "pogema"],
+        choices=["paper", "crowds", "lifelong", "pogema", "fleet"],
         help="paper: the paper's experiment (RESULTS.md); crowds: the crowd cases of "
         "--crowd-cases, PIBT, greedy and every --extra checkpoint under bans and under the "
         "PIBT shield, into --crowd-report (stages eval and report; --episodes, --parallel, "
@@ -380,14 +436,38 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         "same stages and options); pogema: PIBT, greedy, poaql-crowd and every --checkpoint "
         "inside POGEMA on pogema-benchmark's suites (one-shot and lifelong), beside the "
         "published anchors, into --pogema-report (stages eval and report; --episodes, "
-        "--parallel, --suites, --agents, --largest, --tasks apply; --root default runs/pogema)",
+        "--parallel, --suites, --agents, --largest, --tasks apply; --root default runs/pogema); "
+        "fleet: PIBT, greedy, poaql-lifelong and every --checkpoint on LoRR's large warehouses "
+        "at 1,000-10,000 agents for --horizon steps (a task done on arrival), into "
+        "--fleet-report with throughput and wait-map pictures (stages eval and report; "
+        "--fleet-maps, --agents, --horizon, --threads, --only, --parallel apply; --root default "
+        "runs/fleet)",
     )
     p.add_argument(
         "--suites",
         default=",".join(["random", "mazes", "warehouse", "movingai", "puzzles"]),
         help="pogema: the suites (random,mazes,warehouse,movingai,puzzles)",
     )
-    p.add_argument("--agents", default="", metavar="COUNTS", help="pogema: only these agent counts")
+    p.add_argument(
+        "--agents",
+        default="",
+        metavar="COUNTS",
+        help="pogema: only these agent counts; fleet: the agent counts (1000,2000,5000,10000)",
+    )
+    p.add_argument(
+        "--fleet-maps",
+        default="configs/maps/lorr/warehouse_large.map,configs/maps/lorr/sortation_large.map",
+        metavar="FILES",
+        help="fleet: the maps, comma-separated (LoRR 2023's warehouse_large and sortation_large)",
+    )
+    p.add_argument("--horizon", type=int, default=3200, help="fleet: steps per run (3200)")
+    p.add_argument("--threads", type=int, default=1, help="fleet: torch threads of each run (1)")
+    p.add_argument("--fleet-report", default="docs/fleet.md", help="fleet: the report")
+    p.add_argument(
+        "--fleet-artifacts",
+        default="docs/results/fleet",
+        help="fleet: the report's cells and pictures (docs/results/fleet)",
+    )
     p.add_argument(
         "--largest", action="store_true", help="pogema: only each suite's largest agent count"
     )
@@ -402,7 +482,7 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME=DIR[+KEY=VALUE]",
-        help="pogema: a further checkpoint to play, with env overrides (repeatable)",
+        help="pogema, fleet: a further checkpoint to play, with env overrides (repeatable)",
     )
     p.add_argument("--pogema-report", default="docs/pogema-results.md", help="pogema: the report")
     p.add_argument(

@@ -19,18 +19,23 @@ def run_in_processes(
     parallel: int,
     label: str,
     name: Callable[[_Job], str],
+    fresh: bool = False,
 ) -> int:
     """`run(job)` for every job, `parallel` processes at a time; returns how many failed.
 
     `run` (importable: the processes are spawned) returns (a line saying what it did, its
     seconds); each line is printed to stderr with `label` and the progress as the job ends, a
-    failure as `label: name(job) FAILED: error`."""
+    failure as `label: name(job) FAILED: error`. `fresh` runs each job in a new process (a
+    job that measures its peak memory must not inherit an earlier job's)."""
     failed = 0
     if not jobs:
         return 0
     start = time.perf_counter()
     # spawn, not fork: torch and numba state must not be copied into the children.
-    with ProcessPoolExecutor(parallel, mp_context=get_context("spawn")) as pool:
+    per_child = 1 if fresh else None
+    with ProcessPoolExecutor(
+        parallel, mp_context=get_context("spawn"), max_tasks_per_child=per_child
+    ) as pool:
         futures = {pool.submit(run, j): j for j in jobs}
         for done, fut in enumerate(as_completed(futures), 1):
             job = futures[fut]

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 from poaql_dist import metric_names as mn
 from poaql_dist.evaluation.cases import table3_cases
 from poaql_dist.evaluation.runner import read_episodes, summarize
-from poaql_dist.report import carry, crowds, lifelong, pogema, provenance, tables
+from poaql_dist.report import carry, crowds, fleet, lifelong, pogema, provenance, tables
 from poaql_dist.report.beyond import beyond_cases
 from poaql_dist.report.experiment import REFERENCES, Plan, eval_jobs, trained_minutes
 from poaql_dist.report.markdown import Block, report_text
@@ -215,6 +215,7 @@ def section_block(plan: Plan, section: Section) -> Block:
         "crowds": crowds.results_block,
         "lifelong": lifelong.results_block,
         "pogema": pogema.results_block,
+        "fleet": fleet.results_block,
     }
     rows = plan.artifacts / section.rows
     return writer[section.experiment](rows, section.report, plan.results)

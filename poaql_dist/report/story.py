@@ -23,7 +23,7 @@ from poaql_dist.errors import UserError
 
 PAPER_STORY = Path(__file__).resolve().parents[2] / "configs" / "report" / "paper.yaml"
 """The story of this repository's RESULTS.md."""
-SECTION_EXPERIMENTS = ("crowds", "lifelong", "pogema")
+SECTION_EXPERIMENTS = ("crowds", "lifelong", "pogema", "fleet")
 """The experiments whose section RESULTS.md can include (report/crowds.py, lifelong.py,
 pogema.py)."""
 

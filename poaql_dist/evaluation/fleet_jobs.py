@@ -1,0 +1,188 @@
+"""The jobs of `poaql experiment fleet` (issue 32; the report: report/fleet.py): warehouse
+fleets on LoRR maps, one job per cell.
+
+A cell is one play (PIBT, greedy, a checkpoint with its env overrides) on one map and agent
+count over one horizon. Every play of a (map, count) plays the same problem: starts and a
+global task list drawn uniformly over the map's free cells from seed 0 (`poaql problem`'s
+generator, SILLM's "uniform" instances), written once to `root/problems/` in LoRR's format.
+A cell writes `root/<play>/<map>-<agents>.json` (`FleetRun.record`) and the wait map beside it
+(`.npy`); a cell whose JSON exists for the same horizon is done, so the experiment resumes
+where it stopped. Each cell runs in a fresh spawned process (its peak RSS is its own) after a
+16-agent warm-up play of 3 steps (numba and torch compile outside the timed steps).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from poaql_dist.env.config import LIFELONG, STAY_RULE
+
+REFERENCE_PLAYS = ("pibt", "greedy")
+"""The reference planners every run plays, before the checkpoints."""
+LIFELONG_PLAY = ("poaql-lifelong", "checkpoints/poaql-lifelong", ())
+"""The shipped lifelong checkpoint every run plays, in its own env (the PIBT shield with the
+lead and the swap)."""
+MAPS = ("configs/maps/lorr/warehouse_large.map", "configs/maps/lorr/sortation_large.map")
+AGENTS = (1000, 2000, 5000, 10000)
+HORIZON = 3200
+SEED = 0
+WARMUP_AGENTS = 16
+
+
+@dataclass(frozen=True)
+class FleetPlay:
+    """What plays: a reference planner (`policy`) or a checkpoint, with env overrides."""
+
+    name: str
+    policy: str | None = None
+    checkpoint: str | None = None
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def label(self) -> str:
+        sets = ", ".join(f"{k}={v}" for k, v in self.overrides)
+        return f"{self.name} ({sets})" if sets else self.name
+
+
+@dataclass(frozen=True)
+class FleetCell:
+    play: FleetPlay
+    map_file: str
+    agents: int
+    horizon: int
+    root: Path
+    threads: int = 1
+
+    @property
+    def map_name(self) -> str:
+        return Path(self.map_file).stem
+
+    @property
+    def out(self) -> Path:
+        return self.root / self.play.name / f"{self.map_name}-{self.agents}.json"
+
+    @property
+    def key(self) -> str:
+        return f"{self.play.name} {self.map_name} {self.agents}"
+
+
+def default_plays(
+    checkpoints: list[tuple[str, str, tuple[tuple[str, Any], ...]]],
+    references: tuple[str, ...] = REFERENCE_PLAYS,
+    lifelong: bool = True,
+) -> list[FleetPlay]:
+    """`references`, poaql-lifelong (unless not `lifelong`), then `checkpoints` ((name,
+    path, overrides))."""
+    plays = [FleetPlay(name, policy=name) for name in references]
+    for name, path, overrides in [*([LIFELONG_PLAY] if lifelong else []), *checkpoints]:
+        plays.append(FleetPlay(name, checkpoint=path, overrides=overrides))
+    return plays
+
+
+def plan_cells(
+    plays: list[FleetPlay],
+    root: Path,
+    maps: tuple[str, ...] = MAPS,
+    agents: tuple[int, ...] = AGENTS,
+    horizon: int = HORIZON,
+    threads: int = 1,
+) -> list[FleetCell]:
+    """Every (play, map, count) cell, plays outermost, counts innermost."""
+    return [
+        FleetCell(play, m, n, horizon, root, threads)
+        for play in plays
+        for m in maps
+        for n in agents
+    ]
+
+
+def problem_file(root: Path, map_file: str, agents: int) -> Path:
+    """The (map, count)'s uniform problem under `root/problems/`, written on first use."""
+    import numpy as np
+
+    from poaql_dist.env.lorr import uniform_problem, write_problem
+    from poaql_dist.env.sources import map_path, read_map
+    from poaql_dist.evaluation.fleet_play import TASKS_PER_AGENT
+
+    src = map_path(map_file)
+    name = f"{src.stem}-n{agents}-s{SEED}"
+    path = root / "problems" / f"{name}.json"
+    if path.is_file():
+        return path
+    obstacles = read_map(map_file, "fleet map")
+    starts, tasks = uniform_problem(
+        obstacles, agents, TASKS_PER_AGENT * agents, np.random.default_rng(SEED)
+    )
+    return write_problem(root / "problems", name, src, starts, tasks)
+
+
+def done(cell: FleetCell) -> bool:
+    """Whether the cell's result is on disk for its horizon."""
+    if not cell.out.is_file() or not cell.out.with_suffix(".npy").is_file():
+        return False
+    return bool(json.loads(cell.out.read_text()).get("horizon") == cell.horizon)
+
+
+def _chosen(play: FleetPlay) -> Any:
+    from poaql_dist.evaluation.play import policy_from
+
+    return policy_from(
+        play.policy,
+        play.checkpoint,
+        name=play.name,
+        env_overrides={**dict(play.overrides), "tasks": LIFELONG, "goal_rule": STAY_RULE},
+    )
+
+
+def run_cell(cell: FleetCell) -> tuple[str, float]:
+    """Play the cell and write its JSON and wait map; returns (a line saying what it did,
+    seconds). Importable: the experiment runs it in spawned processes."""
+    import numpy as np
+
+    from poaql_dist.evaluation.fleet_play import play_problem
+
+    start = time.perf_counter()
+    chosen = _chosen(cell.play)
+    warm = problem_file(cell.root, cell.map_file, WARMUP_AGENTS)
+    play_problem(chosen, warm, 3, cell.threads)
+    run = play_problem(
+        chosen, problem_file(cell.root, cell.map_file, cell.agents), cell.horizon, cell.threads
+    )
+    cell.out.parent.mkdir(parents=True, exist_ok=True)
+    np.save(cell.out.with_suffix(".npy"), run.heat.astype(np.int32))
+    record = {**run.record(), "label": cell.play.label, "map_file": cell.map_file}
+    cell.out.write_text(json.dumps(record, indent=1) + "\n")
+    line = (
+        f"{cell.key}: {run.throughput:.2f} tasks per step over {run.steps} steps, "
+        f"{run.ms_per_step_median:.1f} ms per step, {run.rss_mib:.0f} MiB"
+    )
+    return line, time.perf_counter() - start
+
+
+def run_all(cells: list[FleetCell], parallel: int) -> int:
+    """Run every cell not done, `parallel` fresh processes at a time; returns how many
+    failed. The problems are written first, once, here."""
+    from poaql_dist.evaluation.jobs import run_in_processes
+
+    todo = [c for c in cells if not done(c)]
+    for cell in todo:
+        problem_file(cell.root, cell.map_file, cell.agents)
+        problem_file(cell.root, cell.map_file, WARMUP_AGENTS)
+    return run_in_processes(run_cell, todo, parallel, "fleet", lambda c: c.key, fresh=True)
+
+
+def collect(root: Path) -> list[dict[str, Any]]:
+    """Every cell's record under `root` (with `heat_file`, its wait map's path): the JSON
+    files of `root/<play>/` that have their wait map beside them."""
+    rows = []
+    for path in sorted(root.glob("*/*.json")):
+        if path.parent.name == "problems" or not path.with_suffix(".npy").is_file():
+            continue
+        row = json.loads(path.read_text())
+        row["heat_file"] = str(path.with_suffix(".npy"))
+        rows.append(row)
+    return rows

@@ -1,0 +1,299 @@
+"""The report of `poaql experiment fleet` (the jobs: evaluation/fleet_jobs.py): docs/fleet.md's
+tables, the throughput and wait-map pictures, and RESULTS.md's "Warehouse fleets" section.
+
+The report reads only the cells' files. `docs/results/fleet/` keeps what it needs: `cells.json`
+(every cell's record, without its wait map) and the pictures, so `tests/test_fleet_report.py`
+rebuilds the tables from committed files.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from poaql_dist.report import sections
+from poaql_dist.report.markdown import Block
+
+PLACE = sections.Place("fleet", "Warehouse fleets", "## Warehouse fleets")
+CELLS_FILE = "cells.json"
+THROUGHPUT_PNG = "fleet-throughput.png"
+OVER_TIME_PNG = "fleet-over-time.png"
+ANCHOR_AGENTS = 10000
+ANCHORS = {
+    # SILLM (Jiang et al., ICRA 2025, arXiv 2410.21415), Table III: 10,000 agents, 3,200
+    # steps, "uniform" instances, no rotation. WPPL is the LoRR 2023 winner run without
+    # rotation there.
+    "warehouse_large": {"WPPL": 42.83, "SILLM": 42.24},
+    "sortation_large": {"WPPL": 44.28, "SILLM": 43.98},
+}
+REFERENCES = ("pibt", "greedy")
+
+
+def _order(play: str) -> tuple[int, str]:
+    fixed = [*REFERENCES, "poaql-lifelong"]
+    return (fixed.index(play), "") if play in fixed else (len(fixed), play)
+
+
+def _map_order(name: str) -> tuple[int, str]:
+    """LoRR's maps first, in ANCHORS' order (the issue's), then any other by name."""
+    known = list(ANCHORS)
+    return (known.index(name), "") if name in known else (len(known), name)
+
+
+def _by_map(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in sorted(rows, key=lambda r: (_map_order(r["map"]), r["agents"], _order(r["play"]))):
+        out.setdefault(r["map"], []).append(r)
+    return out
+
+
+def _colours(rows: list[dict[str, Any]]) -> dict[str, str]:
+    """One colour per play, the same in every panel and picture."""
+    plays = sorted({r["play"] for r in rows}, key=_order)
+    return {play: f"C{k % 10}" for k, play in enumerate(plays)}
+
+
+def _horizons(rows: list[dict[str, Any]]) -> str:
+    return ", ".join(str(h) for h in sorted({int(r["horizon"]) for r in rows}))
+
+
+def tables_markdown(rows: list[dict[str, Any]]) -> str:
+    """One table per map: every play at every agent count (throughput, its ratio to PIBT's
+    on the same problem, time per step, memory), then the published anchors at 10,000
+    agents."""
+    lines: list[str] = []
+    for name, cells in _by_map(rows).items():
+        first = cells[0]
+        pibt = {r["agents"]: r["throughput"] for r in cells if r["play"] == "pibt"}
+        lines += [
+            f"### {name}",
+            "",
+            f"{first['free_cells']:,} free cells; one lifelong env, goal rule `stay` (a task "
+            f"is done on arrival), horizon {_horizons(cells)} steps, the uniform problem of "
+            "each agent count (seed 0). Throughput = tasks completed per step over the "
+            "horizon; x PIBT = over PIBT's on the same problem. Time: wall median (95th "
+            "percentile) and CPU median of `act` + `env.step`, torch on one thread.",
+            "",
+            "| agents | policy | throughput | x PIBT | waiting agents | ms per step (p95) "
+            "| CPU ms | reset s | peak RSS MiB |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in cells:
+            base = pibt.get(r["agents"])
+            ratio = f"{r['throughput'] / base:.2f}" if base else "-"
+            waiting = r["waits"] / max(r["steps"] * r["agents"], 1)
+            lines.append(
+                f"| {r['agents']:,} | {r['label']} | {r['throughput']:.2f} | {ratio} "
+                f"| {waiting:.2f} | {r['ms_per_step_median']:,.1f} "
+                f"({r['ms_per_step_p95']:,.1f}) | {r['cpu_ms_per_step_median']:,.1f} "
+                f"| {r['reset_s']:.1f} | {r['rss_mib']:,.0f} |"
+            )
+        anchors = ANCHORS.get(name)
+        if anchors:
+            published = "; ".join(f"{k} {v:.2f}" for k, v in anchors.items())
+            lines += [
+                "",
+                f"Published at {ANCHOR_AGENTS:,} agents and 3,200 steps on LoRR's uniform "
+                f"instances without rotation (SILLM, arXiv 2410.21415, Table III): "
+                f"{published} tasks per step (their instances, not ours: the same map, "
+                "count and generator).",
+            ]
+        lines.append("")
+    lines += [
+        "Waiting agents: the share of agent-steps that ended on the cell they began on "
+        "without completing a task.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
+    """Throughput against agents, one panel per map, one line per play."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    maps = _by_map(rows)
+    colour = _colours(rows)
+    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 4), squeeze=False)
+    for ax, (name, cells) in zip(axes[0], maps.items(), strict=True):
+        for play in sorted({r["play"] for r in cells}, key=_order):
+            mine = sorted((r for r in cells if r["play"] == play), key=lambda r: r["agents"])
+            ax.plot([r["agents"] for r in mine], [r["throughput"] for r in mine], "o-",
+                    color=colour[play], label=mine[0]["label"])  # fmt: skip
+        for k, (anchor, value) in enumerate(ANCHORS.get(name, {}).items()):
+            ax.plot(
+                [ANCHOR_AGENTS], [value], "*^"[k % 2], markersize=11, label=f"{anchor} (published)"
+            )
+        ax.set_title(name)
+        ax.set_xlabel("agents")
+        ax.set_ylabel("tasks per step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def heat_pairs(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Per map, the cells of the wait pictures: at the largest count PIBT and some learned play
+    both played, PIBT and every learned play there."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for name, cells in _by_map(rows).items():
+        learned = {r["agents"] for r in cells if r["play"] not in REFERENCES}
+        both = learned & {r["agents"] for r in cells if r["play"] == "pibt"}
+        if both:
+            n = max(both)
+            out[name] = [r for r in cells if r["agents"] == n and r["play"] != "greedy"]
+    return out
+
+
+def plot_over_time(rows: list[dict[str, Any]], out: Path) -> Path:
+    """Tasks per step in each window of `WINDOW` steps, one panel per map at the count of its
+    wait pictures (else its largest), one line per play: the warm-up from the uniform start,
+    and congestion building up where throughput falls."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from poaql_dist.evaluation.fleet_play import WINDOW
+
+    maps = _by_map(rows)
+    pairs = heat_pairs(rows)
+    colour = _colours(rows)
+    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 4), squeeze=False)
+    for ax, (name, cells) in zip(axes[0], maps.items(), strict=True):
+        n = pairs[name][0]["agents"] if name in pairs else max(r["agents"] for r in cells)
+        for r in (r for r in cells if r["agents"] == n):
+            windows = np.asarray(r["tasks_per_window"], dtype=np.float64)
+            # The last window may be shorter than WINDOW steps.
+            lengths = np.minimum(WINDOW, r["steps"] - WINDOW * np.arange(len(windows)))
+            ax.plot(WINDOW * np.arange(len(windows)) + lengths, windows / lengths,
+                    color=colour[r["play"]], label=r["label"])  # fmt: skip
+        ax.set_title(f"{name}, {n:,} agents")
+        ax.set_xlabel("step")
+        ax.set_ylabel(f"tasks per step (windows of {WINDOW})")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def heat_png(name: str) -> str:
+    return f"fleet-waits-{name}.png"
+
+
+def plot_heat(cells: list[dict[str, Any]], obstacles: np.ndarray, out: Path) -> Path:
+    """The wait maps of `cells` (one map and count), one panel each, on one log colour scale;
+    obstacles grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    heats = [np.load(r["heat_file"]).astype(np.float64) for r in cells]
+    top = max(float(h.max()) for h in heats) or 1.0
+    h, w = obstacles.shape
+    panel = 11 * h / w + 0.6  # inches: the map's aspect at 11 inches wide, and the title
+    fig, axes = plt.subplots(len(cells), 1, figsize=(12.5, panel * len(cells)), squeeze=False)
+    image = None
+    for ax, r, heat in zip(axes[:, 0], cells, heats, strict=True):
+        ax.imshow(np.where(obstacles, 0.5, np.nan), cmap="gray", vmin=0, vmax=1)
+        shown = np.where(heat > 0, heat, np.nan)
+        image = ax.imshow(shown, cmap="YlOrRd", norm=LogNorm(vmin=1, vmax=top))
+        per = r["waits"] / max(r["steps"] * r["agents"], 1)
+        ax.set_title(
+            f"{r['label']}, {r['agents']:,} agents, {r['steps']} steps: "
+            f"{r['throughput']:.2f} tasks per step, {per:.0%} of agent-steps waiting",
+            fontsize=9,
+        )
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if image is not None:
+        fig.colorbar(image, ax=axes[:, 0].tolist(), label="agent-steps waiting on the cell",
+                     shrink=0.8)  # fmt: skip
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=80, bbox_inches="tight")  # 1,000 pixels wide: a cell is 2
+    plt.close(fig)
+    return out
+
+
+def write_report(root: Path, report: Path, artifacts: Path) -> Path | None:
+    """Every cell under `root` into artifacts/cells.json, the pictures into `artifacts`, and
+    the tables (with the pictures) between the markers of `report`; None without cells."""
+    import os
+
+    from poaql_dist.env.sources import read_map
+    from poaql_dist.evaluation.fleet_jobs import collect
+
+    rows = collect(root)
+    if not rows:
+        return None
+    artifacts.mkdir(parents=True, exist_ok=True)
+    kept = [{k: v for k, v in r.items() if k != "heat_file"} for r in rows]
+    (artifacts / CELLS_FILE).write_text(json.dumps(kept, indent=1) + "\n")
+    plot_throughput(rows, artifacts / THROUGHPUT_PNG)
+    plot_over_time(rows, artifacts / OVER_TIME_PNG)
+    for name, cells in heat_pairs(rows).items():
+        plot_heat(cells, read_map(cells[0]["map_file"], "fleet map"), artifacts / heat_png(name))
+    sections.put_tables(report, PLACE, pictures(rows, os.path.relpath(artifacts, report.parent)))
+    return report
+
+
+def pictures(rows: list[dict[str, Any]], rel: str) -> str:
+    """The tables, then the pictures linked from `rel` (the artifacts from the page)."""
+    lines = [
+        tables_markdown(rows),
+        f"![throughput against agents]({rel}/{THROUGHPUT_PNG})",
+        "",
+        f"![throughput over the episode]({rel}/{OVER_TIME_PNG})",
+        "",
+    ]
+    for name in heat_pairs(rows):
+        lines += [f"![where agents wait on {name}]({rel}/{heat_png(name)})", ""]
+    return "\n".join(lines)
+
+
+def read_rows(artifacts: Path) -> list[dict[str, Any]] | None:
+    path = artifacts / CELLS_FILE
+    if not path.is_file():
+        return None
+    rows: list[dict[str, Any]] = json.loads(path.read_text())
+    return rows or None
+
+
+def results_block(artifacts: Path, report: Path, results: Path) -> Block:
+    """RESULTS.md's fleet section, rebuilt from artifacts/cells.json; [] without it."""
+    rows = read_rows(artifacts)
+    if rows is None:
+        return []
+    link, rel = sections.links(report, artifacts, results)
+    made_by = (
+        "Made by `poaql experiment fleet` (issue 32): LoRR 2023's warehouse_large and "
+        "sortation_large (500 x 140), one lifelong env per cell on a uniform LoRR problem, "
+        "a task done on arrival (`env.goal_rule: stay`), no rotation; the pictures and what "
+        f"falls short: [{report.as_posix()}]({link}); the cells: `{rel}/{CELLS_FILE}`."
+    )
+    tables = tables_markdown(rows) + f"\n![throughput against agents]({rel}/{THROUGHPUT_PNG})\n"
+    return sections.results_block(PLACE, made_by, tables)
+
+
+def write_results_section(artifacts: Path, report: Path, results: Path) -> bool:
+    """Replace the fleet section of `results` in place, or add it before the notes."""
+    return sections.put_section(results, results_block(artifacts, report, results))
+
+
+def report_tables(report: Path) -> str:
+    return sections.report_tables(report, PLACE)

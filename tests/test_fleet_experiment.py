@@ -1,0 +1,259 @@
+"""`poaql experiment fleet` (issue 32; docs/fleet.md): one fleet run counted exactly on a
+hand-drawn corridor (tasks done on arrival, throughput, waits per cell), the cells' files,
+resumption and collection, the report's tables and pictures from hand-made rows, the RESULTS.md
+section, and the command's one-line errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from poaql_dist.cli import main
+from poaql_dist.evaluation import fleet_jobs
+from poaql_dist.evaluation.fleet_play import play_problem
+from poaql_dist.report import fleet as report
+
+UP, DOWN, LEFT, RIGHT, STOP, LOAD = range(6)
+
+
+def write_problem(tmp: Path, grid: str, starts: list[int], tasks: list[int]) -> Path:
+    """A LoRR problem in `tmp` (round robin over `tasks`)."""
+    (tmp / "m.map").write_text(grid)
+    (tmp / "a.agents").write_text("\n".join(map(str, [len(starts), *starts])) + "\n")
+    (tmp / "t.tasks").write_text("\n".join(map(str, [len(tasks), *tasks])) + "\n")
+    doc = {"mapFile": "m.map", "agentFile": "a.agents", "taskFile": "t.tasks",
+           "teamSize": len(starts), "numTasksReveal": 1, "taskAssignmentStrategy": "roundrobin"}  # fmt: skip
+    path = tmp / "p.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+class Scripted:
+    """Plays the given joint actions, one row per step."""
+
+    reads_views = False
+
+    def __init__(self, script: list[list[int]]) -> None:
+        self.script = script
+        self.t = 0
+
+    def act(self, env, obs):
+        actions = np.asarray([self.script[self.t]], dtype=np.int64)
+        self.t += 1
+        return actions, None
+
+
+def scripted(script: list[list[int]]):
+    chosen = fleet_jobs._chosen(fleet_jobs.FleetPlay("pibt", policy="pibt"))
+    return dataclasses.replace(chosen, policy=Scripted(script), name="scripted")
+
+
+# --------------------------------------------------------------------------------------------
+# A 1 x 6 corridor, cells 0-5. Agent 0 starts at 0, agent 1 at 5. Round robin over
+# [2, 0, 3, 0, 4, 0]: agent 0's stream is cells 2, 3, 4 (then 2 again), agent 1's is 0, 0, 0.
+# Agent 0 moves right four times, then stops; agent 1 stops throughout: agent 0 completes a task
+# on arrival at steps 2, 3 and 4 (its next goal comes in the same step), then waits on cell 4
+# with goal 2 for steps 5 and 6; agent 1 waits on cell 5 for all six steps.
+CORRIDOR = "type octile\nheight 1\nwidth 6\nmap\n......\n"
+SCRIPT = [[RIGHT, STOP]] * 4 + [[STOP, STOP]] * 2
+
+
+def test_a_fleet_run_counts_tasks_on_arrival_and_waits_per_cell(tmp_path):
+    problem = write_problem(tmp_path, CORRIDOR, [0, 5], [2, 0, 3, 0, 4, 0])
+    run = play_problem(scripted(SCRIPT), problem, horizon=6)
+    assert (run.agents, run.free_cells, run.horizon, run.steps) == (2, 6, 6, 6)
+    assert (run.tasks, run.throughput) == (3, 0.5)
+    assert run.tasks_per_window == [3]
+    assert run.heat.tolist() == [[0, 0, 0, 0, 2, 6]]
+    assert run.waits == 8
+    assert run.play == "scripted" and run.map == "m"
+    record = run.record()
+    assert "heat" not in record and record["tasks"] == 3
+    json.dumps(record)  # JSON-ready
+
+
+def test_a_task_completed_where_the_agent_stood_still_is_not_a_wait(tmp_path):
+    # Agent 0 starts on cell 1 with the stream 2, 2, ...: it arrives on 2 at step 1 (a task),
+    # and its next goal is the cell it stands on, so each step it stops there completes one.
+    problem = write_problem(tmp_path, CORRIDOR, [1, 5], [2, 0, 2, 0])
+    run = play_problem(scripted([[RIGHT, STOP], [STOP, STOP], [STOP, STOP]]), problem, 3)
+    assert (run.tasks, run.tasks_per_window) == (3, [3])
+    assert run.heat.tolist() == [[0, 0, 0, 0, 0, 3]]
+
+
+def test_a_fleet_run_is_lifelong_under_the_stay_rule_only(tmp_path):
+    problem = write_problem(tmp_path, CORRIDOR, [0, 5], [2, 0])
+    chosen = scripted(SCRIPT)
+    loading = dataclasses.replace(chosen, overrides={**chosen.overrides, "goal_rule": "load"})
+    with pytest.raises(ValueError, match="goal_rule stay"):
+        play_problem(loading, problem, 6)
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        play_problem(chosen, problem, 0)
+
+
+# --------------------------------------------------------------------------------------------
+OPEN = "type octile\nheight 8\nwidth 8\nmap\n" + "........\n" * 3 + "..@@@@..\n" + "........\n" * 4
+
+
+def test_cells_write_their_files_resume_and_are_collected(tmp_path):
+    (tmp_path / "open.map").write_text(OPEN)
+    plays = fleet_jobs.default_plays([], lifelong=False)
+    assert [p.name for p in plays] == ["pibt", "greedy"]
+    cells = fleet_jobs.plan_cells(
+        plays, tmp_path / "root", (str(tmp_path / "open.map"),), (4, 6), 5
+    )
+    assert [c.key for c in cells] == [
+        "pibt open 4",
+        "pibt open 6",
+        "greedy open 4",
+        "greedy open 6",
+    ]
+    cell = cells[1]
+    assert not fleet_jobs.done(cell)
+    line, _ = fleet_jobs.run_cell(cell)
+    assert line.startswith("pibt open 6: ") and "over 5 steps" in line
+    assert fleet_jobs.done(cell)
+    # Every play of a count plays the same problem, written once; the warm-up's beside it.
+    problems = sorted(p.name for p in (tmp_path / "root" / "problems").glob("*.json"))
+    assert problems == ["open-n16-s0.json", "open-n6-s0.json"]
+    row = json.loads(cell.out.read_text())
+    assert (row["play"], row["agents"], row["steps"], row["label"]) == ("pibt", 6, 5, "pibt")
+    assert np.load(cell.out.with_suffix(".npy")).shape == (8, 8)
+    # Another horizon is not done; a record without its wait map is not collected.
+    assert not fleet_jobs.done(dataclasses.replace(cell, horizon=7))
+    (tmp_path / "root" / "greedy").mkdir()
+    (tmp_path / "root" / "greedy" / "open-4.json").write_text(json.dumps({**row, "play": "x"}))
+    rows = fleet_jobs.collect(tmp_path / "root")
+    assert [(r["play"], r["agents"]) for r in rows] == [("pibt", 6)]
+    assert rows[0]["heat_file"] == str(cell.out.with_suffix(".npy"))
+    # run_all skips the cell done (and runs none here: all are done or left out).
+    assert fleet_jobs.run_all([cell], 1) == 0
+
+
+# --------------------------------------------------------------------------------------------
+def row(play: str, agents: int, throughput: float, waits: int, **more: object) -> dict:
+    base = {
+        "map": "warehouse_large", "free_cells": 38586, "agents": agents, "play": play,
+        "label": play, "horizon": 100, "steps": 100, "tasks": int(throughput * 100),
+        "throughput": throughput, "reset_s": 1.25, "ms_per_step_median": 12.34,
+        "ms_per_step_p95": 20.0, "cpu_ms_per_step_median": 11.0, "rss_mib": 812.4,
+        "waits": waits,
+    }  # fmt: skip
+    return {**base, **more}
+
+
+ROWS = [
+    row("poaql-lifelong", 1000, 9.0, 25_000),
+    row("greedy", 1000, 1.5, 80_000),
+    row("pibt", 1000, 6.0, 50_000),
+    row("pibt", 2000, 8.0, 100_000),
+]
+
+
+def test_tables_put_every_play_beside_pibt_on_the_same_problem() -> None:
+    text = report.tables_markdown(ROWS)
+    lines = text.splitlines()
+    assert lines[0] == "### warehouse_large"
+    assert "38,586 free cells" in lines[2] and "horizon 100 steps" in lines[2]
+    body = [ln for ln in lines if ln.startswith("| 1,000") or ln.startswith("| 2,000")]
+    assert body == [
+        "| 1,000 | pibt | 6.00 | 1.00 | 0.50 | 12.3 (20.0) | 11.0 | 1.2 | 812 |",
+        "| 1,000 | greedy | 1.50 | 0.25 | 0.80 | 12.3 (20.0) | 11.0 | 1.2 | 812 |",
+        "| 1,000 | poaql-lifelong | 9.00 | 1.50 | 0.25 | 12.3 (20.0) | 11.0 | 1.2 | 812 |",
+        "| 2,000 | pibt | 8.00 | 1.00 | 0.50 | 12.3 (20.0) | 11.0 | 1.2 | 812 |",
+    ]
+    assert "WPPL 42.83; SILLM 42.24 tasks per step" in text
+    # LoRR's maps come in the issue's order, each with its own anchors.
+    sortation = row("pibt", 1000, 1.0, 0, map="sortation_large", free_cells=54320)
+    both = report.tables_markdown([sortation, ROWS[2]])
+    assert both.index("### warehouse_large") < both.index("### sortation_large")
+    assert "54,320 free cells" in both and "WPPL 44.28; SILLM 43.98" in both
+    # Without PIBT on a count the ratio is a dash.
+    alone = report.tables_markdown([row("greedy", 5000, 2.0, 0)])
+    assert "| 5,000 | greedy | 2.00 | - | 0.00 |" in alone
+
+
+def test_the_wait_pictures_take_the_largest_count_both_played() -> None:
+    pairs = report.heat_pairs(ROWS)
+    assert list(pairs) == ["warehouse_large"]
+    assert [(r["play"], r["agents"]) for r in pairs["warehouse_large"]] == [
+        ("pibt", 1000),
+        ("poaql-lifelong", 1000),
+    ]
+    assert report.heat_pairs(ROWS[1:]) == {}  # no learned play: no picture
+
+
+def test_the_report_and_the_results_section_from_cells(tmp_path):
+    (tmp_path / "open.map").write_text(OPEN)
+    root = tmp_path / "root"
+    cells = fleet_jobs.plan_cells(
+        fleet_jobs.default_plays([], references=("pibt",)),
+        root,
+        (str(tmp_path / "open.map"),),
+        (6,),
+        4,
+    )
+    for cell in cells:
+        fleet_jobs.run_cell(cell)
+    results = tmp_path / "RESULTS.md"
+    results.write_text("# Results\n\ntext\n\n## Notes\n\nnotes\n")
+    out = report.write_report(root, tmp_path / "fleet.md", tmp_path / "art")
+    assert out == tmp_path / "fleet.md"
+    for name in (
+        "cells.json",
+        "fleet-throughput.png",
+        "fleet-over-time.png",
+        "fleet-waits-open.png",
+    ):
+        assert (tmp_path / "art" / name).stat().st_size > 0
+    tables = report.report_tables(out)
+    assert "| 6 | pibt |" in tables and "| 6 | poaql-lifelong |" in tables
+    assert "![where agents wait on open](art/fleet-waits-open.png)" in tables
+    assert report.write_results_section(tmp_path / "art", out, results)
+    text = results.read_text()
+    assert text.index("## Warehouse fleets") < text.index("## Notes")
+    assert "`art/cells.json`" in text and "| 6 | pibt |" in text
+    # Written again, the section is replaced, not repeated.
+    assert report.write_results_section(tmp_path / "art", out, results)
+    assert results.read_text() == text
+    assert report.write_report(tmp_path / "empty", tmp_path / "x.md", tmp_path / "y") is None
+
+
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--fleet-maps", "nope.map"], "--fleet-maps: nope.map: no such map file"),
+        (["--agents", "1k"], "--agents expects counts, e.g. 1000,10000: '1k'"),
+        (["--agents", "0"], "--agents must be >= 1, got 0"),
+        (["--horizon", "0"], "--parallel, --horizon and --threads must be >= 1"),
+        (["--only", "lacam"], "--only: no play 'lacam' (plays: pibt, greedy, poaql-lifelong)"),
+        (["--stage", "train"], "poaql experiment fleet has the stages eval and report, not train"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message) -> None:
+    assert main(["experiment", "fleet", "--root", str(tmp_path), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err == f"poaql experiment: error: {message}\n"
+    assert not (tmp_path / "commands.txt").exists()
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_the_committed_report_is_rebuilt_from_its_cells() -> None:
+    """docs/fleet.md's tables and picture links are what its committed cells give."""
+    rows = report.read_rows(REPO / "docs" / "results" / "fleet")
+    assert rows, "docs/results/fleet/cells.json is missing"
+    page = REPO / "docs" / "fleet.md"
+    assert report.report_tables(page) == report.pictures(rows, "results/fleet")
+    for name in [
+        report.THROUGHPUT_PNG,
+        report.OVER_TIME_PNG,
+        *map(report.heat_png, report.heat_pairs(rows)),
+    ]:
+        assert (REPO / "docs" / "results" / "fleet" / name).is_file()
