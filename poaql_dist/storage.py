@@ -65,6 +65,22 @@ def write_parquet(table: Any, path: str | Path, **options: Any) -> Path:
     return path
 
 
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    """Write `data` to `path` as `write_parquet` writes a table: a temporary file beside it,
+    fsynced, renamed over `path`, so a kill leaves the old file or the new one, never half."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_bytes(data)
+        fsync_file(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+    return path
+
+
 FORMAT_VERSION = 1
 
 

@@ -91,6 +91,9 @@ def test_a_fleet_run_is_lifelong_under_the_stay_rule_only(tmp_path):
     loading = dataclasses.replace(chosen, overrides={**chosen.overrides, "goal_rule": "load"})
     with pytest.raises(ValueError, match="goal_rule stay"):
         play_problem(loading, problem, 6)
+    one_shot = dataclasses.replace(chosen, overrides={**chosen.overrides, "tasks": "one_shot"})
+    with pytest.raises(ValueError, match="lifelong tasks"):
+        play_problem(one_shot, problem, 6)
     with pytest.raises(ValueError, match="horizon must be >= 1"):
         play_problem(chosen, problem, 0)
 
@@ -103,35 +106,57 @@ def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     (tmp_path / "open.map").write_text(OPEN)
     plays = fleet_jobs.default_plays([], lifelong=False)
     assert [p.name for p in plays] == ["pibt", "greedy"]
-    cells = fleet_jobs.plan_cells(
-        plays, tmp_path / "root", (str(tmp_path / "open.map"),), (4, 6), 5
-    )
-    assert [c.key for c in cells] == [
-        "pibt open 4",
-        "pibt open 6",
-        "greedy open 4",
-        "greedy open 6",
-    ]
-    cell = cells[1]
+    maps = (str(tmp_path / "open.map"),)
+    cells = fleet_jobs.plan_cells(plays, tmp_path / "root", maps, (4, 6), 5)
+    keys = ["pibt open 4", "pibt open 6", "greedy open 4", "greedy open 6"]
+    assert [c.key for c in cells] == keys
+    cell, other_play = cells[1], cells[3]
     assert not fleet_jobs.done(cell)
     line, _ = fleet_jobs.run_cell(cell)
     assert line.startswith("pibt open 6: ") and "over 5 steps" in line
     assert fleet_jobs.done(cell)
-    # Every play of a count plays the same problem, written once; the warm-up's beside it.
-    problems = sorted(p.name for p in (tmp_path / "root" / "problems").glob("*.json"))
-    assert problems == ["open-n16-s0.json", "open-n6-s0.json"]
+    # Every play of a count plays the same problem, written once (the warm-up of a cell of
+    # fewer than 16 agents plays it too).
+    problems = tmp_path / "root" / "problems"
+    assert sorted(p.name for p in problems.glob("*.json")) == ["open-n6-s0.json"]
+    written = (problems / "open-n6-s0.json").stat().st_mtime_ns
+    fleet_jobs.run_cell(other_play)
+    assert (problems / "open-n6-s0.json").stat().st_mtime_ns == written
     row = json.loads(cell.out.read_text())
     assert (row["play"], row["agents"], row["steps"], row["label"]) == ("pibt", 6, 5, "pibt")
     assert np.load(cell.out.with_suffix(".npy")).shape == (8, 8)
-    # Another horizon is not done; a record without its wait map is not collected.
+    assert not list(cell.out.parent.glob(".*.tmp"))  # written atomically, nothing left over
+    # Another horizon or thread count is not done, nor is a record that cannot be read.
     assert not fleet_jobs.done(dataclasses.replace(cell, horizon=7))
-    (tmp_path / "root" / "greedy").mkdir()
-    (tmp_path / "root" / "greedy" / "open-4.json").write_text(json.dumps({**row, "play": "x"}))
-    rows = fleet_jobs.collect(tmp_path / "root")
-    assert [(r["play"], r["agents"]) for r in rows] == [("pibt", 6)]
-    assert rows[0]["heat_file"] == str(cell.out.with_suffix(".npy"))
-    # run_all skips the cell done (and runs none here: all are done or left out).
+    assert not fleet_jobs.done(dataclasses.replace(cell, threads=2))
+    # A cell done is not played again.
+    stamp = cell.out.stat().st_mtime_ns
     assert fleet_jobs.run_all([cell], 1) == 0
+    assert cell.out.stat().st_mtime_ns == stamp
+    # A record without its wait map is not collected.
+    (tmp_path / "root" / "x").mkdir()
+    (tmp_path / "root" / "x" / "open-4.json").write_text(json.dumps({**row, "play": "x"}))
+    rows = fleet_jobs.collect(tmp_path / "root")
+    assert [(r["play"], r["agents"]) for r in rows] == [("greedy", 6), ("pibt", 6)]
+    assert rows[1]["heat_file"] == str(cell.out.with_suffix(".npy"))
+    cell.out.write_text('{"horizon": 5, "thr')  # torn by hand
+    assert not fleet_jobs.done(cell)
+
+
+def test_a_small_cell_warms_up_with_its_own_count(tmp_path):
+    (tmp_path / "tiny.map").write_text("type octile\nheight 2\nwidth 5\nmap\n.....\n..@..\n")
+    (cell,) = fleet_jobs.plan_cells(
+        fleet_jobs.default_plays([], lifelong=False, references=("pibt",)),
+        tmp_path / "root",
+        (str(tmp_path / "tiny.map"),),
+        (3,),
+        4,
+    )
+    fleet_jobs.run_cell(cell)  # 9 free cells: a 16-agent warm-up could not be placed
+    assert fleet_jobs.done(cell)
+    assert sorted(p.name for p in (tmp_path / "root" / "problems").glob("*.json")) == [
+        "tiny-n3-s0.json"
+    ]
 
 
 # --------------------------------------------------------------------------------------------
@@ -228,6 +253,23 @@ def test_the_report_and_the_results_section_from_cells(tmp_path):
     ("argv", "message"),
     [
         (["--fleet-maps", "nope.map"], "--fleet-maps: nope.map: no such map file"),
+        (["--fleet-maps", ","], "--fleet-maps: give at least one map file"),
+        (
+            [
+                "--fleet-maps",
+                "configs/maps/lorr/warehouse_large.map,configs/maps/lorr/warehouse_large.map",
+            ],
+            "--fleet-maps: two maps named 'warehouse_large'",
+        ),
+        (
+            [
+                "--checkpoint",
+                "a=checkpoints/poaql-crowd",
+                "--checkpoint",
+                "a=checkpoints/poaql-ctg",
+            ],
+            "--checkpoint: name 'a' is taken",
+        ),
         (["--agents", "1k"], "--agents expects counts, e.g. 1000,10000: '1k'"),
         (["--agents", "0"], "--agents must be >= 1, got 0"),
         (["--horizon", "0"], "--parallel, --horizon and --threads must be >= 1"),

@@ -317,9 +317,15 @@ def _fleet(args: argparse.Namespace) -> int:
         raise UserError("--parallel, --horizon and --threads must be >= 1")
     root = Path("runs/fleet" if args.root == "runs/paper" else args.root)
     maps = _names(args.fleet_maps, None, "--fleet-maps")
+    if not maps:
+        raise UserError("--fleet-maps: give at least one map file")
     for m in maps:
         if not Path(m).is_file():
             raise UserError(f"--fleet-maps: {m}: no such map file")
+    stems = [Path(m).stem for m in maps]
+    twice = sorted({s for s in stems if stems.count(s) > 1})
+    if twice:  # the cells' files are named by the map's stem
+        raise UserError(f"--fleet-maps: two maps named {twice[0]!r}")
     try:
         agents = tuple(int(n) for n in _names(args.agents, None, "--agents")) or fleet_jobs.AGENTS
     except ValueError:
@@ -327,8 +333,11 @@ def _fleet(args: argparse.Namespace) -> int:
     if min(agents) < 1:
         raise UserError(f"--agents must be >= 1, got {min(agents)}")
     extra = [_pogema_checkpoint(c) for c in args.checkpoint]
-    if any(name == fleet_jobs.LIFELONG_PLAY[0] for name, _, _ in extra):
-        raise UserError(f"--checkpoint: name {fleet_jobs.LIFELONG_PLAY[0]!r} is taken")
+    names = [fleet_jobs.LIFELONG_PLAY[0], *fleet_jobs.REFERENCE_PLAYS]
+    for name, _, _ in extra:
+        if name in names:
+            raise UserError(f"--checkpoint: name {name!r} is taken")
+        names.append(name)
     plays = fleet_jobs.default_plays(extra)
     if args.only:
         wanted = _names(args.only, None, "--only")

@@ -120,11 +120,22 @@ def problem_file(root: Path, map_file: str, agents: int) -> Path:
     return write_problem(root / "problems", name, src, starts, tasks)
 
 
+def warmup_agents(agents: int) -> int:
+    """The warm-up play's agents: 16, or the cell's count where it is smaller."""
+    return min(WARMUP_AGENTS, agents)
+
+
 def done(cell: FleetCell) -> bool:
-    """Whether the cell's result is on disk for its horizon."""
+    """Whether the cell's result is on disk for its horizon, threads and play (its label
+    carries the env overrides); a record that cannot be read is not done."""
     if not cell.out.is_file() or not cell.out.with_suffix(".npy").is_file():
         return False
-    return bool(json.loads(cell.out.read_text()).get("horizon") == cell.horizon)
+    try:
+        record = json.loads(cell.out.read_text())
+    except (OSError, ValueError):
+        return False
+    wanted = {"horizon": cell.horizon, "threads": cell.threads, "label": cell.play.label}
+    return all(record.get(k) == v for k, v in wanted.items())
 
 
 def _chosen(play: FleetPlay) -> Any:
@@ -141,21 +152,27 @@ def _chosen(play: FleetPlay) -> Any:
 def run_cell(cell: FleetCell) -> tuple[str, float]:
     """Play the cell and write its JSON and wait map; returns (a line saying what it did,
     seconds). Importable: the experiment runs it in spawned processes."""
+    import io
+
     import numpy as np
 
     from poaql_dist.evaluation.fleet_play import play_problem
+    from poaql_dist.storage import write_bytes_atomic
 
     start = time.perf_counter()
     chosen = _chosen(cell.play)
-    warm = problem_file(cell.root, cell.map_file, WARMUP_AGENTS)
+    warm = problem_file(cell.root, cell.map_file, warmup_agents(cell.agents))
     play_problem(chosen, warm, 3, cell.threads)
     run = play_problem(
         chosen, problem_file(cell.root, cell.map_file, cell.agents), cell.horizon, cell.threads
     )
     cell.out.parent.mkdir(parents=True, exist_ok=True)
-    np.save(cell.out.with_suffix(".npy"), run.heat.astype(np.int32))
+    heat = io.BytesIO()
+    np.save(heat, run.heat.astype(np.int32))
+    # The wait map first, the record last: the record is what makes the cell done.
+    write_bytes_atomic(cell.out.with_suffix(".npy"), heat.getvalue())
     record = {**run.record(), "label": cell.play.label, "map_file": cell.map_file}
-    cell.out.write_text(json.dumps(record, indent=1) + "\n")
+    write_bytes_atomic(cell.out, (json.dumps(record, indent=1) + "\n").encode())
     line = (
         f"{cell.key}: {run.throughput:.2f} tasks per step over {run.steps} steps, "
         f"{run.ms_per_step_median:.1f} ms per step, {run.rss_mib:.0f} MiB"
@@ -171,7 +188,7 @@ def run_all(cells: list[FleetCell], parallel: int) -> int:
     todo = [c for c in cells if not done(c)]
     for cell in todo:
         problem_file(cell.root, cell.map_file, cell.agents)
-        problem_file(cell.root, cell.map_file, WARMUP_AGENTS)
+        problem_file(cell.root, cell.map_file, warmup_agents(cell.agents))
     return run_in_processes(run_cell, todo, parallel, "fleet", lambda c: c.key, fresh=True)
 
 

@@ -80,9 +80,11 @@ class TimedPlay:
 
 
 def timed_play(policy: Any, env: Any, obs: Any, waits: np.ndarray | None = None) -> TimedPlay:
-    """Play env 0 of `env` (reset, with its first observations `obs`) to its end with
+    """Play `env` (one env, reset, with its first observations `obs`) to its end with
     `policy`, timing each step. With `waits` (int64 [H * W]) each agent that ends a step on
     the cell it began it on, without completing a task there, adds 1 to that cell."""
+    if env.pos.shape[0] != 1:
+        raise ValueError(f"timed_play plays one env, got {env.pos.shape[0]}")
     out = TimedPlay()
     width = env.config.width
     while not env.done.all():

@@ -2,8 +2,8 @@
 tables, the throughput and wait-map pictures, and RESULTS.md's "Warehouse fleets" section.
 
 The report reads only the cells' files. `docs/results/fleet/` keeps what it needs: `cells.json`
-(every cell's record, without its wait map) and the pictures, so `tests/test_fleet_report.py`
-rebuilds the tables from committed files.
+(every cell's record, without its wait map) and the pictures, so
+`tests/test_fleet_experiment.py` rebuilds the tables from committed files.
 """
 
 from __future__ import annotations
@@ -56,6 +56,11 @@ def _colours(rows: list[dict[str, Any]]) -> dict[str, str]:
     return {play: f"C{k % 10}" for k, play in enumerate(plays)}
 
 
+def _threads(rows: list[dict[str, Any]]) -> str:
+    counts = sorted({int(r.get("threads", 1)) for r in rows})
+    return " or ".join(str(n) for n in counts) + (" thread" if counts == [1] else " threads")
+
+
 def _horizons(rows: list[dict[str, Any]]) -> str:
     return ", ".join(str(h) for h in sorted({int(r["horizon"]) for r in rows}))
 
@@ -67,7 +72,8 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
     lines: list[str] = []
     for name, cells in _by_map(rows).items():
         first = cells[0]
-        pibt = {r["agents"]: r["throughput"] for r in cells if r["play"] == "pibt"}
+        # PIBT's run of the same problem: the same count over the same horizon.
+        pibt = {(r["agents"], r["horizon"]): r["throughput"] for r in cells if r["play"] == "pibt"}
         lines += [
             f"### {name}",
             "",
@@ -75,14 +81,14 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
             f"is done on arrival), horizon {_horizons(cells)} steps, the uniform problem of "
             "each agent count (seed 0). Throughput = tasks completed per step over the "
             "horizon; x PIBT = over PIBT's on the same problem. Time: wall median (95th "
-            "percentile) and CPU median of `act` + `env.step`, torch on one thread.",
+            f"percentile) and CPU median of `act` + `env.step`, torch on {_threads(cells)}.",
             "",
             "| agents | policy | throughput | x PIBT | waiting agents | ms per step (p95) "
             "| CPU ms | reset s | peak RSS MiB |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in cells:
-            base = pibt.get(r["agents"])
+            base = pibt.get((r["agents"], r["horizon"]))
             ratio = f"{r['throughput'] / base:.2f}" if base else "-"
             waiting = r["waits"] / max(r["steps"] * r["agents"], 1)
             lines.append(
@@ -127,7 +133,12 @@ def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
                     color=colour[play], label=mine[0]["label"])  # fmt: skip
         for k, (anchor, value) in enumerate(ANCHORS.get(name, {}).items()):
             ax.plot(
-                [ANCHOR_AGENTS], [value], "*^"[k % 2], markersize=11, label=f"{anchor} (published)"
+                [ANCHOR_AGENTS],
+                [value],
+                "*^"[k % 2],
+                color="k",
+                markersize=11,
+                label=f"{anchor} (published)",
             )
         ax.set_title(name)
         ax.set_xlabel("agents")
@@ -204,7 +215,7 @@ def plot_heat(cells: list[dict[str, Any]], obstacles: np.ndarray, out: Path) -> 
     from matplotlib.colors import LogNorm
 
     heats = [np.load(r["heat_file"]).astype(np.float64) for r in cells]
-    top = max(float(h.max()) for h in heats) or 1.0
+    top = max(2.0, *(float(h.max()) for h in heats))  # a log scale needs vmax > vmin = 1
     h, w = obstacles.shape
     panel = 11 * h / w + 0.6  # inches: the map's aspect at 11 inches wide, and the title
     fig, axes = plt.subplots(len(cells), 1, figsize=(12.5, panel * len(cells)), squeeze=False)
@@ -225,7 +236,7 @@ def plot_heat(cells: list[dict[str, Any]], obstacles: np.ndarray, out: Path) -> 
         fig.colorbar(image, ax=axes[:, 0].tolist(), label="agent-steps waiting on the cell",
                      shrink=0.8)  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=80, bbox_inches="tight")  # 1,000 pixels wide: a cell is 2
+    fig.savefig(out, dpi=80, bbox_inches="tight")  # 880 pixels for 500 columns on LoRR's maps
     plt.close(fig)
     return out
 
@@ -280,11 +291,12 @@ def results_block(artifacts: Path, report: Path, results: Path) -> Block:
     if rows is None:
         return []
     link, rel = sections.links(report, artifacts, results)
+    maps = " and ".join(_by_map(rows))
     made_by = (
-        "Made by `poaql experiment fleet` (issue 32): LoRR 2023's warehouse_large and "
-        "sortation_large (500 x 140), one lifelong env per cell on a uniform LoRR problem, "
-        "a task done on arrival (`env.goal_rule: stay`), no rotation; the pictures and what "
-        f"falls short: [{report.as_posix()}]({link}); the cells: `{rel}/{CELLS_FILE}`."
+        f"Made by `poaql experiment fleet` (issue 32): {maps}, one lifelong env per cell on a "
+        "uniform LoRR problem, a task done on arrival (`env.goal_rule: stay`), no rotation; "
+        f"the pictures and what falls short: [{report.as_posix()}]({link}); the cells: "
+        f"`{rel}/{CELLS_FILE}`."
     )
     tables = tables_markdown(rows) + f"\n![throughput against agents]({rel}/{THROUGHPUT_PNG})\n"
     return sections.results_block(PLACE, made_by, tables)
