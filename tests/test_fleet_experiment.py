@@ -15,6 +15,7 @@ import pytest
 from poaql_dist.cli import main
 from poaql_dist.evaluation import fleet_jobs
 from poaql_dist.evaluation.fleet_play import play_problem
+from poaql_dist.evaluation.jobs import Play
 from poaql_dist.report import fleet as report
 
 UP, DOWN, LEFT, RIGHT, STOP, LOAD = range(6)
@@ -48,7 +49,7 @@ class Scripted:
 
 
 def scripted(script: list[list[int]]):
-    chosen = fleet_jobs._chosen(fleet_jobs.FleetPlay("pibt", policy="pibt"))
+    chosen = fleet_jobs._chosen(Play("pibt", policy="pibt"))
     return dataclasses.replace(chosen, policy=Scripted(script), name="scripted")
 
 

@@ -28,8 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from poaql_dist.env.config import LIFELONG
 from poaql_dist.evaluation.fleet_play import peak_rss_mib, reset_peak_rss, timed_play
 
@@ -96,7 +94,6 @@ def measure(
     obs = env.reset(seed=env_seed)
     reset_s, reset_cpu_s = time.perf_counter() - start, time.process_time() - cpu
     played = timed_play(chosen.policy, env, obs)
-    total = played.step_ms
     return FleetBenchResult(
         map=Path(map_file).stem,
         free_cells=int((~instances[0].obstacles).sum()),
@@ -106,13 +103,9 @@ def measure(
         steps=played.steps,
         reset_s=reset_s,
         reset_cpu_s=reset_cpu_s,
-        ms_per_step_median=float(np.median(total)),
-        ms_per_step_p95=float(np.percentile(total, 95)),
-        act_ms_median=float(np.median(played.act_s) * 1000),
-        env_ms_median=float(np.median(played.env_s) * 1000),
-        cpu_ms_per_step_median=float(np.median(played.cpu_s) * 1000),
+        **played.timings(),
         rss_mib=peak_rss_mib(),
-        throughput=sum(played.tasks) / max(played.steps, 1),
+        throughput=played.throughput,
         distance_maps=env.distance_cache.num_maps,
     )
 

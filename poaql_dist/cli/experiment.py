@@ -120,6 +120,25 @@ def _record(plan: Any, argv: list[str], note: str = "") -> list[str]:
     return log.read_text().splitlines()
 
 
+def _eval_report_stages(args: argparse.Namespace) -> list[str]:
+    """The --stage values of an experiment that has the stages eval and report (both by
+    default); another is a one-line error."""
+    stages = args.stage or ["eval", "report"]
+    unknown = [s for s in stages if s not in ("eval", "report")]
+    if unknown:
+        raise UserError(
+            f"poaql experiment {args.which} has the stages eval and report, not {unknown[0]}"
+        )
+    return list(stages)
+
+
+def _log_command(root: Path, argv: list[str]) -> None:
+    """Append this invocation, after a line with the time, to root/commands.txt."""
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "commands.txt", "a") as log:
+        log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(argv)}\n")
+
+
 def _refuse_dirty(plan: Any) -> None:
     """A report names the revision it was made at: refuse a git tree with uncommitted changes
     outside the report's own outputs (results.outputs)."""
@@ -205,15 +224,8 @@ def _crowds(args: argparse.Namespace) -> int:
             plays=tuple(crowds.plays(list(checkpoints.items()), extra)),
             **common,
         )
-    stages = args.stage or ["eval", "report"]
-    unknown = [s for s in stages if s not in ("eval", "report")]
-    if unknown:
-        raise UserError(
-            f"poaql experiment {args.which} has the stages eval and report, not {unknown[0]}"
-        )
-    root.mkdir(parents=True, exist_ok=True)
-    with open(root / "commands.txt", "a") as log:
-        log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
+    stages = _eval_report_stages(args)
+    _log_command(root, args.argv)
     status = 1 if "eval" in stages and crowds.run_all(plan) else 0
     if "report" in stages and is_lifelong:
         out = lifelong_report.write_report(plan)
@@ -283,16 +295,11 @@ def _pogema(args: argparse.Namespace) -> int:
     cells = pogema_jobs.plan_cells(plays, root, suites, tasks, agents, args.largest, args.episodes)
     if not cells:
         raise UserError(f"--agents {args.agents}: no suite of {', '.join(suites)} plays them")
-    stages = args.stage or ["eval", "report"]
-    unknown = [s for s in stages if s not in ("eval", "report")]
-    if unknown:
-        raise UserError(f"poaql experiment pogema has the stages eval and report, not {unknown[0]}")
+    stages = _eval_report_stages(args)
     status = 0
     if "eval" in stages:
         pogema_play.load_pogema()  # a missing package is one line before any job starts
-        root.mkdir(parents=True, exist_ok=True)
-        with open(root / "commands.txt", "a") as log:
-            log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
+        _log_command(root, args.argv)
         status = 1 if pogema_jobs.run_all(cells, args.parallel) else 0
     if "report" in stages:
         out = report.write_report(root, Path(args.pogema_report), artifacts)
@@ -347,15 +354,10 @@ def _fleet(args: argparse.Namespace) -> int:
             raise UserError(f"--only: no play {unknown[0]!r} (plays: {valid})")
         plays = [p for p in plays if p.name in wanted]
     cells = fleet_jobs.plan_cells(plays, root, maps, agents, args.horizon, args.threads)
-    stages = args.stage or ["eval", "report"]
-    unknown = [s for s in stages if s not in ("eval", "report")]
-    if unknown:
-        raise UserError(f"poaql experiment fleet has the stages eval and report, not {unknown[0]}")
+    stages = _eval_report_stages(args)
     status = 0
     if "eval" in stages:
-        root.mkdir(parents=True, exist_ok=True)
-        with open(root / "commands.txt", "a") as log:
-            log.write(f"# {datetime.now(UTC):%Y-%m-%d %H:%M} UTC\n{shlex.join(args.argv)}\n")
+        _log_command(root, args.argv)
         status = 1 if fleet_jobs.run_all(cells, args.parallel) else 0
     if "report" in stages:
         out = report.write_report(root, Path(args.fleet_report), Path(args.fleet_artifacts))

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from poaql_dist.env.config import LIFELONG, STAY_RULE
+from poaql_dist.evaluation.jobs import Play, run_in_processes
 
 REFERENCE_PLAYS = ("pibt", "greedy")
 """The reference planners every run plays, before the checkpoints."""
@@ -34,23 +35,8 @@ WARMUP_AGENTS = 16
 
 
 @dataclass(frozen=True)
-class FleetPlay:
-    """What plays: a reference planner (`policy`) or a checkpoint, with env overrides."""
-
-    name: str
-    policy: str | None = None
-    checkpoint: str | None = None
-    overrides: tuple[tuple[str, Any], ...] = ()
-
-    @property
-    def label(self) -> str:
-        sets = ", ".join(f"{k}={v}" for k, v in self.overrides)
-        return f"{self.name} ({sets})" if sets else self.name
-
-
-@dataclass(frozen=True)
 class FleetCell:
-    play: FleetPlay
+    play: Play
     map_file: str
     agents: int
     horizon: int
@@ -74,17 +60,17 @@ def default_plays(
     checkpoints: list[tuple[str, str, tuple[tuple[str, Any], ...]]],
     references: tuple[str, ...] = REFERENCE_PLAYS,
     lifelong: bool = True,
-) -> list[FleetPlay]:
+) -> list[Play]:
     """`references`, poaql-lifelong (unless not `lifelong`), then `checkpoints` ((name,
     path, overrides))."""
-    plays = [FleetPlay(name, policy=name) for name in references]
+    plays = [Play(name, policy=name) for name in references]
     for name, path, overrides in [*([LIFELONG_PLAY] if lifelong else []), *checkpoints]:
-        plays.append(FleetPlay(name, checkpoint=path, overrides=overrides))
+        plays.append(Play(name, checkpoint=path, overrides=overrides))
     return plays
 
 
 def plan_cells(
-    plays: list[FleetPlay],
+    plays: list[Play],
     root: Path,
     maps: tuple[str, ...] = MAPS,
     agents: tuple[int, ...] = AGENTS,
@@ -138,7 +124,7 @@ def done(cell: FleetCell) -> bool:
     return all(record.get(k) == v for k, v in wanted.items())
 
 
-def _chosen(play: FleetPlay) -> Any:
+def _chosen(play: Play) -> Any:
     from poaql_dist.evaluation.play import policy_from
 
     return policy_from(
@@ -183,7 +169,6 @@ def run_cell(cell: FleetCell) -> tuple[str, float]:
 def run_all(cells: list[FleetCell], parallel: int) -> int:
     """Run every cell not done, `parallel` fresh processes at a time; returns how many
     failed. The problems are written first, once, here."""
-    from poaql_dist.evaluation.jobs import run_in_processes
 
     todo = [c for c in cells if not done(c)]
     for cell in todo:

@@ -78,6 +78,23 @@ class TimedPlay:
         """float64 [steps]: wall milliseconds of each step, `act` plus `env.step`."""
         return np.add(self.act_s, self.env_s) * 1000
 
+    @property
+    def throughput(self) -> float:
+        """Tasks completed per step over the steps played."""
+        return sum(self.tasks) / max(self.steps, 1)
+
+    def timings(self) -> dict[str, float]:
+        """The step's time as `FleetRun` and the bench's result record it: the wall median
+        and 95th percentile, the CPU median, and the medians of `act` and `env.step`."""
+        total = self.step_ms
+        return {
+            "ms_per_step_median": float(np.median(total)),
+            "ms_per_step_p95": float(np.percentile(total, 95)),
+            "cpu_ms_per_step_median": float(np.median(self.cpu_s) * 1000),
+            "act_ms_median": float(np.median(self.act_s) * 1000),
+            "env_ms_median": float(np.median(self.env_s) * 1000),
+        }
+
 
 def timed_play(policy: Any, env: Any, obs: Any, waits: np.ndarray | None = None) -> TimedPlay:
     """Play `env` (one env, reset, with its first observations `obs`) to its end with
@@ -140,8 +157,7 @@ class FleetRun:
 
     def record(self) -> dict[str, Any]:
         """The run as JSON-ready values, without the heat map."""
-        out = {k: v for k, v in self.__dict__.items() if k != "heat"}
-        return out
+        return {k: v for k, v in self.__dict__.items() if k != "heat"}
 
 
 def play_problem(chosen: Any, problem_file: str | Path, horizon: int, threads: int = 1) -> FleetRun:
@@ -172,7 +188,6 @@ def play_problem(chosen: Any, problem_file: str | Path, horizon: int, threads: i
     h, w = instances[0].obstacles.shape
     heat = waits.reshape(config.height, config.width)[:h, :w].copy()
     per_window = np.add.reduceat(played.tasks, np.arange(0, played.steps, WINDOW))
-    total = played.step_ms
     return FleetRun(
         map=Path(case.map_file or problem_file).stem,
         free_cells=int((~instances[0].obstacles).sum()),
@@ -181,14 +196,10 @@ def play_problem(chosen: Any, problem_file: str | Path, horizon: int, threads: i
         horizon=horizon,
         steps=played.steps,
         tasks=int(sum(played.tasks)),
-        throughput=sum(played.tasks) / max(played.steps, 1),
+        throughput=played.throughput,
         reset_s=reset_s,
         reset_cpu_s=reset_cpu_s,
-        ms_per_step_median=float(np.median(total)),
-        ms_per_step_p95=float(np.percentile(total, 95)),
-        cpu_ms_per_step_median=float(np.median(played.cpu_s) * 1000),
-        act_ms_median=float(np.median(played.act_s) * 1000),
-        env_ms_median=float(np.median(played.env_s) * 1000),
+        **played.timings(),
         rss_mib=peak_rss_mib(),
         waits=int(heat.sum()),
         tasks_per_window=[int(x) for x in per_window],

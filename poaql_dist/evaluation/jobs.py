@@ -1,5 +1,5 @@
-"""Evaluation jobs in parallel processes: what `poaql experiment paper` (its eval stage) and
-`poaql experiment crowds` share."""
+"""Evaluation jobs in parallel processes: what `poaql experiment paper` (its eval stage),
+`crowds`, `pogema` and `fleet` share, and the play of a pogema or fleet cell."""
 
 from __future__ import annotations
 
@@ -7,10 +7,29 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from multiprocessing import get_context
-from typing import TypeVar
+from typing import Any, TypeVar
 
 _Job = TypeVar("_Job")
+
+
+@dataclass(frozen=True)
+class Play:
+    """What plays a cell of `poaql experiment pogema` or `fleet`: a reference planner
+    (`policy`) or a checkpoint, with env overrides over the play's env (its own training env
+    for a checkpoint)."""
+
+    name: str
+    policy: str | None = None
+    checkpoint: str | None = None
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def label(self) -> str:
+        """The name with its overrides, as the reports show it."""
+        sets = ", ".join(f"{k}={v}" for k, v in self.overrides)
+        return f"{self.name} ({sets})" if sets else self.name
 
 
 def run_in_processes(

@@ -18,6 +18,7 @@ from typing import Any
 
 from poaql_dist.env.config import LIFELONG, STAY_RULE, TASK_MODES
 from poaql_dist.evaluation import pogema_play
+from poaql_dist.evaluation.jobs import Play, run_in_processes
 
 TASKS = TASK_MODES
 REFERENCE_PLAYS = ("pibt", "greedy")
@@ -28,25 +29,8 @@ and the swap (docs/crowds.md)."""
 
 
 @dataclass(frozen=True)
-class PogemaPlay:
-    """What plays: a reference planner (`policy`) or a checkpoint, with env overrides over
-    the play's env (its own training env for a checkpoint)."""
-
-    name: str
-    policy: str | None = None
-    checkpoint: str | None = None
-    overrides: tuple[tuple[str, Any], ...] = ()
-
-    @property
-    def label(self) -> str:
-        """The name with its overrides, as the report shows it."""
-        sets = ", ".join(f"{k}={v}" for k, v in self.overrides)
-        return f"{self.name} ({sets})" if sets else self.name
-
-
-@dataclass(frozen=True)
 class PogemaCell:
-    play: PogemaPlay
+    play: Play
     suite: str
     tasks: str
     """one_shot or lifelong."""
@@ -66,11 +50,11 @@ class PogemaCell:
 
 def default_plays(
     checkpoints: list[tuple[str, str, tuple[tuple[str, Any], ...]]],
-) -> list[PogemaPlay]:
+) -> list[Play]:
     """PIBT, greedy, poaql-crowd (`CROWD`), then `checkpoints` ((name, path, overrides))."""
-    plays = [PogemaPlay(name, policy=name) for name in REFERENCE_PLAYS]
+    plays = [Play(name, policy=name) for name in REFERENCE_PLAYS]
     for name, path, overrides in [CROWD, *checkpoints]:
-        plays.append(PogemaPlay(name, checkpoint=path, overrides=overrides))
+        plays.append(Play(name, checkpoint=path, overrides=overrides))
     return plays
 
 
@@ -79,7 +63,7 @@ def cell_path(root: Path, play: str, suite: str, tasks: str, agents: int) -> Pat
 
 
 def plan_cells(
-    plays: list[PogemaPlay],
+    plays: list[Play],
     root: Path,
     suites: tuple[str, ...],
     tasks: tuple[str, ...],
@@ -169,8 +153,6 @@ def run_all(cells: list[PogemaCell], parallel: int) -> int:
     """Run every pending cell, `parallel` processes at a time; returns how many failed. Each
     play's folder keeps its label (`play.json`: the overrides it played with)."""
     import json
-
-    from poaql_dist.evaluation.jobs import run_in_processes
 
     for cell in cells:
         cell.out.parent.mkdir(parents=True, exist_ok=True)

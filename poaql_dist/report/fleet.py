@@ -116,17 +116,33 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
-    """Throughput against agents, one panel per map, one line per play."""
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    maps = _by_map(rows)
+    return plt
+
+
+def _map_panels(maps: dict[str, Any]) -> tuple[Any, list[tuple[Any, tuple[str, Any]]]]:
+    """A figure with one panel per map, side by side, and (panel, (map, cells)) pairs."""
+    fig, axes = _pyplot().subplots(1, len(maps), figsize=(5.5 * len(maps), 4), squeeze=False)
+    return fig, list(zip(axes[0], maps.items(), strict=True))
+
+
+def _save(fig: Any, out: Path, dpi: int = 110, **savefig: Any) -> Path:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi, **savefig)
+    _pyplot().close(fig)
+    return out
+
+
+def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
+    """Throughput against agents, one panel per map, one line per play."""
     colour = _colours(rows)
-    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 4), squeeze=False)
-    for ax, (name, cells) in zip(axes[0], maps.items(), strict=True):
+    fig, panels = _map_panels(_by_map(rows))
+    for ax, (name, cells) in panels:
         for play in sorted({r["play"] for r in cells}, key=_order):
             mine = sorted((r for r in cells if r["play"] == play), key=lambda r: r["agents"])
             ax.plot([r["agents"] for r in mine], [r["throughput"] for r in mine], "o-",
@@ -146,10 +162,7 @@ def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def heat_pairs(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
@@ -169,18 +182,12 @@ def plot_over_time(rows: list[dict[str, Any]], out: Path) -> Path:
     """Tasks per step in each window of `WINDOW` steps, one panel per map at the count of its
     wait pictures (else its largest), one line per play: the warm-up from the uniform start,
     and congestion building up where throughput falls."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from poaql_dist.evaluation.fleet_play import WINDOW
 
-    maps = _by_map(rows)
     pairs = heat_pairs(rows)
     colour = _colours(rows)
-    fig, axes = plt.subplots(1, len(maps), figsize=(5.5 * len(maps), 4), squeeze=False)
-    for ax, (name, cells) in zip(axes[0], maps.items(), strict=True):
+    fig, panels = _map_panels(_by_map(rows))
+    for ax, (name, cells) in panels:
         n = pairs[name][0]["agents"] if name in pairs else max(r["agents"] for r in cells)
         for r in (r for r in cells if r["agents"] == n):
             windows = np.asarray(r["tasks_per_window"], dtype=np.float64)
@@ -195,10 +202,7 @@ def plot_over_time(rows: list[dict[str, Any]], out: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def heat_png(name: str) -> str:
@@ -208,11 +212,9 @@ def heat_png(name: str) -> str:
 def plot_heat(cells: list[dict[str, Any]], obstacles: np.ndarray, out: Path) -> Path:
     """The wait maps of `cells` (one map and count), one panel each, on one log colour scale;
     obstacles grey."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
+
+    plt = _pyplot()
 
     heats = [np.load(r["heat_file"]).astype(np.float64) for r in cells]
     top = max(2.0, *(float(h.max()) for h in heats))  # a log scale needs vmax > vmin = 1
@@ -235,10 +237,7 @@ def plot_heat(cells: list[dict[str, Any]], obstacles: np.ndarray, out: Path) -> 
     if image is not None:
         fig.colorbar(image, ax=axes[:, 0].tolist(), label="agent-steps waiting on the cell",
                      shrink=0.8)  # fmt: skip
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=80, bbox_inches="tight")  # 880 pixels for 500 columns on LoRR's maps
-    plt.close(fig)
-    return out
+    return _save(fig, out, dpi=80, bbox_inches="tight")  # 880 pixels for LoRR's 500 columns
 
 
 def write_report(root: Path, report: Path, artifacts: Path) -> Path | None:
