@@ -151,3 +151,35 @@ def test_the_lifelong_checkpoint_delivers_at_least_pibt_on_task_streams() -> Non
 
     assert throughput("mine") >= throughput("pibt"), (throughput("mine"), throughput("pibt"))
     assert all(r["success"] for r in rows["mine"])  # no agent frozen
+
+
+FLEET = ROOT / "poaql-fleet"
+
+
+@pytest.mark.skipif(not FLEET.is_dir(), reason="checkpoints/poaql-fleet is not committed")
+def test_the_fleet_checkpoint_delivers_at_least_guided_pibt_on_a_fleet_window() -> None:
+    """checkpoints/poaql-fleet under the fleet's guidance (docs/fleet.md) on a 48 x 64 window
+    of warehouse_large at the 10,000-robot density (465 agents), lifelong tasks done on
+    arrival, 100 steps: throughput >= PIBT's under the same guidance on the same instances and
+    task streams (7.37 against 7.21 at commit time; on the whole maps the two are within 2 %,
+    docs/fleet.md)."""
+    from poaql_dist.evaluation.cases import map_case
+    from poaql_dist.evaluation.fleet_jobs import GUIDANCE
+    from poaql_dist.evaluation.play import policy_from
+
+    window = ROOT.parent / "configs" / "maps" / "lorr" / "warehouse_large-win-0-0-48x64.map"
+    case = dataclasses.replace(map_case(window, 465), max_steps=100)
+    rules = {**dict(GUIDANCE), "tasks": "lifelong", "goal_rule": "stay"}
+    mine = policy_from(checkpoint=FLEET, env_overrides=rules)
+    assert (mine.env.guidance, mine.env.goal_rule) == ("crisscross", "stay")
+    pibt = policy_from("pibt", env_overrides=rules)
+    rows = {
+        name: evaluate_case(c.policy, case, 2, env=c.env, overrides=c.overrides)
+        for name, c in (("mine", mine), ("pibt", pibt))
+    }
+
+    def throughput(name: str) -> float:
+        return float(np.mean([r["throughput"] for r in rows[name]]))
+
+    assert throughput("mine") >= throughput("pibt"), (throughput("mine"), throughput("pibt"))
+    assert throughput("pibt") > 1.0  # a fleet that moves: the comparison means something

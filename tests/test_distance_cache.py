@@ -75,6 +75,27 @@ def test_a_large_batch_of_maps_computed_on_several_threads_is_the_same(
         assert _map_of(cache, m, int(row)).tolist() == want.tolist()
 
 
+def test_a_table_in_small_pages_holds_the_same_maps_and_grows_with_its_rows(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Large tables live in an anonymous mapping (`_empty_table`, 4 KiB pages): the same maps,
+    and a table that grows keeps its earlier rows."""
+    from poaql_dist.env import distance_cache
+
+    monkeypatch.setattr(distance_cache, "_SMALL_PAGES_FROM", 0)  # every table mapped
+    cache = DistanceCache(3, 4, budget_bytes=1 << 20)
+    m = cache.attach(ROOM.obstacles)
+    free = np.argwhere(~ROOM.obstacles)
+    first = cache.acquire(m, _cells(*map(tuple, free[:2])))
+    held = cache.table
+    rows = cache.acquire(m, _cells(*map(tuple, free)))  # more rows than the table had
+    assert cache.table is not held and cache.table.flags.writeable
+    assert isinstance(cache.table.base, np.ndarray) and cache.table.base.base is not None
+    assert rows[:2].tolist() == first.tolist()
+    for row, want in zip(rows, distance_maps(ROOM.obstacles, free), strict=True):
+        assert _map_of(cache, m, int(row)).tolist() == want.tolist()
+
+
 def test_agents_and_envs_on_one_map_share_rows() -> None:
     cache = DistanceCache(3, 4, budget_bytes=1 << 20)
     m = cache.attach(ROOM.obstacles)

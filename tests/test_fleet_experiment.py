@@ -106,7 +106,9 @@ OPEN = "type octile\nheight 8\nwidth 8\nmap\n" + "........\n" * 3 + "..@@@@..\n"
 def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     (tmp_path / "open.map").write_text(OPEN)
     plays = fleet_jobs.default_plays([], lifelong=False)
-    assert [p.name for p in plays] == ["pibt", "greedy"]
+    assert [p.name for p in plays] == ["pibt", "greedy", "pibt-guided"]
+    assert plays[2].policy == "pibt" and plays[2].overrides == fleet_jobs.GUIDANCE
+    plays = plays[:2]
     maps = (str(tmp_path / "open.map"),)
     cells = fleet_jobs.plan_cells(plays, tmp_path / "root", maps, (4, 6), 5)
     keys = ["pibt open 4", "pibt open 6", "greedy open 4", "greedy open 6"]
@@ -125,6 +127,7 @@ def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     assert (problems / "open-n6-s0.json").stat().st_mtime_ns == written
     row = json.loads(cell.out.read_text())
     assert (row["play"], row["agents"], row["steps"], row["label"]) == ("pibt", 6, 5, "pibt")
+    assert (row["planner"], row["guidance"]) == ("pibt", "none")
     assert np.load(cell.out.with_suffix(".npy")).shape == (8, 8)
     assert not list(cell.out.parent.glob(".*.tmp"))  # written atomically, nothing left over
     # Another horizon or thread count is not done, nor is a record that cannot be read.
@@ -134,12 +137,14 @@ def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     stamp = cell.out.stat().st_mtime_ns
     assert fleet_jobs.run_all([cell], 1) == 0
     assert cell.out.stat().st_mtime_ns == stamp
-    # A record without its wait map is not collected.
+    # A record without its wait map (restored from a cells.json) is collected without one.
     (tmp_path / "root" / "x").mkdir()
-    (tmp_path / "root" / "x" / "open-4.json").write_text(json.dumps({**row, "play": "x"}))
+    (tmp_path / "root" / "x" / "open-6.json").write_text(json.dumps({**row, "play": "x"}))
     rows = fleet_jobs.collect(tmp_path / "root")
-    assert [(r["play"], r["agents"]) for r in rows] == [("greedy", 6), ("pibt", 6)]
+    assert [(r["play"], r["agents"]) for r in rows] == [("greedy", 6), ("pibt", 6), ("x", 6)]
     assert rows[1]["heat_file"] == str(cell.out.with_suffix(".npy"))
+    assert rows[2]["heat_file"] is None
+    assert not fleet_jobs.done(dataclasses.replace(cell, play=Play("x", policy="pibt")))
     cell.out.write_text('{"horizon": 5, "thr')  # torn by hand
     assert not fleet_jobs.done(cell)
 
@@ -147,7 +152,7 @@ def test_cells_write_their_files_resume_and_are_collected(tmp_path):
 def test_a_small_cell_warms_up_with_its_own_count(tmp_path):
     (tmp_path / "tiny.map").write_text("type octile\nheight 2\nwidth 5\nmap\n.....\n..@..\n")
     (cell,) = fleet_jobs.plan_cells(
-        fleet_jobs.default_plays([], lifelong=False, references=("pibt",)),
+        fleet_jobs.default_plays([], lifelong=False, references=("pibt",))[:1],
         tmp_path / "root",
         (str(tmp_path / "tiny.map"),),
         (3,),
@@ -201,16 +206,36 @@ def test_tables_put_every_play_beside_pibt_on_the_same_problem() -> None:
     # Without PIBT on a count the ratio is a dash.
     alone = report.tables_markdown([row("greedy", 5000, 2.0, 0)])
     assert "| 5,000 | greedy | 2.00 | - | 0.00 |" in alone
+    # A guided play is set against PIBT under the same guidance, not plain PIBT.
+    g = "guidance=crisscross"
+    guided = [
+        *ROWS[2:3],
+        row("pibt-guided", 1000, 12.0, 0, planner="pibt", guidance=g, label="pibt-guided (g)"),
+        row("poaql-fleet", 1000, 15.0, 0, planner=None, guidance=g, label="poaql-fleet (g)"),
+        row("poaql-lifelong", 1000, 9.0, 0, planner=None, guidance="none"),
+    ]
+    lines = report.tables_markdown(guided).splitlines()
+    assert [ln.split(" | ")[1:4] for ln in lines if ln.startswith("| 1,000")] == [
+        ["pibt", "6.00", "1.00"],
+        ["pibt-guided (g)", "12.00", "1.00"],
+        ["poaql-lifelong", "9.00", "1.50"],
+        ["poaql-fleet (g)", "15.00", "1.25"],
+    ]
 
 
 def test_the_wait_pictures_take_the_largest_count_both_played() -> None:
-    pairs = report.heat_pairs(ROWS)
+    rows = [{**r, "heat_file": f"{r['play']}.npy"} for r in ROWS]
+    pairs = report.heat_pairs(rows)
     assert list(pairs) == ["warehouse_large"]
     assert [(r["play"], r["agents"]) for r in pairs["warehouse_large"]] == [
         ("pibt", 1000),
         ("poaql-lifelong", 1000),
     ]
-    assert report.heat_pairs(ROWS[1:]) == {}  # no learned play: no picture
+    assert report.heat_pairs(rows[1:]) == {}  # no learned play: no picture
+    # Cells without a wait map (restored ones) are left out; cells.json's rows say which had.
+    assert report.heat_pairs([{**rows[0], "heat_file": None}, *rows[1:]]) == {}
+    kept = [{**r, "wait_map": True} for r in ROWS]
+    assert list(report.heat_pairs(kept)) == ["warehouse_large"]
 
 
 def test_the_report_and_the_results_section_from_cells(tmp_path):
@@ -274,7 +299,10 @@ def test_the_report_and_the_results_section_from_cells(tmp_path):
         (["--agents", "1k"], "--agents expects counts, e.g. 1000,10000: '1k'"),
         (["--agents", "0"], "--agents must be >= 1, got 0"),
         (["--horizon", "0"], "--parallel, --horizon and --threads must be >= 1"),
-        (["--only", "lacam"], "--only: no play 'lacam' (plays: pibt, greedy, poaql-lifelong)"),
+        (
+            ["--only", "lacam"],
+            "--only: no play 'lacam' (plays: pibt, greedy, pibt-guided, poaql-lifelong, poaql-fleet)",
+        ),
         (["--stage", "train"], "poaql experiment fleet has the stages eval and report, not train"),
     ],
 )

@@ -340,7 +340,12 @@ def _fleet(args: argparse.Namespace) -> int:
     if min(agents) < 1:
         raise UserError(f"--agents must be >= 1, got {min(agents)}")
     extra = [_pogema_checkpoint(c) for c in args.checkpoint]
-    names = [fleet_jobs.LIFELONG_PLAY[0], *fleet_jobs.REFERENCE_PLAYS]
+    names = [
+        fleet_jobs.LIFELONG_PLAY[0],
+        fleet_jobs.FLEET_PLAY[0],
+        fleet_jobs.GUIDED_PIBT,
+        *fleet_jobs.REFERENCE_PLAYS,
+    ]
     for name, _, _ in extra:
         if name in names:
             raise UserError(f"--checkpoint: name {name!r} is taken")

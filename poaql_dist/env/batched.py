@@ -9,9 +9,16 @@ from typing import NamedTuple
 import numpy as np
 
 from poaql_dist.env import kernels, observation_spec
-from poaql_dist.env.config import LIFELONG, ONE_SHOT, PIBT_MODE, STAY_RULE, EnvConfig
+from poaql_dist.env.config import (
+    LIFELONG,
+    NO_GUIDANCE,
+    ONE_SHOT,
+    PIBT_MODE,
+    STAY_RULE,
+    EnvConfig,
+)
 from poaql_dist.env.distance_cache import DistanceCache, goal_distances
-from poaql_dist.env.distances import component_labels
+from poaql_dist.env.distances import component_labels, lower_bound
 from poaql_dist.env.instance import Instance, InstanceError
 from poaql_dist.env.pibt_kernels import pibt_rules
 from poaql_dist.env.rules import ACTION_DELTAS, IDLE, MOVING, NUM_ACTIONS
@@ -191,7 +198,16 @@ class WarehouseEnv:
         # BFS distance maps from the agents' goals, shared by goal cell (env/distance_cache.py):
         # agent i of env b reads row goal_slot[b, i] of the cache's table, at column
         # cell_index[b, cell] (-1: obstacle); computed when a goal is new to the cache.
-        self.distance_cache = DistanceCache(h, w, config.distance_cache_mb << 20)
+        self.distance_cache = DistanceCache(
+            h,
+            w,
+            config.distance_cache_mb << 20,
+            config.guidance,
+            config.guidance_weight,
+            config.guidance_period,
+        )
+        # The guidance's cost of leaving each cell up, down, left, right (env/guidance.py).
+        self._move_costs = np.ones((b, h * w, 4), dtype=np.int16)
         self._map_id = np.full(b, -1, dtype=np.int64)
         self._cell_index = np.full((b, h * w), -1, dtype=np.int32)
         self._goal_slot = np.full((b, n), -1, dtype=np.int32)
@@ -347,7 +363,10 @@ class WarehouseEnv:
         out = np.empty((*self.status.shape, 5), dtype=np.int16)
         table, cells, slots = self.goal_maps
         h, w = self.config.height, self.config.width
-        goal_distances(h, w, self.pos, self.count, self._cell_deltas, table, cells, slots, out)
+        goal_distances(
+            h, w, self.pos, self.count, self._cell_deltas, table, cells, slots,
+            self._move_costs, out,
+        )  # fmt: skip
         return out
 
     @property
@@ -358,6 +377,14 @@ class WarehouseEnv:
         or the row holds -1 (another component); empty slots have row -1
         (env/distance_cache.py)."""
         return self.distance_cache.table, self._cell_index, self._goal_slot
+
+    @property
+    def move_costs(self) -> np.ndarray:
+        """int16 [B, H * W, 4]: the guidance's cost of leaving each cell up, down, left,
+        right (env.guidance, env/guidance.py; all 1 without guidance), read-only."""
+        v = self._move_costs.view()
+        v.flags.writeable = False
+        return v
 
     def _attach_maps(self, b: int, inst: Instance) -> None:
         """Env b starts `inst`: its map's cell index, its agents' goal rows (the old ones
@@ -372,6 +399,7 @@ class WarehouseEnv:
             cache.detach(int(self._map_id[b]))
         self._map_id[b] = map_id
         self._cell_index[b] = cache.cell_index(map_id)
+        self._move_costs[b] = cache.move_costs(map_id)
         self._goal_slot[b, :k] = rows
         self._goal_slot[b, k:] = -1
         # Sum of the start -> goal BFS distances: a lower bound on the sum of costs.
@@ -387,7 +415,10 @@ class WarehouseEnv:
                 f"agent {i}: goal ({inst.goals[i, 0]}, {inst.goals[i, 1]}) is unreachable from "
                 f"start ({inst.starts[i, 0]}, {inst.starts[i, 1]})"
             )
-        self.lower_bounds[b] = int(dist.sum())
+        if self.config.guidance == NO_GUIDANCE:
+            self.lower_bounds[b] = int(dist.sum())
+        else:  # guided maps sum move costs, not moves: the bound takes BFS distances
+            self.lower_bounds[b] = lower_bound(inst.obstacles, inst.starts, inst.goals)
 
     def _new_goal_maps(self, b: int, agents: np.ndarray) -> None:
         """Rows for the new goals of `agents` of env b (acquired before the old ones are

@@ -35,6 +35,12 @@ PENALTY_MODE: Final = "penalty"
 PIBT_MODE: Final = "pibt"
 CONFLICT_MODES: tuple[ConflictMode, ...] = get_args(ConflictMode)
 
+Guidance = Literal["none", "crisscross"]
+"""env.guidance: move costs that follow traffic (env/guidance.py, docs/env.md "Guidance")."""
+NO_GUIDANCE: Final = "none"
+CRISSCROSS: Final = "crisscross"
+GUIDANCES: tuple[Guidance, ...] = get_args(Guidance)
+
 PenaltyRule = Literal["all_stop", "one_mover"]
 """env.penalty_rule: readings of the penalty rule for several movers into one free cell
 (docs/env.md)."""
@@ -239,6 +245,17 @@ class EnvConfig:
     and ends at the first step where every agent stands on its goal, scored by POGEMA's
     CSR / ISR / SoC / makespan; lifelong, a task is done on arrival, as LoRR counts it;
     docs/env.md "Goal rules: load and stay")."""
+    guidance: Guidance = NO_GUIDANCE
+    """Move costs that follow traffic (docs/env.md "Guidance"): `none` (every move costs 1:
+    goal distances are BFS step counts) or `crisscross` (one-way streets: east on even rows,
+    west on odd rows, south on even columns, north on odd columns; a move against them costs
+    env.guidance_weight). Goal distances become the cheapest cost sums: the PIBT policy and
+    the observation's cost-to-go read them."""
+    guidance_weight: int = 2
+    """Cost of a move against the guidance's traffic (an integer >= 2)."""
+    guidance_period: int = 1
+    """Lines per band of the crisscross: row r runs east when r // period is even, column c
+    south when c // period is even (1: every other line)."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
     distance_cache_mb: int = 256
@@ -285,6 +302,12 @@ class EnvConfig:
             raise ValueError(
                 f"env.penalty_rule must be one of {PENALTY_RULES}, got {self.penalty_rule!r}"
             )
+        if self.guidance not in GUIDANCES:
+            raise ValueError(f"env.guidance must be one of {GUIDANCES}, got {self.guidance!r}")
+        if self.guidance_weight < 2:
+            raise ValueError(f"env.guidance_weight must be >= 2, got {self.guidance_weight}")
+        if self.guidance_period < 1:
+            raise ValueError(f"env.guidance_period must be >= 1, got {self.guidance_period}")
         if self.max_neighbors < 0:
             raise ValueError(f"env.max_neighbors must be >= 0, got {self.max_neighbors}")
         if self.distance_cache_mb < 0:

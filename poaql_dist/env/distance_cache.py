@@ -26,20 +26,46 @@ a map no env plays any more are dropped with their rows.
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numba import njit
 
+from poaql_dist.env.config import NO_GUIDANCE
+from poaql_dist.env.guidance import dial_rows, move_costs, padded_costs
 from poaql_dist.env.instance import InstanceError
 
 UNREACHED = -1
 _SATURATE = np.iinfo(np.int16).max
 _BLOCKED = -2  # padded-grid template value of an obstacle (or the border)
 _PARALLEL_FROM = 64  # misses per thread from which the BFS runs on several cores
+_SMALL_PAGES_FROM = 64 << 20  # table bytes from which `_empty_table` maps 4 KiB pages
+
+
+def _empty_table(rows: int, columns: int) -> np.ndarray:
+    """An uninitialised int16 [rows, columns] table, in 4 KiB pages once it is large.
+
+    Why: NumPy asks Linux for transparent huge pages on every large array, and the first write
+    to a fresh 2 MiB page is far slower than to 4 KiB ones on this VM: writing 1 GB of new
+    int16 took 2.75 s in huge pages and 0.42 s in small ones, which was half of a 10,000-agent
+    reset on sortation_large (the BFS fills every row once; docs/scaling.md "Fleet scale").
+    Huge pages make the later random reads a little cheaper (PIBT's step at 10,000 agents
+    rose from 8.3 to about 11 ms without them), a price paid once per step instead of 2 s up
+    front. An anonymous private mapping, advised off huge pages where the OS has the advice;
+    elsewhere (and for small tables) plain `np.empty`."""
+    nbytes = rows * columns * np.dtype(np.int16).itemsize
+    flags = getattr(mmap, "MAP_PRIVATE", 0) | getattr(mmap, "MAP_ANONYMOUS", 0)
+    if nbytes == 0 or nbytes < _SMALL_PAGES_FROM or not hasattr(mmap, "MAP_ANONYMOUS"):
+        return np.empty((rows, columns), dtype=np.int16)
+    buf = mmap.mmap(-1, nbytes, flags=flags)
+    if hasattr(mmap, "MADV_NOHUGEPAGE"):
+        buf.madvise(mmap.MADV_NOHUGEPAGE)
+    return np.frombuffer(buf, dtype=np.int16).reshape(rows, columns)
 
 
 @njit(cache=True)
@@ -94,10 +120,13 @@ def goal_distances(
     table: np.ndarray,
     cells: np.ndarray,
     slots: np.ndarray,
+    costs: np.ndarray,
     out: np.ndarray,
 ) -> None:
     """out int16 [B, N, D]: each agent's goal distance at pos + deltas[d] (deltas [D, 2]), -1
-    outside the grid, on obstacles, in another component and for the empty slots (>= count)."""
+    outside the grid, on obstacles, in another component and for the empty slots (>= count).
+    For the four moves (d < 4, ACTION_DELTAS' order) the guidance's extra cost of the move
+    from the agent's cell is added, costs [B, H * W, 4] - 1 (0 without guidance)."""
     for b in range(pos.shape[0]):
         for i in range(pos.shape[1]):
             for d in range(deltas.shape[0]):
@@ -109,8 +138,11 @@ def goal_distances(
                 r, c = pos[b, i, 0] + deltas[d, 0], pos[b, i, 1] + deltas[d, 1]
                 if 0 <= r < height and 0 <= c < width:
                     f = cells[b, r * width + c]
-                    if f >= 0:
-                        out[b, i, d] = table[s, f]
+                    if f >= 0 and table[s, f] >= 0:
+                        extra = 0
+                        if d < 4:
+                            extra = costs[b, pos[b, i, 0] * width + pos[b, i, 1], d] - 1
+                        out[b, i, d] = min(table[s, f] + extra, _SATURATE)
 
 
 @dataclass
@@ -121,6 +153,8 @@ class _Map:
     cell_index: np.ndarray  # int32 [H * W]
     template: np.ndarray  # int32 [(H + 2) * (W + 2)]
     padded_free: np.ndarray  # int64 [F]
+    costs: np.ndarray  # int16 [H * W, 4]: leaving a cell up, down, left, right (guidance.py)
+    padded_costs: np.ndarray | None  # int32 [(H + 2) * (W + 2), 4]; None: every cost is 1
     envs: int = 0
     rows: set[int] = field(default_factory=set)
 
@@ -129,9 +163,21 @@ class DistanceCache:
     """Distance maps keyed by (map, goal cell), for maps of one canvas (`height` x `width`),
     kept within `budget_bytes` of table where the pinned rows allow."""
 
-    def __init__(self, height: int, width: int, budget_bytes: int) -> None:
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        budget_bytes: int,
+        guidance: str = NO_GUIDANCE,
+        guidance_weight: int = 2,
+        guidance_period: int = 1,
+    ) -> None:
+        """`guidance` (env/guidance.py): the maps hold the cheapest move-cost sums to each
+        goal under it instead of BFS step counts."""
         self.height, self.width = height, width
         self.budget_bytes = budget_bytes
+        self.guidance = (guidance, guidance_weight, guidance_period)
+        move_costs(np.zeros((1, 1), dtype=np.bool_), *self.guidance)  # checks the name
         self.table = np.zeros((0, 1), dtype=np.int16)
         self._maps: dict[int, _Map] = {}
         self._by_key: dict[bytes, int] = {}
@@ -191,6 +237,11 @@ class DistanceCache:
         """int32 [H * W]: each cell's column in the table, -1 on obstacles."""
         return self._maps[map_id].cell_index
 
+    def move_costs(self, map_id: int) -> np.ndarray:
+        """int16 [H * W, 4]: the guidance's cost of leaving each cell up, down, left, right
+        (all 1 without guidance)."""
+        return self._maps[map_id].costs
+
     def acquire(self, map_id: int, cells: np.ndarray) -> np.ndarray:
         """Rows int32 [K] of the maps from flat goal cells [K] of map `map_id`, pinned once
         per entry (release each once). Missing maps come from one batched BFS."""
@@ -243,11 +294,15 @@ class DistanceCache:
         padded[1:-1, 1:-1] = grid
         template = np.where(padded.reshape(-1), _BLOCKED, UNREACHED).astype(np.int32)
         padded_free = np.ascontiguousarray((free // w + 1) * (w + 2) + free % w + 1)
+        costs = move_costs(grid, *self.guidance)
+        guided = padded_costs(costs) if (costs != 1).any() else None
         if free.size > self.table.shape[1]:
             self._resize(self.table.shape[0], free.size)
         map_id = self._next_map
         self._next_map += 1
-        self._maps[map_id] = _Map(key, cell_index, template, padded_free)
+        self._maps[map_id] = _Map(
+            key, cell_index, template, padded_free, costs.reshape(-1, 4), guided
+        )
         self._by_key[key] = map_id
         return map_id
 
@@ -286,7 +341,7 @@ class DistanceCache:
         return self._filled - 1
 
     def _resize(self, rows: int, columns: int) -> None:
-        grown = np.empty((rows, columns), dtype=np.int16)
+        grown = _empty_table(rows, columns)
         old_rows, old_cols = self._filled, self.table.shape[1]
         if old_rows:
             grown[:old_rows, :old_cols] = self.table[:old_rows]
@@ -300,18 +355,19 @@ class DistanceCache:
         w = self.width
         sources = np.ascontiguousarray((cells // w + 1) * (w + 2) + cells % w + 1)
         rows = np.ascontiguousarray(rows)
-        args = (m.template, m.padded_free, w + 2)
+        kernel: Any = _bfs_rows
+        args: tuple[Any, ...] = (m.template, m.padded_free, w + 2)
+        if m.padded_costs is not None:
+            kernel, args = dial_rows, (*args, m.padded_costs)
         threads = min(os.cpu_count() or 1, rows.size // _PARALLEL_FROM)
         if threads <= 1:
-            _bfs_rows(self.table, rows, sources, *args)
+            kernel(self.table, rows, sources, *args)
         else:
             # Python threads, not numba's OpenMP pool: its workers spin after a parallel
             # region and slowed torch's acting forwards in the same process 2x (issue 32).
             parts = np.array_split(np.arange(rows.size), threads)
             with ThreadPoolExecutor(threads) as pool:
-                done = [
-                    pool.submit(_bfs_rows, self.table, rows[p], sources[p], *args) for p in parts
-                ]
+                done = [pool.submit(kernel, self.table, rows[p], sources[p], *args) for p in parts]
                 for f in done:
                     f.result()
         self.misses += int(rows.size)

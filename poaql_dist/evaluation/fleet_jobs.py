@@ -27,6 +27,18 @@ REFERENCE_PLAYS = ("pibt", "greedy")
 LIFELONG_PLAY = ("poaql-lifelong", "checkpoints/poaql-lifelong", ())
 """The shipped lifelong checkpoint every run plays, in its own env (the PIBT shield with the
 lead and the swap)."""
+GUIDANCE: tuple[tuple[str, Any], ...] = (
+    ("guidance", "crisscross"),
+    ("guidance_weight", 2),
+    ("guidance_period", 3),
+)
+"""The fleet's guidance (env/guidance.py, docs/fleet.md "Guidance"): one-way bands of three
+lines, a move against them costing 2; the period was chosen on other problems (seed 1)."""
+GUIDED_PIBT = "pibt-guided"
+"""PIBT under GUIDANCE: the guidance without the learned policy, beside the guided plays."""
+FLEET_PLAY = ("poaql-fleet", "checkpoints/poaql-fleet", GUIDANCE)
+"""The fleet checkpoint (configs/fleet.yaml), played under the guidance it was trained with;
+played where it is shipped."""
 MAPS = ("configs/maps/lorr/warehouse_large.map", "configs/maps/lorr/sortation_large.map")
 AGENTS = (1000, 2000, 5000, 10000)
 HORIZON = 3200
@@ -61,10 +73,14 @@ def default_plays(
     references: tuple[str, ...] = REFERENCE_PLAYS,
     lifelong: bool = True,
 ) -> list[Play]:
-    """`references`, poaql-lifelong (unless not `lifelong`), then `checkpoints` ((name,
-    path, overrides))."""
+    """`references`, PIBT under the guidance, poaql-lifelong and poaql-fleet (unless not
+    `lifelong`; poaql-fleet where it is shipped), then `checkpoints` ((name, path,
+    overrides))."""
     plays = [Play(name, policy=name) for name in references]
-    for name, path, overrides in [*([LIFELONG_PLAY] if lifelong else []), *checkpoints]:
+    if "pibt" in references:
+        plays.append(Play(GUIDED_PIBT, policy="pibt", overrides=GUIDANCE))
+    shipped = [LIFELONG_PLAY, *([FLEET_PLAY] if Path(FLEET_PLAY[1]).is_dir() else [])]
+    for name, path, overrides in [*(shipped if lifelong else []), *checkpoints]:
         plays.append(Play(name, checkpoint=path, overrides=overrides))
     return plays
 
@@ -104,6 +120,12 @@ def problem_file(root: Path, map_file: str, agents: int) -> Path:
         obstacles, agents, TASKS_PER_AGENT * agents, np.random.default_rng(SEED)
     )
     return write_problem(root / "problems", name, src, starts, tasks)
+
+
+def guidance_key(play: Play) -> str:
+    """The play's guidance overrides as the report matches them ("none" without)."""
+    sets = [f"{k}={v}" for k, v in play.overrides if k.startswith("guidance")]
+    return ", ".join(sets) if sets else "none"
 
 
 def warmup_agents(agents: int) -> int:
@@ -157,7 +179,13 @@ def run_cell(cell: FleetCell) -> tuple[str, float]:
     np.save(heat, run.heat.astype(np.int32))
     # The wait map first, the record last: the record is what makes the cell done.
     write_bytes_atomic(cell.out.with_suffix(".npy"), heat.getvalue())
-    record = {**run.record(), "label": cell.play.label, "map_file": cell.map_file}
+    record = {
+        **run.record(),
+        "label": cell.play.label,
+        "map_file": cell.map_file,
+        "planner": cell.play.policy,
+        "guidance": guidance_key(cell.play),
+    }
     write_bytes_atomic(cell.out, (json.dumps(record, indent=1) + "\n").encode())
     line = (
         f"{cell.key}: {run.throughput:.2f} tasks per step over {run.steps} steps, "
@@ -178,13 +206,15 @@ def run_all(cells: list[FleetCell], parallel: int) -> int:
 
 
 def collect(root: Path) -> list[dict[str, Any]]:
-    """Every cell's record under `root` (with `heat_file`, its wait map's path): the JSON
-    files of `root/<play>/` that have their wait map beside them."""
+    """Every cell's record under `root`, the JSON files of `root/<play>/`, with `heat_file`,
+    its wait map's path, or None where the map is not beside it (a record restored from an
+    earlier run's cells.json: in the tables, not in the wait pictures)."""
     rows = []
     for path in sorted(root.glob("*/*.json")):
-        if path.parent.name == "problems" or not path.with_suffix(".npy").is_file():
+        if path.parent.name == "problems":
             continue
         row = json.loads(path.read_text())
-        row["heat_file"] = str(path.with_suffix(".npy"))
+        heat = path.with_suffix(".npy")
+        row["heat_file"] = str(heat) if heat.is_file() else None
         rows.append(row)
     return rows

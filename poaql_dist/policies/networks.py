@@ -140,6 +140,43 @@ class AltruisticNet(nn.Module):
     def forward(self, x: Inputs, relative: torch.Tensor) -> torch.Tensor:
         return self.pair_values(self.agent_features(x), relative, x.h_self)
 
+    def gathered_pair_values(
+        self,
+        features: torch.Tensor,
+        j_of_pair: torch.Tensor,
+        offset_of_pair: torch.Tensor,
+        h_self: torch.Tensor,
+        radius: int,
+    ) -> torch.Tensor:
+        """`pair_values(features[j_of_pair], rel, h_self[j_of_pair])` with rel the offset's
+        (dy, dx) / radius, computed with the head's first layers split by input: features
+        [U, 3d] of the distinct agents j; j_of_pair [P] long rows of `features`;
+        offset_of_pair [P] long, (dy + radius) * (2 radius + 1) + (dx + radius); h_self [U, 1].
+
+        Why: in a fleet every agent has a dozen neighbours, and the head's first layers (4d
+        inputs, both streams) were a third of an acting step at 10,000 agents. A pair's first
+        layer is W_f f_j + W_r relu(relative(rel)) + b: the first term is one product per agent
+        j, the second one of (2 radius + 1)^2 rows (a neighbour sits at one of the view's
+        offsets), so a pair costs an add and the small second layers. The same values as
+        `pair_values` up to float rounding (the sums run in another order; checked to 1e-5 and
+        to the same actions on fleet trajectories, tests/test_acting_pairs.py)."""
+        d = features.shape[-1]
+        side = 2 * radius + 1
+        dy, dx = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
+        rel = (torch.stack([dy, dx], -1).reshape(-1, 2) - radius).to(features) / radius
+        relative = torch.relu(self.relative(rel))  # [side^2, d']
+        value_in, advantage_in = self.head.value[0], self.head.advantage[0]
+        assert isinstance(value_in, nn.Linear) and isinstance(advantage_in, nn.Linear)
+        weight = torch.cat([value_in.weight, advantage_in.weight])  # [2 hidden, 4d]
+        bias = torch.cat([value_in.bias, advantage_in.bias])
+        per_agent = torch.addmm(bias, features, weight[:, :d].t())  # [U, 2 hidden]
+        per_offset = relative @ weight[:, d:].t()  # [side^2, 2 hidden]
+        hidden = torch.relu(per_agent[j_of_pair] + per_offset[offset_of_pair])
+        v_hidden, a_hidden = hidden.split(value_in.out_features, -1)
+        v = self.head.value[2](v_hidden)
+        a = self.head.advantage[2](a_hidden)
+        return v + a - a.mean(-1, keepdim=True) + h_self[j_of_pair]
+
 
 def parameter_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())

@@ -54,6 +54,7 @@ def pibt_kernel(
     status: np.ndarray,
     active: np.ndarray,
     goal_maps: tuple[np.ndarray, np.ndarray, np.ndarray],
+    move_costs: np.ndarray,
     priority: np.ndarray,
     noise: np.ndarray,
     act_out: np.ndarray,
@@ -65,7 +66,9 @@ def pibt_kernel(
 
     obstacles [B,H,W]; pos, goals [B,N,2]; status [B,N]; active [B]; goal_maps = (table,
     cells [B,H*W], rows [B,N]): the env's BFS distances to each agent's goal (-1 unreachable;
-    `WarehouseEnv.goal_maps`); priority [B,N] (larger plans first);
+    `WarehouseEnv.goal_maps`); move_costs [B,H*W,4] (`WarehouseEnv.move_costs`: a move is
+    ranked by its cost - 1 + the target's distance, stop by the own cell's; all 1 without
+    guidance); priority [B,N] (larger plans first);
     noise [B,N,5] uniform [0,1) tie-breaks. Writes act_out [B,N] (the PIBT action) and
     values_out [B,N,6] (ranking values: minus the target's distance, the PIBT action
     boosted). occ_now / occ_next are [H*W] scratch of -1, returned to -1.
@@ -116,6 +119,8 @@ def pibt_kernel(
                 else:
                     f = cells[b, v]
                     d = -1 if f < 0 else table[rows[b, i], f]
+                    if d >= 0 and a < 4:
+                        d += move_costs[b, cur[i], a] - 1
                     key = (d if d >= 0 else _FAR) + noise[b, i, a]
                     values_out[b, i, a] = -float(d if d >= 0 else _FAR)
                 m = ncand[i]
@@ -222,6 +227,7 @@ class PIBTPolicy:
             status,
             env.active,
             env.goal_maps,
+            env.move_costs,
             self._elapsed + self._base,
             self.rng.random((b, n, 5)),
             actions,

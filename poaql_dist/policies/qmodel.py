@@ -82,11 +82,14 @@ class QModel(nn.Module):
         if i_idx.size:
             needed, inverse = np.unique(j_idx, return_inverse=True)
             features = _forward_rows(self.alt.agent_features, x, needed, dev)
-            pos = rec.position.astype(np.float32)
-            rel = torch.from_numpy((pos[j_idx] - pos[i_idx]) / self.radius).to(dev)
-            j_t = torch.from_numpy(j_idx).to(dev)
-            qa = self.alt.pair_values(
-                features[torch.from_numpy(inverse).to(dev)], rel, x.h_self[j_t]
+            offset = rec.position[j_idx].astype(np.int64) - rec.position[i_idx] + self.radius
+            offset = offset[:, 0] * (2 * self.radius + 1) + offset[:, 1]
+            qa = self.alt.gathered_pair_values(
+                features,
+                torch.from_numpy(inverse.astype(np.int64)).to(dev),
+                torch.from_numpy(offset).to(dev),
+                x.h_self[torch.from_numpy(needed).to(dev)],
+                self.radius,
             )
             q = q.index_add(0, torch.from_numpy(i_idx).to(dev), qa)
         return q.reshape(b, n, -1)

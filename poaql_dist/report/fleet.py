@@ -29,11 +29,12 @@ ANCHORS = {
     "warehouse_large": {"WPPL": 42.83, "SILLM": 42.24},
     "sortation_large": {"WPPL": 44.28, "SILLM": 43.98},
 }
-REFERENCES = ("pibt", "greedy")
+REFERENCES = ("pibt", "pibt-guided", "greedy")
+"""The planners' plays (everything else is a learned policy)."""
 
 
 def _order(play: str) -> tuple[int, str]:
-    fixed = [*REFERENCES, "poaql-lifelong"]
+    fixed = [*REFERENCES, "poaql-lifelong", "poaql-fleet"]
     return (fixed.index(play), "") if play in fixed else (len(fixed), play)
 
 
@@ -72,15 +73,20 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
     lines: list[str] = []
     for name, cells in _by_map(rows).items():
         first = cells[0]
-        # PIBT's run of the same problem: the same count over the same horizon.
-        pibt = {(r["agents"], r["horizon"]): r["throughput"] for r in cells if r["play"] == "pibt"}
+        # PIBT's run of the same problem: the same count, horizon and guidance (cells
+        # written before guidance have none).
+        pibt = {
+            (r["agents"], r["horizon"], r.get("guidance", "none")): r["throughput"]
+            for r in cells
+            if r.get("planner", r["play"]) == "pibt"
+        }
         lines += [
             f"### {name}",
             "",
             f"{first['free_cells']:,} free cells; one lifelong env, goal rule `stay` (a task "
             f"is done on arrival), horizon {_horizons(cells)} steps, the uniform problem of "
             "each agent count (seed 0). Throughput = tasks completed per step over the "
-            "horizon; x PIBT = over PIBT's on the same problem. Time: wall median (95th "
+            "horizon; x PIBT = over PIBT's on the same problem under the same guidance. Time: wall median (95th "
             f"percentile) and CPU median of `act` + `env.step`, torch on {_threads(cells)}.",
             "",
             "| agents | policy | throughput | x PIBT | waiting agents | ms per step (p95) "
@@ -88,7 +94,7 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in cells:
-            base = pibt.get((r["agents"], r["horizon"]))
+            base = pibt.get((r["agents"], r["horizon"], r.get("guidance", "none")))
             ratio = f"{r['throughput'] / base:.2f}" if base else "-"
             waiting = r["waits"] / max(r["steps"] * r["agents"], 1)
             lines.append(
@@ -146,7 +152,7 @@ def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
         for play in sorted({r["play"] for r in cells}, key=_order):
             mine = sorted((r for r in cells if r["play"] == play), key=lambda r: r["agents"])
             ax.plot([r["agents"] for r in mine], [r["throughput"] for r in mine], "o-",
-                    color=colour[play], label=mine[0]["label"])  # fmt: skip
+                    color=colour[play], label=play)  # fmt: skip
         for k, (anchor, value) in enumerate(ANCHORS.get(name, {}).items()):
             ax.plot(
                 [ANCHOR_AGENTS],
@@ -167,9 +173,10 @@ def plot_throughput(rows: list[dict[str, Any]], out: Path) -> Path:
 
 def heat_pairs(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
     """Per map, the cells of the wait pictures: at the largest count PIBT and some learned play
-    both played, PIBT and every learned play there."""
+    both played, PIBT and every learned play there (cells with a wait map only)."""
     out: dict[str, list[dict[str, Any]]] = {}
-    for name, cells in _by_map(rows).items():
+    pictured = [r for r in rows if r.get("heat_file") or r.get("wait_map")]
+    for name, cells in _by_map(pictured).items():
         learned = {r["agents"] for r in cells if r["play"] not in REFERENCES}
         both = learned & {r["agents"] for r in cells if r["play"] == "pibt"}
         if both:
@@ -194,7 +201,7 @@ def plot_over_time(rows: list[dict[str, Any]], out: Path) -> Path:
             # The last window may be shorter than WINDOW steps.
             lengths = np.minimum(WINDOW, r["steps"] - WINDOW * np.arange(len(windows)))
             ax.plot(WINDOW * np.arange(len(windows)) + lengths, windows / lengths,
-                    color=colour[r["play"]], label=r["label"])  # fmt: skip
+                    color=colour[r["play"]], label=r["play"])  # fmt: skip
         ax.set_title(f"{name}, {n:,} agents")
         ax.set_xlabel("step")
         ax.set_ylabel(f"tasks per step (windows of {WINDOW})")
@@ -228,7 +235,7 @@ def plot_heat(cells: list[dict[str, Any]], obstacles: np.ndarray, out: Path) -> 
         image = ax.imshow(shown, cmap="YlOrRd", norm=LogNorm(vmin=1, vmax=top))
         per = r["waits"] / max(r["steps"] * r["agents"], 1)
         ax.set_title(
-            f"{r['label']}, {r['agents']:,} agents, {r['steps']} steps: "
+            f"{r['play']}, {r['agents']:,} agents, {r['steps']} steps: "
             f"{r['throughput']:.2f} tasks per step, {per:.0%} of agent-steps waiting",
             fontsize=9,
         )
@@ -252,7 +259,10 @@ def write_report(root: Path, report: Path, artifacts: Path) -> Path | None:
     if not rows:
         return None
     artifacts.mkdir(parents=True, exist_ok=True)
-    kept = [{k: v for k, v in r.items() if k != "heat_file"} for r in rows]
+    kept = [
+        {**{k: v for k, v in r.items() if k != "heat_file"}, "wait_map": bool(r["heat_file"])}
+        for r in rows
+    ]
     (artifacts / CELLS_FILE).write_text(json.dumps(kept, indent=1) + "\n")
     plot_throughput(rows, artifacts / THROUGHPUT_PNG)
     plot_over_time(rows, artifacts / OVER_TIME_PNG)
