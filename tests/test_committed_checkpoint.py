@@ -141,16 +141,21 @@ def test_the_lifelong_checkpoint_delivers_at_least_pibt_on_task_streams() -> Non
     mine = policy_from(checkpoint=LIFELONG)
     assert mine.env.tasks == "lifelong" and (mine.env.pibt_lead, mine.env.pibt_swap) == (True, True)
     pibt = policy_from("pibt", env_overrides={"tasks": "lifelong"})
-    rows = {
-        name: evaluate_case(c.policy, case, 2, env=c.env, overrides=c.overrides)
-        for name, c in (("mine", mine), ("pibt", pibt))
-    }
-
-    def throughput(name: str) -> float:
-        return float(np.mean([r["throughput"] for r in rows[name]]))
-
-    assert throughput("mine") >= throughput("pibt"), (throughput("mine"), throughput("pibt"))
+    rows = {name: _rows(c, case) for name, c in (("mine", mine), ("pibt", pibt))}
+    assert _throughput(rows["mine"]) >= _throughput(rows["pibt"]), (
+        _throughput(rows["mine"]),
+        _throughput(rows["pibt"]),
+    )
     assert all(r["success"] for r in rows["mine"])  # no agent frozen
+
+
+def _rows(chosen, case) -> list[dict]:
+    """Two fixed-seed episodes of `case` played by a `policy_from` choice in its env."""
+    return evaluate_case(chosen.policy, case, 2, env=chosen.env, overrides=chosen.overrides)
+
+
+def _throughput(rows: list[dict]) -> float:
+    return float(np.mean([r["throughput"] for r in rows]))
 
 
 FLEET = ROOT / "poaql-fleet"
@@ -173,13 +178,6 @@ def test_the_fleet_checkpoint_delivers_at_least_guided_pibt_on_a_fleet_window() 
     mine = policy_from(checkpoint=FLEET, env_overrides=rules)
     assert (mine.env.guidance, mine.env.goal_rule) == ("crisscross", "stay")
     pibt = policy_from("pibt", env_overrides=rules)
-    rows = {
-        name: evaluate_case(c.policy, case, 2, env=c.env, overrides=c.overrides)
-        for name, c in (("mine", mine), ("pibt", pibt))
-    }
-
-    def throughput(name: str) -> float:
-        return float(np.mean([r["throughput"] for r in rows[name]]))
-
-    assert throughput("mine") >= throughput("pibt"), (throughput("mine"), throughput("pibt"))
-    assert throughput("pibt") > 1.0  # a fleet that moves: the comparison means something
+    fleet, guided = _throughput(_rows(mine, case)), _throughput(_rows(pibt, case))
+    assert fleet >= guided, (fleet, guided)
+    assert guided > 1.0  # a fleet that moves: the comparison means something

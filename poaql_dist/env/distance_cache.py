@@ -37,11 +37,11 @@ import numpy as np
 from numba import njit
 
 from poaql_dist.env.config import NO_GUIDANCE
+from poaql_dist.env.distances import SATURATE, store_row
 from poaql_dist.env.guidance import dial_rows, move_costs, padded_costs
 from poaql_dist.env.instance import InstanceError
 
 UNREACHED = -1
-_SATURATE = np.iinfo(np.int16).max
 _BLOCKED = -2  # padded-grid template value of an obstacle (or the border)
 _PARALLEL_FROM = 64  # misses per thread from which the BFS runs on several cores
 _SMALL_PAGES_FROM = 64 << 20  # table bytes from which `_empty_table` maps 4 KiB pages
@@ -59,10 +59,9 @@ def _empty_table(rows: int, columns: int) -> np.ndarray:
     front. An anonymous private mapping, advised off huge pages where the OS has the advice;
     elsewhere (and for small tables) plain `np.empty`."""
     nbytes = rows * columns * np.dtype(np.int16).itemsize
-    flags = getattr(mmap, "MAP_PRIVATE", 0) | getattr(mmap, "MAP_ANONYMOUS", 0)
     if nbytes == 0 or nbytes < _SMALL_PAGES_FROM or not hasattr(mmap, "MAP_ANONYMOUS"):
         return np.empty((rows, columns), dtype=np.int16)
-    buf = mmap.mmap(-1, nbytes, flags=flags)
+    buf = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
     if hasattr(mmap, "MADV_NOHUGEPAGE"):
         buf.madvise(mmap.MADV_NOHUGEPAGE)
     return np.frombuffer(buf, dtype=np.int16).reshape(rows, columns)
@@ -95,10 +94,7 @@ def _bfs_row(
                 dist[nb] = d
                 queue[tail] = nb
                 tail += 1
-    row = table[slot]
-    for k in range(padded_free.shape[0]):
-        d = dist[padded_free[k]]
-        row[k] = -1 if d < 0 else min(d, _SATURATE)
+    store_row(table[slot], dist, padded_free)
 
 
 @njit(cache=True, nogil=True)
@@ -142,7 +138,7 @@ def goal_distances(
                         extra = 0
                         if d < 4:
                             extra = costs[b, pos[b, i, 0] * width + pos[b, i, 1], d] - 1
-                        out[b, i, d] = min(table[s, f] + extra, _SATURATE)
+                        out[b, i, d] = min(table[s, f] + extra, SATURATE)
 
 
 @dataclass
@@ -358,7 +354,8 @@ class DistanceCache:
         kernel: Any = _bfs_rows
         args: tuple[Any, ...] = (m.template, m.padded_free, w + 2)
         if m.padded_costs is not None:
-            kernel, args = dial_rows, (*args, m.padded_costs)
+            # The costs are 1 and the weight (move_costs): a ring of weight + 1 buckets.
+            kernel, args = dial_rows, (*args, m.padded_costs, self.guidance[1] + 1)
         threads = min(os.cpu_count() or 1, rows.size // _PARALLEL_FROM)
         if threads <= 1:
             kernel(self.table, rows, sources, *args)

@@ -13,6 +13,18 @@ from numba import njit
 
 from poaql_dist.env.instance import InstanceError
 
+SATURATE = np.iinfo(np.int16).max  # int16 distance maps saturate here
+
+
+@njit(cache=True, inline="always")
+def store_row(row: np.ndarray, dist: np.ndarray, padded_free: np.ndarray) -> None:
+    """row[k] = dist[padded_free[k]] over the free cells of a padded-grid search (the
+    distance cache's BFS and guided kernels), -1 where it did not reach, saturated at
+    SATURATE."""
+    for k in range(padded_free.shape[0]):
+        d = dist[padded_free[k]]
+        row[k] = -1 if d < 0 else min(d, SATURATE)
+
 
 def _as_obstacles(obstacles: np.ndarray) -> np.ndarray:
     """Return the map as a C-contiguous 2-D bool array, so the kernels can index it flat."""

@@ -30,6 +30,7 @@ import numpy as np
 from numba import njit
 
 from poaql_dist.env.config import CRISSCROSS, GUIDANCES, NO_GUIDANCE
+from poaql_dist.env.distances import store_row
 
 # Directions in the order of rules.ACTION_DELTAS: up, down, left, right.
 _UP, _DOWN, _LEFT, _RIGHT = 0, 1, 2, 3
@@ -114,20 +115,14 @@ def dial_row(
         pending -= filled[b]
         filled[b] = 0
         level += 1
-    row = table[slot]
-    for k in range(padded_free.shape[0]):
-        d = dist[padded_free[k]]
-        row[k] = -1 if d < 0 else min(d, 32767)
+    store_row(table[slot], dist, padded_free)
 
 
 @njit(cache=True, nogil=True)
-def dial_rows(table, slots, sources, template, padded_free, padded_width, costs):
-    """`dial_row` for each (slot, source); releases the GIL, so threads run it side by side."""
+def dial_rows(table, slots, sources, template, padded_free, padded_width, costs, ring):
+    """`dial_row` for each (slot, source), `ring` (> the largest cost) buckets; releases
+    the GIL, so threads run it side by side."""
     dist = np.empty(template.shape[0], dtype=np.int32)
-    ring = 1
-    for v in range(costs.shape[0]):
-        for d in range(4):
-            ring = max(ring, costs[v, d] + 1)
     buckets = np.empty((ring, 4 * template.shape[0] + 1), dtype=np.int32)
     filled = np.zeros(ring, dtype=np.int64)
     for s in range(slots.shape[0]):
