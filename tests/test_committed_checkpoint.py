@@ -181,3 +181,33 @@ def test_the_fleet_checkpoint_delivers_at_least_guided_pibt_on_a_fleet_window() 
     fleet, guided = _throughput(_rows(mine, case)), _throughput(_rows(pibt, case))
     assert fleet >= guided, (fleet, guided)
     assert guided > 1.0  # a fleet that moves: the comparison means something
+
+
+LMAPF = ROOT / "poaql-lmapf"
+
+
+@pytest.mark.skipif(not LMAPF.is_dir(), reason="checkpoints/poaql-lmapf is not committed")
+def test_the_lifelong_stay_checkpoint_delivers_more_than_crowd_and_pibt_on_dense_grids() -> None:
+    """checkpoints/poaql-lmapf in its own env (POGEMA's lifelong rules: a task done on
+    arrival, the next goal at once; the shield with both rules) on random 17 x 17 grids at 30 %
+    obstacles with 64 agents (the smallest size and the largest density of POGEMA's random
+    suite, not its maps), 128 steps: throughput above poaql-crowd's under the same rules and
+    PIBT's, on the same instances and task streams (1.914 against 1.686 and 1.527 at commit
+    time over these 4 episodes; docs/learning.md, "Lifelong stay")."""
+    from poaql_dist.evaluation.cases import random_case
+    from poaql_dist.evaluation.play import policy_from
+
+    case = dataclasses.replace(random_case(17, 17, 0.3, 64), max_steps=128)
+    rules = {"tasks": "lifelong", "goal_rule": "stay"}
+    mine = policy_from(checkpoint=LMAPF)
+    assert (mine.env.tasks, mine.env.goal_rule) == ("lifelong", "stay")
+    assert (mine.env.pibt_lead, mine.env.pibt_swap) == (True, True)
+    crowd = policy_from(
+        checkpoint=CROWD, env_overrides={**rules, "pibt_lead": True, "pibt_swap": True}
+    )
+    pibt = policy_from("pibt", env_overrides=rules)
+    figures = [
+        _throughput(evaluate_case(c.policy, case, 4, env=c.env, overrides=c.overrides))
+        for c in (mine, crowd, pibt)
+    ]
+    assert figures[0] > max(figures[1:]), figures

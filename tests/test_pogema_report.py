@@ -195,12 +195,14 @@ def test_tables_and_goals_from_hand_made_rows() -> None:
     assert report.tables_markdown(rows, anchors, labels) == GOLDEN
 
 
-def test_lacam_plays_the_one_shot_cells_only(tmp_path: Path) -> None:
+def test_lacam_plays_the_one_shot_cells_only_and_lmapf_the_lifelong_ones(tmp_path: Path) -> None:
     cells = pogema_jobs.plan_cells(
         pogema_jobs.default_plays([]), tmp_path, ("puzzles",), ("one_shot", "lifelong"), (2,)
     )
-    assert [(c.play.name, c.tasks) for c in cells if c.play.name in ("pibt", "lacam")] == [
-        ("pibt", "one_shot"), ("pibt", "lifelong"), ("lacam", "one_shot"),
+    assert [(c.play.name, c.tasks) for c in cells] == [
+        ("pibt", "one_shot"), ("pibt", "lifelong"), ("greedy", "one_shot"), ("greedy", "lifelong"),
+        ("lacam", "one_shot"), ("poaql-crowd", "one_shot"), ("poaql-crowd", "lifelong"),
+        ("poaql-lmapf", "lifelong"),
     ]  # fmt: skip
 
 

@@ -30,6 +30,7 @@ LEARNING_METRICS = (
     mn.EVAL_COMPLETE_RATE,
     mn.EVAL_SUCCESS_RATE,
     mn.EVAL_SOC,
+    mn.EVAL_THROUGHPUT,  # lifelong runs only (null in one-shot ones, so skipped there)
     mn.WALL_S,
 )
 _PAPER_METHOD = POAQL.paper_label  # the paper's method drawn as markers beside our bars

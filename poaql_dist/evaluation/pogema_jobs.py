@@ -28,6 +28,12 @@ ONE_SHOT_ONLY = ("lacam",)
 CROWD = ("poaql-crowd", "checkpoints/poaql-crowd", (("pibt_lead", True), ("pibt_swap", True)))
 """The shipped checkpoint every run plays: poaql-crowd under its PIBT shield with the lead
 and the swap (docs/crowds.md)."""
+LMAPF = ("poaql-lmapf", "checkpoints/poaql-lmapf", ())
+"""The shipped checkpoint trained under POGEMA's lifelong rules (configs/lmapf.yaml), in its
+own env (the shield with the lead and the swap)."""
+LIFELONG_ONLY = (LMAPF[0],)
+"""Plays of lifelong cells only: poaql-lmapf was trained for them, and one-shot it plays
+below poaql-crowd (docs/learning.md, "Lifelong stay")."""
 
 
 @dataclass(frozen=True)
@@ -53,10 +59,10 @@ class PogemaCell:
 def default_plays(
     checkpoints: list[tuple[str, str, tuple[tuple[str, Any], ...]]],
 ) -> list[Play]:
-    """PIBT, greedy, LaCAM, poaql-crowd (`CROWD`), then `checkpoints` ((name, path,
-    overrides))."""
+    """PIBT, greedy, LaCAM, poaql-crowd (`CROWD`), poaql-lmapf (`LMAPF`), then `checkpoints`
+    ((name, path, overrides))."""
     plays = [Play(name, policy=name) for name in REFERENCE_PLAYS]
-    for name, path, overrides in [CROWD, *checkpoints]:
+    for name, path, overrides in [CROWD, LMAPF, *checkpoints]:
         plays.append(Play(name, checkpoint=path, overrides=overrides))
     return plays
 
@@ -85,6 +91,8 @@ def plan_cells(
                 counts = counts[-1:]
             for kind in tasks:
                 if kind == LIFELONG and play.policy in ONE_SHOT_ONLY:
+                    continue
+                if kind != LIFELONG and play.name in LIFELONG_ONLY:
                     continue
                 for n in counts:
                     total = len(which.instances())
@@ -178,9 +186,9 @@ def labels(root: Path) -> dict[str, str]:
 
 
 def play_order(name: str) -> tuple[int, str]:
-    """The order of the report's rows: PIBT, greedy, LaCAM, poaql-crowd, then the rest by
-    name."""
-    fixed = [*REFERENCE_PLAYS, CROWD[0]]
+    """The order of the report's rows: PIBT, greedy, LaCAM, poaql-crowd, poaql-lmapf, then
+    the rest by name."""
+    fixed = [*REFERENCE_PLAYS, CROWD[0], LMAPF[0]]
     return (fixed.index(name), "") if name in fixed else (len(fixed), name)
 
 
