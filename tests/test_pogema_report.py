@@ -276,3 +276,17 @@ def test_the_command_plays_one_instance_and_resumes(
     again = pogema_jobs.written_rows(cell.out)
     assert [(r["seed"], r["csr"]) for r in again][:1] == [(rows[0]["seed"], rows[0]["csr"])]
     assert [r["seed"] for r in again] == [0, 1]
+
+
+@pytest.mark.parametrize("name", ["pibt", "lacam", "poaql-crowd", "poaql-lmapf"])
+def test_a_checkpoint_cannot_take_the_name_of_a_play_of_every_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    from poaql_dist.cli import main
+
+    argv = ["experiment", "pogema", "--root", str(tmp_path), "--suites", "puzzles"]
+    argv += ["--checkpoint", f"{name}={REPO / 'checkpoints' / 'poaql-lmapf'}"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"--checkpoint: name {name!r} is taken by a play of every run" in err
+    assert not any(tmp_path.iterdir())  # refused before anything played
