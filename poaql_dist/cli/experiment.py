@@ -251,8 +251,7 @@ def _pogema_checkpoint(item: str) -> tuple[str, str, tuple[tuple[str, Any], ...]
     name, sep, path = head.partition("=")
     if not sep or not name or not path or not Path(path).exists():
         raise UserError(f"--checkpoint expects NAME=DIR[+KEY=VALUE...] of a checkpoint: {item!r}")
-    taken = ("random", *pogema_jobs.REFERENCE_PLAYS, pogema_jobs.CROWD[0], pogema_jobs.LMAPF[0])
-    if name in taken:
+    if name == "random" or name in {play.name for play in pogema_jobs.default_plays([])}:
         raise UserError(f"--checkpoint: name {name!r} is taken by a play of every run")
     try:
         overrides = parse_env_overrides([f"env.{s}" for s in sets])
@@ -451,10 +450,11 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--only and --play apply); lifelong: the lifelong cases of --lifelong-cases "
         "(env.tasks=lifelong: throughput), PIBT, random, greedy and every --extra checkpoint "
         "on the same instances and task streams, into --lifelong-report and its curves (the "
-        "same stages and options); pogema: PIBT, greedy, LaCAM (one-shot), "
-        "poaql-crowd, poaql-lmapf (lifelong) and every --checkpoint inside POGEMA on pogema-benchmark's suites (one-shot and lifelong), beside the "
-        "published anchors, into --pogema-report (stages eval and report; --episodes, "
-        "--parallel, --suites, --agents, --largest, --tasks apply; --root default runs/pogema); "
+        "same stages and options); pogema: PIBT, greedy, LaCAM (one-shot), poaql-crowd, "
+        "poaql-lmapf (lifelong) and every --checkpoint inside POGEMA on pogema-benchmark's "
+        "suites (one-shot and lifelong), beside the published anchors, into --pogema-report "
+        "(stages eval and report; --episodes, --parallel, --suites, --agents, --largest, "
+        "--tasks apply; --root default runs/pogema); "
         "fleet: PIBT, greedy, poaql-lifelong and every --checkpoint on LoRR's large warehouses "
         "at 1,000-10,000 agents for --horizon steps (a task done on arrival), into "
         "--fleet-report with throughput and wait-map pictures (stages eval and report; "

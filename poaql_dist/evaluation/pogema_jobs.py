@@ -90,9 +90,7 @@ def plan_cells(
             if largest:
                 counts = counts[-1:]
             for kind in tasks:
-                if kind == LIFELONG and play.policy in ONE_SHOT_ONLY:
-                    continue
-                if kind != LIFELONG and play.name in LIFELONG_ONLY:
+                if play.name in (ONE_SHOT_ONLY if kind == LIFELONG else LIFELONG_ONLY):
                     continue
                 for n in counts:
                     total = len(which.instances())

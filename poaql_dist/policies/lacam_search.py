@@ -271,15 +271,16 @@ def _order(priority, out) -> np.ndarray:
 
 @njit(cache=True)
 def _run(
-    c, configs, parent, priority, head, tail, low, slots, stack, goals, nbrs, maps,
+    c, configs, priority, head, tail, low, slots, stack, goals, nbrs, maps,
     q_to, scratch, width, links, bound, refine, iterations,
 ) -> None:  # fmt: skip
     """Up to `iterations` of LaCAM from the state in the arrays (c: the counters). Pools:
-    configs [H, N], parent [H], priority [H, N], head / tail [H] (each node's queue of
-    constraints), low [L, 5] (parent, who, where, depth, next in the queue), slots (the hash
-    table of configurations, a power of two > H), stack [S] (OPEN), links (`_Pools.links`),
-    bound [H] (each configuration's farthest agent from its goal). With `refine` the search
-    goes on past the first plan. Sets c[_STATUS] (and c[_POOL] when a pool is full)."""
+    configs [H, N], priority [H, N], head / tail [H] (each node's queue of constraints), low
+    [L, 5] (parent, who, where, depth, next in the queue), slots (the hash table of
+    configurations, a power of two > H), stack [S] (OPEN), links (`_Pools.links`: each
+    node's steps from the start and parent among them), bound [H] (each configuration's
+    farthest agent from its goal). With `refine` the search goes on past the first plan.
+    Sets c[_STATUS] (and c[_POOL] when a pool is full)."""
     n = goals.shape[0]
     who = np.empty(n, dtype=np.int64)
     where = np.empty(n, dtype=np.int64)
@@ -365,7 +366,7 @@ def _run(
             known = c[_NODES]
             c[_NODES] = known + 1
             configs[known] = q_to
-            parent[known] = h
+            links[1][known] = h  # its parent
             links[0][known] = links[0][h] + 1
             links[3][known] = -1
             far = 0
@@ -518,7 +519,7 @@ def lacam(
     q_to = np.empty(n, dtype=np.int64)
     while time.perf_counter() - begin < seconds:
         p = pools
-        _run(c, p.configs, p.parent, p.priority, p.head, p.tail, p.low, p.slots, p.stack,
+        _run(c, p.configs, p.priority, p.head, p.tail, p.low, p.slots, p.stack,
              goals, nbrs, maps, q_to, scratch, width, p.links(), p.bound, refine, 2000)  # fmt: skip
         if c[_STATUS] != FULL:
             if c[_STATUS] != RUNNING:
