@@ -106,8 +106,15 @@ OPEN = "type octile\nheight 8\nwidth 8\nmap\n" + "........\n" * 3 + "..@@@@..\n"
 def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     (tmp_path / "open.map").write_text(OPEN)
     plays = fleet_jobs.default_plays([], lifelong=False)
-    assert [p.name for p in plays] == ["pibt", "greedy", "pibt-guided"]
+    assert [p.name for p in plays] == ["pibt", "greedy", "pibt-guided", "pibt-tuned"]
     assert plays[2].policy == "pibt" and plays[2].overrides == fleet_jobs.GUIDANCE
+    assert plays[3].policy == "pibt" and plays[3].overrides == fleet_jobs.TUNED_GUIDANCE
+    shipped = [(p.name, p.checkpoint, p.overrides) for p in fleet_jobs.default_plays([])[4:]]
+    assert shipped == [
+        ("poaql-lifelong", "checkpoints/poaql-lifelong", ()),
+        ("poaql-fleet", "checkpoints/poaql-fleet", fleet_jobs.GUIDANCE),
+        ("poaql-fleet-tuned", "checkpoints/poaql-fleet", fleet_jobs.TUNED_GUIDANCE),
+    ]
     plays = plays[:2]
     maps = (str(tmp_path / "open.map"),)
     cells = fleet_jobs.plan_cells(plays, tmp_path / "root", maps, (4, 6), 5)
@@ -301,7 +308,8 @@ def test_the_report_and_the_results_section_from_cells(tmp_path):
         (["--horizon", "0"], "--parallel, --horizon and --threads must be >= 1"),
         (
             ["--only", "lacam"],
-            "--only: no play 'lacam' (plays: pibt, greedy, pibt-guided, poaql-lifelong, poaql-fleet)",
+            "--only: no play 'lacam' (plays: pibt, greedy, pibt-guided, pibt-tuned, "
+            "poaql-lifelong, poaql-fleet, poaql-fleet-tuned)",
         ),
         (["--stage", "train"], "poaql experiment fleet has the stages eval and report, not train"),
     ],

@@ -32,6 +32,16 @@ def test_crisscross_costs_are_one_way_streets() -> None:
     banded = move_costs(np.zeros((4, 3), dtype=bool), "crisscross", 2, period=2)
     assert banded[:, 0, RIGHT_].tolist() == [1, 1, 2, 2]
     assert banded[0, :, DOWN_].tolist() == [1, 1, 2]
+    # Rows in bands of 3, columns in bands of 2 (column_period): rows 0-2 east, 3 west;
+    # columns 0-1 south, 2-3 north, 4 south.
+    mixed = move_costs(np.zeros((4, 5), dtype=bool), "crisscross", 4, period=3, column_period=2)
+    assert mixed[:, 0, RIGHT_].tolist() == [1, 1, 1, 4]
+    assert mixed[0, :, DOWN_].tolist() == [1, 1, 4, 4, 1]
+    assert mixed[0, :, UP_].tolist() == [4, 4, 1, 1, 4]
+    # column_period 0 is the rows' period.
+    same = move_costs(np.zeros((4, 5), dtype=bool), "crisscross", 4, period=3, column_period=0)
+    assert (same == move_costs(np.zeros((4, 5), dtype=bool), "crisscross", 4, period=3)).all()
+    assert same[0, :, DOWN_].tolist() == [1, 1, 1, 4, 4]
     with pytest.raises(ValueError, match=r"env\.guidance"):
         move_costs(np.zeros((2, 3), dtype=bool), "spiral", 3)
 
@@ -131,3 +141,24 @@ def test_guidance_is_checked() -> None:
         EnvConfig(guidance="crisscross", guidance_weight=1)
     with pytest.raises(ValueError, match=r"env\.guidance_weight must be an integer from 2 to 16"):
         EnvConfig(guidance="crisscross", guidance_weight=17)
+    with pytest.raises(ValueError, match=r"env\.guidance_column_period must be >= 1"):
+        EnvConfig(guidance="crisscross", guidance_column_period=-1)
+
+
+def test_the_env_takes_the_columns_period_from_its_config() -> None:
+    """env.guidance_column_period reaches the env's move costs and its distance maps. Rows
+    run east, west, east; with columns in bands of 2, columns 0-1 run south and column 2
+    north. From A (1, 0) to a (1, 2): down column 0, east along row 2 and up column 2, four
+    moves with the flow, cost 4 (east along row 1 against it costs 10). With period 1 for the
+    columns too (column 1 north, column 2 south) the cheapest is six moves with the flow,
+    cost 6: down, east, up column 1 twice, east on row 0 and down column 2."""
+    cfg = EnvConfig(height=3, width=3, num_agents=1, max_steps=20, conflict_mode="pibt",
+                    guidance="crisscross", guidance_weight=5,
+                    guidance_column_period=2)  # fmt: skip
+    env = WarehouseEnv(cfg, batch=1, source=fixed_source([OPEN]), autoreset=False)
+    obs = env.reset(0)
+    want = move_costs(np.zeros((3, 3), dtype=bool), "crisscross", 5, period=1, column_period=2)
+    assert env.move_costs[0].tolist() == want.reshape(9, 4).tolist()
+    assert want[0, :, DOWN_].tolist() == [1, 1, 5]
+    assert obs.goal_dist[0, 0, 4] == 4  # the own cell's entry: d(A)
+    assert _env("crisscross").reset(0).goal_dist[0, 0, 4] == 6  # period 1

@@ -344,7 +344,9 @@ def _fleet(args: argparse.Namespace) -> int:
     names = [
         fleet_jobs.LIFELONG_PLAY[0],
         fleet_jobs.FLEET_PLAY[0],
+        fleet_jobs.TUNED_FLEET_PLAY[0],
         fleet_jobs.GUIDED_PIBT,
+        fleet_jobs.TUNED_PIBT,
         *fleet_jobs.REFERENCE_PLAYS,
     ]
     for name, _, _ in extra:
@@ -455,7 +457,9 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         "suites (one-shot and lifelong), beside the published anchors, into --pogema-report "
         "(stages eval and report; --episodes, --parallel, --suites, --agents, --largest, "
         "--tasks apply; --root default runs/pogema); "
-        "fleet: PIBT, greedy, poaql-lifelong and every --checkpoint on LoRR's large warehouses "
+        "fleet: PIBT, greedy, PIBT under the crisscross guidance and under its tuned setting, "
+        "poaql-lifelong, poaql-fleet under both and every --checkpoint on LoRR's large "
+        "warehouses "
         "at 1,000-10,000 agents for --horizon steps (a task done on arrival), into "
         "--fleet-report with throughput and wait-map pictures (stages eval and report; "
         "--fleet-maps, --agents, --horizon, --threads, --only, --parallel apply; --root default "

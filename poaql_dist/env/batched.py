@@ -207,6 +207,7 @@ class WarehouseEnv:
             config.guidance,
             config.guidance_weight,
             config.guidance_period,
+            config.guidance_column_period,
         )
         # The guidance's cost of leaving each cell up, down, left, right (env/guidance.py).
         self._move_costs = np.ones((b, h * w, 4), dtype=np.int16)

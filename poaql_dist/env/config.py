@@ -260,6 +260,10 @@ class EnvConfig:
     guidance_period: int = 1
     """Lines per band of the crisscross: row r runs east when r // period is even, column c
     south when c // period is even (1: every other line)."""
+    guidance_column_period: int = 0
+    """Lines per band of the crisscross's columns where they differ from its rows (a map
+    whose aisle rows and aisle columns repeat with other strides): column c runs south when
+    c // guidance_column_period is even; 0 (the default) takes env.guidance_period."""
     max_neighbors: int = 0
     """Neighbours kept per agent (nearest first); 0 keeps all inside the field of view."""
     distance_cache_mb: int = 256
@@ -315,6 +319,11 @@ class EnvConfig:
             )
         if self.guidance_period < 1:
             raise ValueError(f"env.guidance_period must be >= 1, got {self.guidance_period}")
+        if self.guidance_column_period < 0:
+            raise ValueError(
+                "env.guidance_column_period must be >= 1 (or 0: env.guidance_period), "
+                f"got {self.guidance_column_period}"
+            )
         if self.max_neighbors < 0:
             raise ValueError(f"env.max_neighbors must be >= 0, got {self.max_neighbors}")
         if self.distance_cache_mb < 0:

@@ -167,12 +167,13 @@ class DistanceCache:
         guidance: str = NO_GUIDANCE,
         guidance_weight: int = 2,
         guidance_period: int = 1,
+        guidance_column_period: int = 0,
     ) -> None:
         """`guidance` (env/guidance.py): the maps hold the cheapest move-cost sums to each
         goal under it instead of BFS step counts."""
         self.height, self.width = height, width
         self.budget_bytes = budget_bytes
-        self.guidance = (guidance, guidance_weight, guidance_period)
+        self.guidance = (guidance, guidance_weight, guidance_period, guidance_column_period)
         move_costs(np.zeros((1, 1), dtype=np.bool_), *self.guidance)  # checks the name
         self.table = np.zeros((0, 1), dtype=np.int16)
         self._maps: dict[int, _Map] = {}

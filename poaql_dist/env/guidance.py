@@ -7,11 +7,14 @@ over such guidance graphs; here one hand-made pattern is offered:
 
 - `crisscross`: one-way streets in a grid city. Moves east are with the traffic on even rows
   and west on odd rows, south on even columns and north on odd columns (rows and columns
-  counted in bands of `env.guidance_period` lines); a move against it costs
+  counted in bands of `env.guidance_period` lines, columns in bands of
+  `env.guidance_column_period` where it is set); a move against it costs
   `env.guidance_weight` (an integer >= 2), so no cell is cut off, only made dearer to reach
   against the flow. The period matters where a map's aisles repeat with a stride: on LoRR's
   sortation_large the passages through the rows of chutes are every other column, so period 1
-  sends them all north; period 3 alternates them on both LoRR maps (docs/fleet.md).
+  sends them all north and period 2 alternates them; on warehouse_large the aisle columns
+  are every fourth column, so period 4 alternates them and period 3 sends two of every three
+  north (docs/fleet.md).
 
 Everything that reads goal distances reads the guided ones: the PIBT policy ranks a move by
 cost(v -> u) - 1 + d(u, goal) (stop by d(v, goal)), and the observation's `goal_dist` holds
@@ -38,11 +41,14 @@ _UP, _DOWN, _LEFT, _RIGHT = 0, 1, 2, 3
 _BLOCKED = -2  # the distance cache's template value of a blocked padded cell
 
 
-def move_costs(obstacles: np.ndarray, guidance: str, weight: int, period: int = 1) -> np.ndarray:
+def move_costs(
+    obstacles: np.ndarray, guidance: str, weight: int, period: int = 1, column_period: int = 0
+) -> np.ndarray:
     """int16 [H, W, 4]: the cost of leaving each cell up, down, left, right (1 everywhere
     under `none`; a move off the grid or onto an obstacle is never taken, its cost unused).
     `period`: rows r and columns c take their direction from the parity of r // period and
-    c // period (1: every other line; larger periods give bands of lines one way)."""
+    c // column_period (1: every other line; larger periods give bands of lines one way);
+    `column_period` 0 is `period`."""
     h, w = obstacles.shape
     costs = np.ones((h, w, 4), dtype=np.int16)
     if guidance == NO_GUIDANCE:
@@ -52,7 +58,7 @@ def move_costs(obstacles: np.ndarray, guidance: str, weight: int, period: int = 
     if not 2 <= weight <= MAX_GUIDANCE_WEIGHT:
         raise ValueError(f"guidance weight must be from 2 to {MAX_GUIDANCE_WEIGHT}, got {weight}")
     even_row = ((np.arange(h) // period) % 2 == 0)[:, None]
-    even_col = ((np.arange(w) // period) % 2 == 0)[None, :]
+    even_col = ((np.arange(w) // (column_period or period)) % 2 == 0)[None, :]
     costs[..., _RIGHT] = np.where(even_row, 1, weight)
     costs[..., _LEFT] = np.where(even_row, weight, 1)
     costs[..., _DOWN] = np.where(even_col, 1, weight)

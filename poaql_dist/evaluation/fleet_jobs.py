@@ -39,6 +39,21 @@ GUIDED_PIBT = "pibt-guided"
 FLEET_PLAY = ("poaql-fleet", "checkpoints/poaql-fleet", GUIDANCE)
 """The fleet checkpoint (configs/fleet.yaml), played under the guidance it was trained with;
 played where it is shipped."""
+TUNED_GUIDANCE: tuple[tuple[str, Any], ...] = (
+    ("guidance", "crisscross"),
+    ("guidance_weight", 4),
+    ("guidance_period", 2),
+    ("guidance_column_period", 4),
+)
+"""The crisscross with its weight and periods chosen by a sweep of guided PIBT on other
+problems than the evaluation's (seed 1, 10,000 agents, 3,200 steps; docs/fleet.md "Tuning the
+guidance"): rows in bands of 2, columns in bands of 4 (both LoRR maps' aisle columns then
+alternate), a move against them costing 4; one setting for both maps."""
+TUNED_PIBT = "pibt-tuned"
+"""PIBT under TUNED_GUIDANCE."""
+TUNED_FLEET_PLAY = ("poaql-fleet-tuned", FLEET_PLAY[1], TUNED_GUIDANCE)
+"""The fleet checkpoint under TUNED_GUIDANCE (it was trained under GUIDANCE: the same
+pattern, other weight and periods); played where it is shipped."""
 MAPS = ("configs/maps/lorr/warehouse_large.map", "configs/maps/lorr/sortation_large.map")
 AGENTS = (1000, 2000, 5000, 10000)
 HORIZON = 3200
@@ -73,13 +88,15 @@ def default_plays(
     references: tuple[str, ...] = REFERENCE_PLAYS,
     lifelong: bool = True,
 ) -> list[Play]:
-    """`references`, PIBT under the guidance, poaql-lifelong and poaql-fleet (unless not
-    `lifelong`; poaql-fleet where it is shipped), then `checkpoints` ((name, path,
-    overrides))."""
+    """`references`, PIBT under the guidance and under the tuned guidance, poaql-lifelong and
+    poaql-fleet under both guidances (unless not `lifelong`; poaql-fleet where it is
+    shipped), then `checkpoints` ((name, path, overrides))."""
     plays = [Play(name, policy=name) for name in references]
     if "pibt" in references:
         plays.append(Play(GUIDED_PIBT, policy="pibt", overrides=GUIDANCE))
-    shipped = [LIFELONG_PLAY, *([FLEET_PLAY] if Path(FLEET_PLAY[1]).is_dir() else [])]
+        plays.append(Play(TUNED_PIBT, policy="pibt", overrides=TUNED_GUIDANCE))
+    fleet = [FLEET_PLAY, TUNED_FLEET_PLAY] if Path(FLEET_PLAY[1]).is_dir() else []
+    shipped = [LIFELONG_PLAY, *fleet]
     for name, path, overrides in [*(shipped if lifelong else []), *checkpoints]:
         plays.append(Play(name, checkpoint=path, overrides=overrides))
     return plays

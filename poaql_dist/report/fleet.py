@@ -29,12 +29,12 @@ ANCHORS = {
     "warehouse_large": {"WPPL": 42.83, "SILLM": 42.24},
     "sortation_large": {"WPPL": 44.28, "SILLM": 43.98},
 }
-REFERENCES = ("pibt", "pibt-guided", "greedy")
+REFERENCES = ("pibt", "pibt-guided", "pibt-tuned", "greedy")
 """The planners' plays (everything else is a learned policy)."""
 
 
 def _order(play: str) -> tuple[int, str]:
-    fixed = [*REFERENCES, "poaql-lifelong", "poaql-fleet"]
+    fixed = [*REFERENCES, "poaql-lifelong", "poaql-fleet", "poaql-fleet-tuned"]
     return (fixed.index(play), "") if play in fixed else (len(fixed), play)
 
 
