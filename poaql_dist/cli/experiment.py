@@ -341,18 +341,13 @@ def _fleet(args: argparse.Namespace) -> int:
     if min(agents) < 1:
         raise UserError(f"--agents must be >= 1, got {min(agents)}")
     extra = [_pogema_checkpoint(c) for c in args.checkpoint]
-    names = [
-        fleet_jobs.LIFELONG_PLAY[0],
-        fleet_jobs.FLEET_PLAY[0],
-        fleet_jobs.TUNED_FLEET_PLAY[0],
-        fleet_jobs.GUIDED_PIBT,
-        fleet_jobs.TUNED_PIBT,
-        *fleet_jobs.REFERENCE_PLAYS,
-    ]
+    # The plays of every run, and the fleet checkpoint's even where it is not shipped.
+    taken = {p.name for p in fleet_jobs.default_plays([])}
+    taken |= {fleet_jobs.FLEET_PLAY[0], fleet_jobs.TUNED_FLEET_PLAY[0]}
     for name, _, _ in extra:
-        if name in names:
+        if name in taken:
             raise UserError(f"--checkpoint: name {name!r} is taken")
-        names.append(name)
+        taken.add(name)
     plays = fleet_jobs.default_plays(extra)
     if args.only:
         wanted = _names(args.only, None, "--only")

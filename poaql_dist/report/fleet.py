@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from poaql_dist.evaluation import fleet_jobs
 from poaql_dist.report import sections
 from poaql_dist.report.markdown import Block
 
@@ -29,12 +30,13 @@ ANCHORS = {
     "warehouse_large": {"WPPL": 42.83, "SILLM": 42.24},
     "sortation_large": {"WPPL": 44.28, "SILLM": 43.98},
 }
-REFERENCES = ("pibt", "pibt-guided", "pibt-tuned", "greedy")
+REFERENCES = ("pibt", fleet_jobs.GUIDED_PIBT, fleet_jobs.TUNED_PIBT, "greedy")
 """The planners' plays (everything else is a learned policy)."""
 
 
 def _order(play: str) -> tuple[int, str]:
-    fixed = [*REFERENCES, "poaql-lifelong", "poaql-fleet", "poaql-fleet-tuned"]
+    shipped = (fleet_jobs.LIFELONG_PLAY, fleet_jobs.FLEET_PLAY, fleet_jobs.TUNED_FLEET_PLAY)
+    fixed = [*REFERENCES, *(name for name, _, _ in shipped)]
     return (fixed.index(play), "") if play in fixed else (len(fixed), play)
 
 
