@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from poaql_dist.cli import main
 from poaql_dist.errors import UserError
@@ -107,15 +108,29 @@ OPEN = "type octile\nheight 8\nwidth 8\nmap\n" + "........\n" * 3 + "..@@@@..\n"
 def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     (tmp_path / "open.map").write_text(OPEN)
     plays = fleet_jobs.default_plays([], lifelong=False)
-    assert [p.name for p in plays] == ["pibt", "greedy", "pibt-guided", "pibt-tuned"]
+    names = ["pibt", "greedy", "pibt-guided", "pibt-tuned", "pibt-tuned-shield"]
+    assert [p.name for p in plays] == names
     assert plays[2].policy == "pibt" and plays[2].overrides == fleet_jobs.GUIDANCE
     assert plays[3].policy == "pibt" and plays[3].overrides == fleet_jobs.TUNED_GUIDANCE
-    shipped = [(p.name, p.checkpoint, p.overrides) for p in fleet_jobs.default_plays([])[4:]]
+    # PIBT's ranking in poaql-fleet2's env: its guidance and its shield, as its config says.
+    assert plays[4].policy == "pibt"
+    fleet2 = yaml.safe_load(Path("checkpoints/poaql-fleet2/config.yaml").read_text())["env"]
+    assert dict(plays[4].overrides) == {
+        k: fleet2[k] for k in ("guidance", "guidance_weight", "guidance_period",
+                               "guidance_column_period", "conflict_mode", "pibt_lead",
+                               "pibt_swap")
+    }  # fmt: skip
+    shipped = [(p.name, p.checkpoint, p.overrides) for p in fleet_jobs.default_plays([])[5:]]
     assert shipped == [
         ("poaql-lifelong", "checkpoints/poaql-lifelong", ()),
         ("poaql-fleet", "checkpoints/poaql-fleet", fleet_jobs.GUIDANCE),
         ("poaql-fleet-tuned", "checkpoints/poaql-fleet", fleet_jobs.TUNED_GUIDANCE),
         ("poaql-fleet2", "checkpoints/poaql-fleet2", fleet_jobs.TUNED_GUIDANCE),
+        (
+            "poaql-fleet2-plain",
+            "checkpoints/poaql-fleet2",
+            (*fleet_jobs.TUNED_GUIDANCE, ("pibt_lead", False), ("pibt_swap", False)),
+        ),
     ]
     plays = plays[:2]
     maps = (str(tmp_path / "open.map"),)
@@ -230,6 +245,18 @@ def test_tables_put_every_play_beside_pibt_on_the_same_problem() -> None:
         ["poaql-lifelong", "9.00", "1.50"],
         ["poaql-fleet (g)", "15.00", "1.25"],
     ]
+    # PIBT's ranking under the shield is a play beside the others, never their base (it
+    # sorts after PIBT's own moves under the same guidance, so it would replace them).
+    shield = row("pibt-tuned-shield", 1000, 10.0, 0, planner="pibt", guidance=g,
+                 label="pibt-tuned-shield (g, conflict_mode=pibt, pibt_lead=True)")  # fmt: skip
+    lines = report.tables_markdown([*guided, shield]).splitlines()
+    assert [ln.split(" | ")[1:4] for ln in lines if ln.startswith("| 1,000")] == [
+        ["pibt", "6.00", "1.00"],
+        ["pibt-guided (g)", "12.00", "1.00"],
+        ["pibt-tuned-shield (g, conflict_mode=pibt, pibt_lead=True)", "10.00", "0.83"],
+        ["poaql-lifelong", "9.00", "1.50"],
+        ["poaql-fleet (g)", "15.00", "1.25"],
+    ]
 
 
 def test_the_wait_pictures_take_the_largest_count_both_played() -> None:
@@ -254,18 +281,22 @@ def test_the_wait_pictures_show_pibt_the_newest_learned_play_and_its_guided_pibt
         ("greedy", "none"),
         ("pibt-guided", first),
         ("pibt-tuned", tuned),
+        ("pibt-tuned-shield", tuned),  # a planner: never the learned panel
         ("poaql-lifelong", "none"),
         ("poaql-fleet", first),
         ("poaql-fleet-tuned", tuned),
         ("poaql-fleet2", tuned),
+        ("poaql-fleet2-plain", tuned),
         ("mine", "none"),  # a --checkpoint play
     ]
     cells = [row(p, 10000, 1.0, 0, guidance=g, heat_file="x.npy") for p, g in plays]
     picked = report.heat_pairs(cells)["warehouse_large"]
+    assert [r["play"] for r in picked] == ["pibt", "pibt-tuned", "poaql-fleet2-plain", "mine"]
+    picked = report.pictured([c for c in cells if c["play"] != "poaql-fleet2-plain"])
     assert [r["play"] for r in picked] == ["pibt", "pibt-tuned", "poaql-fleet2", "mine"]
     # Without poaql-fleet2 the newest shipped play is poaql-fleet-tuned, under the same
     # guidance; without the fleet plays, poaql-lifelong (no guided PIBT then).
-    picked = report.pictured([c for c in cells if c["play"] != "poaql-fleet2"])
+    picked = report.pictured([c for c in cells if not c["play"].startswith("poaql-fleet2")])
     assert [r["play"] for r in picked] == ["pibt", "pibt-tuned", "poaql-fleet-tuned", "mine"]
     older = [c for c in cells if not c["play"].startswith("poaql-fleet")]
     assert [r["play"] for r in report.pictured(older)] == ["pibt", "poaql-lifelong", "mine"]
@@ -367,7 +398,8 @@ def test_the_report_and_the_results_section_from_cells(tmp_path):
         (
             ["--only", "lacam"],
             "--only: no play 'lacam' (plays: pibt, greedy, pibt-guided, pibt-tuned, "
-            "poaql-lifelong, poaql-fleet, poaql-fleet-tuned, poaql-fleet2)",
+            "pibt-tuned-shield, poaql-lifelong, poaql-fleet, poaql-fleet-tuned, poaql-fleet2, "
+            "poaql-fleet2-plain)",
         ),
         (["--stage", "train"], "poaql experiment fleet has the stages eval and report, not train"),
     ],
@@ -401,3 +433,48 @@ def test_the_committed_report_is_rebuilt_from_its_cells() -> None:
         assert sorted(npz.files) == sorted(map(report.wait_key, pictured))
         for r in pictured:
             assert int(npz[report.wait_key(r)].sum()) == r["waits"]
+
+
+class Recording:
+    """Forwards to `policy`, keeping the env's positions before each step."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+        self.reads_views = getattr(policy, "reads_views", True)
+        self.positions: list[np.ndarray] = []
+
+    def act(self, env, obs):
+        self.positions.append(env.pos[0].copy())
+        return self.policy.act(env, obs)
+
+
+def test_pibt_under_the_shield_without_its_rules_replays_its_own_moves(tmp_path):
+    """The shield over PIBT's ranking makes PIBT's own moves when the lead and the swap are
+    off (a ranking whose first choices are a conflict-free joint move), so
+    `pibt-tuned-shield` against `pibt-tuned` measures those two rules and nothing else."""
+    from poaql_dist.env.lorr import uniform_problem
+    from poaql_dist.env.lorr import write_problem as write_lorr
+    from poaql_dist.env.sources import read_map
+
+    window = read_map("configs/maps/lorr/warehouse_large.map", "map")[40:64, 100:140]
+    rows = ["".join("@" if b else "." for b in line) for line in window]
+    grid = f"type octile\nheight {len(rows)}\nwidth {len(rows[0])}\nmap\n" + "\n".join(rows)
+    (tmp_path / "w.map").write_text(grid + "\n")
+    starts, tasks = uniform_problem(window, 150, 3000, np.random.default_rng(3))
+    problem = write_lorr(tmp_path, "w", tmp_path / "w.map", starts, tasks)
+    runs = {}
+    for name, rules in [
+        ("own", ()),
+        ("shield", (("conflict_mode", "pibt"), ("pibt_lead", False), ("pibt_swap", False))),
+    ]:
+        chosen = fleet_jobs._chosen(Play(name, "pibt", overrides=fleet_jobs.TUNED_GUIDANCE + rules))
+        recording = Recording(chosen.policy)
+        runs[name] = (play_problem(dataclasses.replace(chosen, policy=recording), problem, 120),
+                      recording.positions)  # fmt: skip
+    (own, own_pos), (shield, shield_pos) = runs["own"], runs["shield"]
+    assert own.tasks > 100 and own.waits > 0  # a crowd that works and waits
+    assert len(own_pos) == len(shield_pos) == 120
+    for t, (a, b) in enumerate(zip(own_pos, shield_pos, strict=True)):
+        assert (a == b).all(), f"step {t}"
+    assert (shield.tasks, shield.waits) == (own.tasks, own.waits)
+    assert (shield.heat == own.heat).all()

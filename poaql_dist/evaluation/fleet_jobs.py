@@ -51,13 +51,32 @@ guidance"): rows in bands of 2, columns in bands of 4 (both LoRR maps' aisle col
 alternate), a move against them costing 4; one setting for both maps."""
 TUNED_PIBT = "pibt-tuned"
 """PIBT under TUNED_GUIDANCE."""
+SHIELD: tuple[tuple[str, Any], ...] = (
+    ("conflict_mode", "pibt"),
+    ("pibt_lead", True),
+    ("pibt_swap", True),
+)
+"""The PIBT shield with the lead and the swap (docs/env.md, "Conflict resolution"): the
+conflict rules poaql-lifelong, poaql-fleet and poaql-fleet2 were trained and play under."""
+SHIELD_PIBT = "pibt-tuned-shield"
+"""PIBT's own ranking under TUNED_GUIDANCE and SHIELD: poaql-fleet2's env with PIBT's
+ranking in place of the learned one, so the two side by side show what the learned ranking
+adds under the same rules. (The shield without the lead and the swap replays PIBT's own
+moves: the same tasks and waits as pibt-tuned at 10,000 agents, checked December 25.)"""
 TUNED_FLEET_PLAY = ("poaql-fleet-tuned", FLEET_PLAY[1], TUNED_GUIDANCE)
 """The fleet checkpoint under TUNED_GUIDANCE (it was trained under GUIDANCE: the same
 pattern, other weight and periods); played where it is shipped."""
 FLEET2_PLAY = ("poaql-fleet2", "checkpoints/poaql-fleet2", TUNED_GUIDANCE)
 """The fleet checkpoint fine-tuned 40 minutes under TUNED_GUIDANCE (configs/fleet-tuned.yaml),
 played under it; played where it is shipped."""
-FLEET_PLAYS = (FLEET_PLAY, TUNED_FLEET_PLAY, FLEET2_PLAY)
+PLAIN_SHIELD: tuple[tuple[str, Any], ...] = (("pibt_lead", False), ("pibt_swap", False))
+"""The PIBT shield without the lead and the swap, over a checkpoint's own shield."""
+FLEET2_PLAIN_PLAY = ("poaql-fleet2-plain", FLEET2_PLAY[1], TUNED_GUIDANCE + PLAIN_SHIELD)
+"""poaql-fleet2 under the tuned guidance and the shield without the lead and the swap: at
+fleet scale those two rules cost PIBT's ranking 16 % of its throughput on warehouse_large
+(SHIELD_PIBT), and without them the checkpoint trained under them does a little better
+(docs/fleet.md, "The shield's rules at fleet scale"); played where it is shipped."""
+FLEET_PLAYS = (FLEET_PLAY, TUNED_FLEET_PLAY, FLEET2_PLAY, FLEET2_PLAIN_PLAY)
 """The fleet checkpoints' plays, in the report's order; each played where its checkpoint is
 shipped."""
 MAPS = ("configs/maps/lorr/warehouse_large.map", "configs/maps/lorr/sortation_large.map")
@@ -94,7 +113,8 @@ def default_plays(
     references: tuple[str, ...] = REFERENCE_PLAYS,
     lifelong: bool = True,
 ) -> list[Play]:
-    """`references`, PIBT under the guidance and under the tuned guidance, poaql-lifelong,
+    """`references`, PIBT under the guidance and under the tuned guidance (by its own moves,
+    and ranking moves under the learned plays' shield), poaql-lifelong,
     poaql-fleet under both guidances and poaql-fleet2 under the tuned one (unless not
     `lifelong`; the fleet checkpoints where they are shipped), then `checkpoints` ((name,
     path, overrides))."""
@@ -102,6 +122,7 @@ def default_plays(
     if "pibt" in references:
         plays.append(Play(GUIDED_PIBT, policy="pibt", overrides=GUIDANCE))
         plays.append(Play(TUNED_PIBT, policy="pibt", overrides=TUNED_GUIDANCE))
+        plays.append(Play(SHIELD_PIBT, policy="pibt", overrides=TUNED_GUIDANCE + SHIELD))
     shipped = [LIFELONG_PLAY, *(p for p in FLEET_PLAYS if Path(p[1]).is_dir())]
     for name, path, overrides in [*(shipped if lifelong else []), *checkpoints]:
         plays.append(Play(name, checkpoint=path, overrides=overrides))

@@ -33,8 +33,20 @@ ANCHORS = {
     "warehouse_large": {"WPPL": 42.83, "SILLM": 42.24},
     "sortation_large": {"WPPL": 44.28, "SILLM": 43.98},
 }
-REFERENCES = ("pibt", fleet_jobs.GUIDED_PIBT, fleet_jobs.TUNED_PIBT, "greedy")
+REFERENCES = (
+    "pibt",
+    fleet_jobs.GUIDED_PIBT,
+    fleet_jobs.TUNED_PIBT,
+    fleet_jobs.SHIELD_PIBT,
+    "greedy",
+)
 """The planners' plays (everything else is a learned policy)."""
+
+
+def _pibt_own_moves(r: dict[str, Any]) -> bool:
+    """Whether the cell is PIBT making its own moves, the base of `x PIBT`: not PIBT's
+    ranking under the shield (SHIELD_PIBT), whose rules are another play's."""
+    return r.get("planner", r["play"]) == "pibt" and "conflict_mode=pibt" not in r["label"]
 
 
 def _order(play: str) -> tuple[int, str]:
@@ -79,11 +91,11 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
     for name, cells in _by_map(rows).items():
         first = cells[0]
         # PIBT's run of the same problem: the same count, horizon and guidance (cells
-        # written before guidance have none).
+        # written before guidance have none), by its own moves.
         pibt = {
             (r["agents"], r["horizon"], r.get("guidance", "none")): r["throughput"]
             for r in cells
-            if r.get("planner", r["play"]) == "pibt"
+            if _pibt_own_moves(r)
         }
         lines += [
             f"### {name}",
