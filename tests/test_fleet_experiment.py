@@ -114,7 +114,7 @@ def test_cells_write_their_files_resume_and_are_collected(tmp_path):
     assert plays[3].policy == "pibt" and plays[3].overrides == fleet_jobs.TUNED_GUIDANCE
     # PIBT's ranking in poaql-fleet2's env: its guidance and its shield, as its config says.
     assert plays[4].policy == "pibt"
-    fleet2 = yaml.safe_load(Path("checkpoints/poaql-fleet2/config.yaml").read_text())["env"]
+    fleet2 = yaml.safe_load((REPO / "checkpoints/poaql-fleet2/config.yaml").read_text())["env"]
     assert dict(plays[4].overrides) == {
         k: fleet2[k] for k in ("guidance", "guidance_weight", "guidance_period",
                                "guidance_column_period", "conflict_mode", "pibt_lead",
@@ -247,16 +247,27 @@ def test_tables_put_every_play_beside_pibt_on_the_same_problem() -> None:
     ]
     # PIBT's ranking under the shield is a play beside the others, never their base (it
     # sorts after PIBT's own moves under the same guidance, so it would replace them).
-    shield = row("pibt-tuned-shield", 1000, 10.0, 0, planner="pibt", guidance=g,
-                 label="pibt-tuned-shield (g, conflict_mode=pibt, pibt_lead=True)")  # fmt: skip
+    shield_play = Play(
+        fleet_jobs.SHIELD_PIBT, "pibt", overrides=fleet_jobs.GUIDANCE + fleet_jobs.SHIELD
+    )
+    shield = row(shield_play.name, 1000, 10.0, 0, planner="pibt", guidance=g,
+                 label=shield_play.label)  # fmt: skip
     lines = report.tables_markdown([*guided, shield]).splitlines()
     assert [ln.split(" | ")[1:4] for ln in lines if ln.startswith("| 1,000")] == [
         ["pibt", "6.00", "1.00"],
         ["pibt-guided (g)", "12.00", "1.00"],
-        ["pibt-tuned-shield (g, conflict_mode=pibt, pibt_lead=True)", "10.00", "0.83"],
+        [shield_play.label, "10.00", "0.83"],
         ["poaql-lifelong", "9.00", "1.50"],
         ["poaql-fleet (g)", "15.00", "1.25"],
     ]
+
+
+def test_every_play_has_its_own_colour_past_ten_plays() -> None:
+    shipped = [n for n, _, _ in (fleet_jobs.LIFELONG_PLAY, *fleet_jobs.FLEET_PLAYS)]
+    names = [*report.REFERENCES, *shipped, "mine", "theirs"]
+    colours = report._colours([row(n, 1000, 1.0, 0) for n in names])
+    assert len(names) > 10 and len(set(colours.values())) == len(names)
+    assert colours["mine"] != colours["pibt"]
 
 
 def test_the_wait_pictures_take_the_largest_count_both_played() -> None:

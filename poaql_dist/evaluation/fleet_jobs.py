@@ -74,8 +74,8 @@ PLAIN_SHIELD: tuple[tuple[str, Any], ...] = (("pibt_lead", False), ("pibt_swap",
 FLEET2_PLAIN_PLAY = ("poaql-fleet2-plain", FLEET2_PLAY[1], TUNED_GUIDANCE + PLAIN_SHIELD)
 """poaql-fleet2 under the tuned guidance and the shield without the lead and the swap: at
 fleet scale those two rules cost PIBT's ranking 16 % of its throughput on warehouse_large
-(SHIELD_PIBT), and without them the checkpoint trained under them does a little better
-(docs/fleet.md, "The shield's rules at fleet scale"); played where it is shipped."""
+(SHIELD_PIBT), and without them the checkpoint trained under them is level or a little
+better (docs/fleet.md, "The shield's rules at fleet scale"); played where it is shipped."""
 FLEET_PLAYS = (FLEET_PLAY, TUNED_FLEET_PLAY, FLEET2_PLAY, FLEET2_PLAIN_PLAY)
 """The fleet checkpoints' plays, in the report's order; each played where its checkpoint is
 shipped."""
@@ -114,8 +114,9 @@ def default_plays(
     lifelong: bool = True,
 ) -> list[Play]:
     """`references`, PIBT under the guidance and under the tuned guidance (by its own moves,
-    and ranking moves under the learned plays' shield), poaql-lifelong,
-    poaql-fleet under both guidances and poaql-fleet2 under the tuned one (unless not
+    and ranking moves under poaql-fleet2's shield), poaql-lifelong,
+    poaql-fleet under both guidances and poaql-fleet2 under the tuned one, with and without
+    its shield's lead and swap (unless not
     `lifelong`; the fleet checkpoints where they are shipped), then `checkpoints` ((name,
     path, overrides))."""
     plays = [Play(name, policy=name) for name in references]

@@ -43,10 +43,9 @@ REFERENCES = (
 """The planners' plays (everything else is a learned policy)."""
 
 
-def _pibt_own_moves(r: dict[str, Any]) -> bool:
-    """Whether the cell is PIBT making its own moves, the base of `x PIBT`: not PIBT's
-    ranking under the shield (SHIELD_PIBT), whose rules are another play's."""
-    return r.get("planner", r["play"]) == "pibt" and "conflict_mode=pibt" not in r["label"]
+OWN_MOVES = ("pibt", fleet_jobs.GUIDED_PIBT, fleet_jobs.TUNED_PIBT)
+"""PIBT making its own moves, under no guidance and under each guidance: the base of
+`x PIBT`. Not SHIELD_PIBT, PIBT's ranking under another play's conflict rules."""
 
 
 def _order(play: str) -> tuple[int, str]:
@@ -71,7 +70,14 @@ def _by_map(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
 def _colours(rows: list[dict[str, Any]]) -> dict[str, str]:
     """One colour per play, the same in every panel and picture."""
     plays = sorted({r["play"] for r in rows}, key=_order)
-    return {play: f"C{k % 10}" for k, play in enumerate(plays)}
+    if len(plays) <= 10:
+        return {play: f"C{k}" for k, play in enumerate(plays)}
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    # Past matplotlib's ten cycle colours, tab20's twenty (a checkpoint played beside the
+    # shipped plays must not take PIBT's colour).
+    return {play: to_hex(colormaps["tab20"](k % 20)) for k, play in enumerate(plays)}
 
 
 def _threads(rows: list[dict[str, Any]]) -> str:
@@ -95,7 +101,7 @@ def tables_markdown(rows: list[dict[str, Any]]) -> str:
         pibt = {
             (r["agents"], r["horizon"], r.get("guidance", "none")): r["throughput"]
             for r in cells
-            if _pibt_own_moves(r)
+            if r["play"] in OWN_MOVES
         }
         lines += [
             f"### {name}",
