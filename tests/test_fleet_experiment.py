@@ -476,7 +476,7 @@ def test_pibt_under_the_shield_without_its_rules_replays_its_own_moves(tmp_path)
     runs = {}
     for name, rules in [
         ("own", ()),
-        ("shield", (("conflict_mode", "pibt"), ("pibt_lead", False), ("pibt_swap", False))),
+        ("shield", (("conflict_mode", "pibt"), *fleet_jobs.PLAIN_SHIELD)),
     ]:
         chosen = fleet_jobs._chosen(Play(name, "pibt", overrides=fleet_jobs.TUNED_GUIDANCE + rules))
         recording = Recording(chosen.policy)

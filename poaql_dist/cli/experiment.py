@@ -453,7 +453,7 @@ def add_experiment_parser(subparsers: Any) -> argparse.ArgumentParser:
         "(stages eval and report; --episodes, --parallel, --suites, --agents, --largest, "
         "--tasks apply; --root default runs/pogema); "
         "fleet: PIBT, greedy, PIBT under the crisscross guidance and under its tuned setting "
-        "(by its own moves, and ranking moves under the learned plays' shield), "
+        "(by its own moves, and ranking moves under poaql-fleet2's shield), "
         "poaql-lifelong, poaql-fleet under both, poaql-fleet2 (with and without the shield's "
         "lead and swap) and every --checkpoint on LoRR's large warehouses "
         "at 1,000-10,000 agents for --horizon steps (a task done on arrival), into "
