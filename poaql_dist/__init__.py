@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from poaql_dist import numba_cache
+
+numba_cache.configure()  # before any module defines a kernel (numba_cache.py says why)
+
 if TYPE_CHECKING:
     from poaql_dist.env.batched import WarehouseEnv
     from poaql_dist.env.config import EnvConfig

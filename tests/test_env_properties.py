@@ -60,6 +60,7 @@ MODES = [
     ("pibt", "all_stop", {"pibt_lead": True}),
     ("pibt", "all_stop", {"pibt_swap": True}),
     ("pibt", "all_stop", {"pibt_lead": True, "pibt_swap": True}),
+    ("pibt", "all_stop", {"pibt_lead": True, "pibt_swap": True, "pibt_swap_test": "ranking"}),
 ]
 
 

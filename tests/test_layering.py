@@ -43,7 +43,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "poaql_dist"
 
 FLOORS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("bottom", ("allocator", "errors", "metric_names", "storage", "thresholds")),
+    ("bottom", ("allocator", "errors", "metric_names", "numba_cache", "storage", "thresholds")),
     ("env", ("env",)),
     ("config", ("config", "methods")),
     ("policies", ("policies", "pettingzoo_env", "")),

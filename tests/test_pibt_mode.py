@@ -292,6 +292,53 @@ def test_pibt_swap_steps_back_and_pulls_the_agent_out_of_a_dead_end(b_status):
     assert swap.passes == 0 and find_conflicts(pos, swap.actions, shape) == []
 
 
+def test_pibt_swap_by_ranking_still_swaps_head_on():
+    # The pocket with B moving out, ranking A's cell first: a head-on meeting, so the
+    # ranking test (env.pibt_swap_test: ranking) swaps as the distance test does.
+    pos, status, valid, shape = setup(POCKET)
+    rank = rankings([RIGHT, STOP, UP, DOWN, LEFT], [LEFT, STOP])
+    maps = np.array([TO_POCKET, TO_EXIT], dtype=np.int16)
+    res = resolve_pibt(
+        pos, status, valid, rank, shape, np.array([0.9, 0.1]), maps, swap=True, swap_ranked=True
+    )
+    assert res.actions.tolist() == [UP, LEFT]
+
+
+def test_pibt_swap_by_ranking_lets_an_agent_that_is_leaving_go():
+    # The jam of warehouse_large (docs/env.md, PIBT mode), drawn small. A follows B east; A's
+    # goal is the dead end (1, 3) past B; B's distance map says west (its goal is (1, 0)),
+    # but its ranking (learned, guided, a plan) sends it east. The distance test reads the
+    # maps: a swap is required (the corridor ahead ends in A's goal, and B is closer to its
+    # goal from A's cell), so A steps back up and pulls B west, against B's own first choice;
+    # in the fleet the pair then did the same the next step, and the next, for 800 steps.
+    # The ranking test sees that B does not want A's cell: no swap, A pushes B on, both go
+    # east.
+    pos, status, valid, shape = setup(
+        """
+        # . # # #
+        . A B . #
+        """
+    )
+    rank = rankings([RIGHT, STOP, UP, LEFT], [RIGHT, STOP, LEFT])
+    to_a = [[-1, 3, -1, -1, -1], [3, 2, 1, 0, -1]]
+    to_b = [[-1, 2, -1, -1, -1], [0, 1, 2, 3, -1]]
+    maps = np.array([to_a, to_b], dtype=np.int16)
+    tiebreak = np.array([0.9, 0.1])
+    by_distance = resolve_pibt(pos, status, valid, rank, shape, tiebreak, maps, swap=True)
+    assert by_distance.actions.tolist() == [UP, LEFT]
+    by_ranking = resolve_pibt(
+        pos, status, valid, rank, shape, tiebreak, maps, swap=True, swap_ranked=True
+    )
+    assert by_ranking.actions.tolist() == [RIGHT, RIGHT]
+    plain = resolve_pibt(pos, status, valid, rank, shape, tiebreak, maps)
+    assert plain.actions.tolist() == [RIGHT, RIGHT]
+
+
+def test_pibt_swap_test_is_checked():
+    with pytest.raises(ValueError, match="pibt_swap_test"):
+        EnvConfig(pibt_swap_test="bfs")
+
+
 def test_pibt_swap_no_swap_where_the_corridor_has_room():
     # The same, except the corridor goes on past B: pushing B ahead works, no step back.
     pos, status, valid, shape = setup(

@@ -15,6 +15,7 @@ from poaql_dist.env.config import (
     ONE_SHOT,
     PIBT_MODE,
     STAY_RULE,
+    SWAP_BY_RANKING,
     EnvConfig,
 )
 from poaql_dist.env.distance_cache import DistanceCache, goal_distances
@@ -234,7 +235,9 @@ class WarehouseEnv:
             loading_steps=config.loading_steps,
             max_steps=config.horizon,
             penalty=float(config.penalty),
-            pibt_rules=pibt_rules(config.pibt_lead, config.pibt_swap),
+            pibt_rules=pibt_rules(
+                config.pibt_lead, config.pibt_swap, config.pibt_swap_test == SWAP_BY_RANKING
+            ),
             lifelong=config.tasks == LIFELONG,
             stay=config.goal_rule == STAY_RULE,
         )

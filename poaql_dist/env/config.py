@@ -51,6 +51,13 @@ ALL_STOP: Final = "all_stop"
 ONE_MOVER: Final = "one_mover"
 PENALTY_RULES: tuple[PenaltyRule, ...] = get_args(PenaltyRule)
 
+SwapTest = Literal["distance", "ranking"]
+"""env.pibt_swap_test: how PIBT with swap decides that a moving agent ahead wants to come the
+pusher's way (docs/env.md, PIBT mode)."""
+SWAP_BY_DISTANCE: Final = "distance"
+SWAP_BY_RANKING: Final = "ranking"
+SWAP_TESTS: tuple[SwapTest, ...] = get_args(SwapTest)
+
 # The keys of one `env.instances` entry.
 SOURCE_KEYS = ("weight", "map_file", "size", "density", "agents", "problem")
 
@@ -236,6 +243,14 @@ class EnvConfig:
     would trap it in a dead end, the pusher steps back and pulls it out instead, and an idle
     agent pushed by a moving one steps out of that agent's way (docs/env.md). Ignored by the
     other modes."""
+    pibt_swap_test: SwapTest = SWAP_BY_DISTANCE
+    """Under `pibt_swap`: when a swap with a moving agent j ahead is required. `distance` (the
+    rule every shipped checkpoint was trained and played under): j is closer to its goal from
+    the pusher's cell than from its own, by the distance maps. `ranking`: also j's own
+    ranking puts the pusher's cell first, so the swap answers a head-on meeting only, not an
+    agent that its ranking (a learned one, a guided one, a plan) sends the other way; the
+    distance test alone pulled such agents back into 2-step loops that jammed
+    warehouse_large (docs/env.md, PIBT mode)."""
     tasks: TaskMode = ONE_SHOT
     """`one_shot` (the paper: one task per agent, then idle; the episode ends when all are
     done) or `lifelong` (an agent that completes its task gets the next at once, a goal drawn
@@ -309,6 +324,10 @@ class EnvConfig:
         if self.penalty_rule not in PENALTY_RULES:
             raise ValueError(
                 f"env.penalty_rule must be one of {PENALTY_RULES}, got {self.penalty_rule!r}"
+            )
+        if self.pibt_swap_test not in SWAP_TESTS:
+            raise ValueError(
+                f"env.pibt_swap_test must be one of {SWAP_TESTS}, got {self.pibt_swap_test!r}"
             )
         if self.guidance not in GUIDANCES:
             raise ValueError(f"env.guidance must be one of {GUIDANCES}, got {self.guidance!r}")

@@ -128,13 +128,15 @@ def resolve_pibt(
     goal_maps: np.ndarray | None = None,
     lead: bool = False,
     swap: bool = False,
+    swap_ranked: bool = False,
 ) -> Resolution:
     """CS-PIBT (conflict mode `pibt`, docs/env.md): PIBT with priority inheritance and
     backtracking over each agent's ranking (int [N,6], best first; invalid entries skipped).
     tiebreak float [N] in [0, 1): the priorities (larger plans first; idle agents after the
     others; an idle agent stays unless pushed). `lead` and `swap` turn on `env.pibt_lead` (the
     first moving agent takes its cells by distance) and `env.pibt_swap` (PIBT with swap); both
-    need `goal_maps` int [N, H, W] (BFS distances to each agent's goal, -1 unreachable).
+    need `goal_maps` int [N, H, W] (BFS distances to each agent's goal, -1 unreachable);
+    `swap_ranked` is `env.pibt_swap_test: ranking`.
     Deterministic: no random draw. The proposals are the rankings'
     first valid actions, so none is passed."""
     if (lead or swap) and goal_maps is None:
@@ -148,7 +150,7 @@ def resolve_pibt(
     )
     return _resolve(
         3, positions, statuses, valid, proposed, ranking, grid_shape, 0, tiebreak,
-        goal_maps, pibt_rules(lead, swap),
+        goal_maps, pibt_rules(lead, swap, swap_ranked),
     )  # fmt: skip
 
 

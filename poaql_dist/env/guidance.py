@@ -20,8 +20,8 @@ Everything that reads goal distances reads the guided ones: the PIBT policy rank
 cost(v -> u) - 1 + d(u, goal) (stop by d(v, goal)), and the observation's `goal_dist` holds
 that same sum for the four moves, so the cost-to-go heuristic of a learned policy follows the
 guidance too (docs/env.md "Guidance"). Without guidance every cost is 1 and both are today's
-BFS distances. The shield's PIBT rules (`pibt_lead`, swap) and the greedy policy keep reading
-the plain distance table.
+BFS distances. The shield's PIBT rules (`pibt_lead`, swap) and the greedy policy read the
+guided distances as they read the BFS ones: they see no move cost.
 
 The distances come from Dial's algorithm (Dijkstra with a ring of buckets, the costs being
 small integers), run backwards from the goal over the reversed moves, each cell holding the

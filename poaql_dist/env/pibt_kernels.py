@@ -3,12 +3,15 @@
 
 PIBT is Okumura et al., IJCAI 2019 / AIJ 2022. The shield's optional rules (docs/env.md, PIBT
 mode) are bits of one `rules` integer, so the step kernel carries one argument for all:
-- `PIBT_LEAD` (env.pibt_lead): the first moving agent takes its cells by BFS distance.
+- `PIBT_LEAD` (env.pibt_lead): the first moving agent takes its cells by distance (`goal_maps`).
 - `PIBT_SWAP` (env.pibt_swap): PIBT with swap (Okumura, "Engineering LaCAM*", AAMAS 2024),
   for the dead ends where plain PIBT leaves a pushed agent trapped, adapted to idle agents.
+- `PIBT_SWAP_RANKED` (env.pibt_swap_test = ranking): a moving agent ahead is swapped with
+  only where its own ranking takes it into the pusher's cell (`_swap_required`).
 
 Cells are flat indices r * width + c; `goal_maps` = (table int16 [S, F], cells int32 [H*W],
-rows int32 [N]) are the BFS distances to each agent's goal over obstacles only, agent i's at
+rows int32 [N]) are the distances to each agent's goal over obstacles only (BFS, or the
+guided ones under env.guidance: env/guidance.py), agent i's at
 cell v `table[rows[i], cells[v]]` (`goal_distance`; -1: obstacle or another component), as
 env/distance_cache.py keeps them, one row per goal cell shared by the agents.
 """
@@ -24,16 +27,19 @@ _DELTAS = ACTION_DELTAS.copy()
 
 PIBT_LEAD = 1
 PIBT_SWAP = 2
+PIBT_SWAP_RANKED = 4
 
 
-def pibt_rules(lead: bool, swap: bool) -> int:
-    """The `rules` bits of the shield from the config's flags."""
-    return (PIBT_LEAD if lead else 0) | (PIBT_SWAP if swap else 0)
+def pibt_rules(lead: bool, swap: bool, ranked: bool = False) -> int:
+    """The `rules` bits of the shield from the config's flags (`ranked`:
+    env.pibt_swap_test = ranking, read only with `swap`)."""
+    bits = (PIBT_LEAD if lead else 0) | (PIBT_SWAP if swap else 0)
+    return bits | (PIBT_SWAP_RANKED if swap and ranked else 0)
 
 
 @njit(cache=True)
 def goal_distance(maps, i: int, v: int) -> int:
-    """BFS distance from cell v to agent i's goal (maps = goal_maps), -1 unreachable."""
+    """Distance from cell v to agent i's goal (maps = goal_maps), -1 unreachable."""
     f = maps[1][v]
     if f < 0:
         return -1
@@ -95,11 +101,17 @@ def _swap_required(
     occ_now: np.ndarray,
     status: np.ndarray,
     width: int,
+    cand: np.ndarray,
+    ranked: bool,
 ) -> bool:
     """Would pushing j along i's shortest way leave no room for either to pass? Walks the
     corridor ahead while i gets closer to its goal: a cell with two exits means j can step
     aside (no swap); a dead end means it cannot. A moving j must also want to come i's way
-    (LaCAM*'s test); an idle j has no way of its own, so the dead end decides."""
+    (LaCAM*'s test, on the distance maps); with `ranked`, also by its own ranking (cand [N,
+    <=5], j's cells best first): LaCAM* ranks moves by the distances its test reads, the
+    shield by a ranking (learned, guided, a plan) that may send j the other way, and then a
+    swap drags back an agent that was leaving. An idle j has no way of its own, so the dead
+    end decides."""
     pusher, puller = cur[i], cur[j]
     dead_end = False
     while goal_distance(goal_maps, i, puller) < goal_distance(goal_maps, i, pusher):
@@ -112,6 +124,8 @@ def _swap_required(
         pusher, puller = puller, other
     if status[j] != MOVING:
         return dead_end
+    if ranked and cand[j, 0] != cur[i]:
+        return False
     dj_pusher, dj_puller = goal_distance(goal_maps, j, pusher), goal_distance(goal_maps, j, puller)
     di_pusher, di_puller = goal_distance(goal_maps, i, pusher), goal_distance(goal_maps, i, puller)
     return dj_pusher < dj_puller and (di_pusher == 0 or di_puller < di_pusher)
@@ -200,6 +214,7 @@ def pibt_search(
     Without the bit, the other arguments are not read (the reference policy passes dummies).
     """
     swap = (rules & PIBT_SWAP) != 0
+    ranked = (rules & PIBT_SWAP_RANKED) != 0
     stack[0, 0], stack[0, 1], stack[0, 2] = root, -1, 0
     depth = 1
     ret = -1  # what the frame just popped returned: -1 nothing, 0 failed, 1 succeeded
@@ -218,7 +233,7 @@ def pibt_search(
             if (
                 j >= 0
                 and nxt[j] < 0
-                and _swap_required(i, j, cur, goal_maps, occ_now, status, width)
+                and _swap_required(i, j, cur, goal_maps, occ_now, status, width, cand, ranked)
                 and _swap_possible(i, j, cur, goal_maps, occ_now, status, width)
             ):
                 partner[i] = j
