@@ -378,7 +378,7 @@ class WarehouseEnv:
 
     @property
     def goal_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The agents' BFS distance maps as the kernels read them: (table int16 [S, F], cells
+        """The agents' distance maps (BFS, or guided under env.guidance) as the kernels read them: (table int16 [S, F], cells
         int32 [B, H*W], slots int32 [B, N]); agent i of env b is `table[slots[b, i],
         cells[b, v]]` steps from cell v to its goal, -1 where cells[b, v] is -1 (an obstacle)
         or the row holds -1 (another component); empty slots have row -1

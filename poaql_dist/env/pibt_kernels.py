@@ -102,13 +102,14 @@ def _swap_required(
     status: np.ndarray,
     width: int,
     cand: np.ndarray,
+    ncand: np.ndarray,
     ranked: bool,
 ) -> bool:
     """Would pushing j along i's shortest way leave no room for either to pass? Walks the
     corridor ahead while i gets closer to its goal: a cell with two exits means j can step
     aside (no swap); a dead end means it cannot. A moving j must also want to come i's way
     (LaCAM*'s test, on the distance maps); with `ranked`, also by its own ranking (cand [N,
-    <=5], j's cells best first): LaCAM* ranks moves by the distances its test reads, the
+    <=5], j's cells best first, ncand [N] how many): LaCAM* ranks moves by the distances its test reads, the
     shield by a ranking (learned, guided, a plan) that may send j the other way, and then a
     swap drags back an agent that was leaving. An idle j has no way of its own, so the dead
     end decides."""
@@ -124,7 +125,7 @@ def _swap_required(
         pusher, puller = puller, other
     if status[j] != MOVING:
         return dead_end
-    if ranked and cand[j, 0] != cur[i]:
+    if ranked and (ncand[j] == 0 or cand[j, 0] != cur[i]):
         return False
     dj_pusher, dj_puller = goal_distance(goal_maps, j, pusher), goal_distance(goal_maps, j, puller)
     di_pusher, di_puller = goal_distance(goal_maps, i, pusher), goal_distance(goal_maps, i, puller)
@@ -233,7 +234,9 @@ def pibt_search(
             if (
                 j >= 0
                 and nxt[j] < 0
-                and _swap_required(i, j, cur, goal_maps, occ_now, status, width, cand, ranked)
+                and _swap_required(
+                    i, j, cur, goal_maps, occ_now, status, width, cand, ncand, ranked
+                )
                 and _swap_possible(i, j, cur, goal_maps, occ_now, status, width)
             ):
                 partner[i] = j
@@ -356,7 +359,7 @@ def resolve_pibt(
     pushed). Left to their rankings, idle agents wandered into the dead ends of mazes and
     filled them, where nothing can push them out. With `rules & PIBT_LEAD` (env.pibt_lead),
     the moving agent of highest priority that is free to move takes its cells in order of the
-    BFS distance to its goal (`goal_maps`, `goal_distance`, -1 unreachable; ties in its ranking's
+    distance to its goal (`goal_maps`, `goal_distance`, -1 unreachable; ties in its ranking's
     order): PIBT's guarantee that the first agent gets closer to its goal every step. With
     `rules & PIBT_SWAP` (env.pibt_swap): `pibt_search`'s swap and make-way rules. Writes
     `act` [N]; `scratch` [2, H*W] of -1 is restored.
