@@ -378,11 +378,11 @@ class WarehouseEnv:
 
     @property
     def goal_maps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The agents' distance maps (BFS, or guided under env.guidance) as the kernels read them: (table int16 [S, F], cells
-        int32 [B, H*W], slots int32 [B, N]); agent i of env b is `table[slots[b, i],
-        cells[b, v]]` steps from cell v to its goal, -1 where cells[b, v] is -1 (an obstacle)
-        or the row holds -1 (another component); empty slots have row -1
-        (env/distance_cache.py)."""
+        """The agents' distance maps (BFS, or guided under env.guidance) as the kernels read
+        them: (table int16 [S, F], cells int32 [B, H*W], slots int32 [B, N]); agent i of env b
+        is `table[slots[b, i], cells[b, v]]` steps from cell v to its goal, -1 where
+        cells[b, v] is -1 (an obstacle) or the row holds -1 (another component); empty slots
+        have row -1 (env/distance_cache.py)."""
         return self.distance_cache.table, self._cell_index, self._goal_slot
 
     @property

@@ -109,10 +109,12 @@ def _swap_required(
     corridor ahead while i gets closer to its goal: a cell with two exits means j can step
     aside (no swap); a dead end means it cannot. A moving j must also want to come i's way
     (LaCAM*'s test, on the distance maps); with `ranked`, also by its own ranking (cand [N,
-    <=5], j's cells best first, ncand [N] how many): LaCAM* ranks moves by the distances its test reads, the
-    shield by a ranking (learned, guided, a plan) that may send j the other way, and then a
-    swap drags back an agent that was leaving. An idle j has no way of its own, so the dead
-    end decides."""
+    <=5], j's cells best first, ncand [N] how many): LaCAM* ranks moves by the distances its
+    test reads, the shield by a ranking (learned, guided, a plan) that may send j the other
+    way, and then a swap drags back an agent that was leaving. An idle j has no way of its
+    own, so the dead end decides."""
+    if ranked and status[j] == MOVING and (ncand[j] == 0 or cand[j, 0] != cur[i]):
+        return False  # before the walk: its answer could not make this True
     pusher, puller = cur[i], cur[j]
     dead_end = False
     while goal_distance(goal_maps, i, puller) < goal_distance(goal_maps, i, pusher):
@@ -125,8 +127,6 @@ def _swap_required(
         pusher, puller = puller, other
     if status[j] != MOVING:
         return dead_end
-    if ranked and (ncand[j] == 0 or cand[j, 0] != cur[i]):
-        return False
     dj_pusher, dj_puller = goal_distance(goal_maps, j, pusher), goal_distance(goal_maps, j, puller)
     di_pusher, di_puller = goal_distance(goal_maps, i, pusher), goal_distance(goal_maps, i, puller)
     return dj_pusher < dj_puller and (di_pusher == 0 or di_puller < di_pusher)
